@@ -6,7 +6,7 @@
    emulates wire time at 115200 baud (and 9600 for comparison): median and p99 against the wire
    time of the bytes alone (the floor no driver can beat).
 2. Motion + settle + trigger per station, through the real drivers and simulators, for the
-   default plan (`ivmp_core.path_plan.plan_stations` on the default scene and rig; 24 stations),
+   default plan (`ivmp_core.planning.path_plan.plan_stations` on the default scene and rig; 24 stations),
    against the paper's 0.13 h per inspection (Table 5). The simulators run `--time-scale` times
    faster than real time; the real-time estimate per station is the simulated physics (travel
    from speed/acceleration limits + settling, predicted from the profiles) plus the measured
@@ -27,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from devices.config import DevicesConfig  # noqa: E402
 from devices.modbus import DeviceLog, RtuClient  # noqa: E402
-from devices.motion_profile import travel_time  # noqa: E402
 from devices.platform import Platform, Station  # noqa: E402
-from devices.sim_cli import quick_config, run_simulators  # noqa: E402
+from devices.sim.cli import quick_config, run_simulators  # noqa: E402
+from devices.sim.motion_profile import travel_time  # noqa: E402
 
 PAPER_INSPECTION_S = 0.13 * 3600.0  # Table 5: IVMP, 50-150 feature points
 
@@ -63,9 +63,9 @@ def round_trips(baud: int, n: int, seed: int) -> tuple[list[float], float]:
 
 def default_stations() -> tuple[list[Station], str]:
     try:
-        from ivmp_core.camera_model import default_rig
-        from ivmp_core.path_plan import PlanParams, plan_stations
-        from ivmp_core.scene import SceneParams, build_scene
+        from ivmp_core.geometry.camera_model import default_rig
+        from ivmp_core.planning.path_plan import PlanParams, plan_stations
+        from ivmp_core.simulation.scene import SceneParams, build_scene
     except ImportError as exc:  # the planner is being written elsewhere
         source = f"built-in list (planner unavailable: {exc})"
     else:
@@ -73,7 +73,7 @@ def default_stations() -> tuple[list[Station], str]:
         rows = plan.stations.to_dict("records")
         return [
             Station.from_mapping(r) for r in rows
-        ], f"ivmp_core.path_plan default plan ({len(rows)} stations)"
+        ], f"ivmp_core.planning.path_plan default plan ({len(rows)} stations)"
     stations = []
     for k in range(6):  # six AGV stops along a 10 m panel, four attitudes each
         for pan, roll in ((45.0, 0.0), (45.0, 90.0), (135.0, 90.0), (135.0, 0.0)):

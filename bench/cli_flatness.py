@@ -58,7 +58,7 @@ def main() -> None:
                     [
                         sys.executable,
                         "-c",
-                        "import flows.cli, ivmp_core.flatness, tasks.point_files",
+                        "import flows.cli, ivmp_core.flatness.evaluation, tasks.point_files",
                     ],
                     args.repeats,
                 ),
@@ -79,7 +79,7 @@ def main() -> None:
                 timed([*cli, "flatness", str(pq), "--method", "all", "--json"], args.repeats),
             )
         )
-        from ivmp_core.flatness import FlatnessParams, evaluate_flatness
+        from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
         from tasks.point_files import read_points_file
 
         t0 = time.perf_counter()

@@ -4,12 +4,12 @@
 
 Prints five tables:
 
-1. rendered full-resolution views (`ivmp_core.render`, default noise and blur, both cameras
+1. rendered full-resolution views (`ivmp_core.simulation.render`, default noise and blur, both cameras
    at a few planned stations): targets found, centre RMSE against the exact ellipse centres
    and against the projected 3-D centres (raw, then after `correct_centre_bias` with the true
    normals), sigma consistency, coded IDs right / wrong; the same for the plain OpenCV
    baseline (Otsu threshold + connected components + `cv2.fitEllipse` on the contour);
-2. analytic dense scenes over noise and blur (tests/ivmp_core/target_scenes.py);
+2. analytic dense scenes over noise and blur (tests/ivmp_core/targets/target_scenes.py);
 3. real images: the TU Dresden coded sheets and the DICe dot plates (annotated PNGs go to
    ``--out``);
 4. speed on one 6576 x 4384 frame, one core: ours vs the baseline, CPU ms and ratio;
@@ -30,16 +30,16 @@ from scipy.spatial import cKDTree
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "ivmp_core"))
+sys.path.insert(0, str(ROOT / "tests" / "ivmp_core" / "targets"))
 
-from ivmp_core.camera_model import default_rig  # noqa: E402
-from ivmp_core.centre_bias import correct_centre_bias  # noqa: E402
-from ivmp_core.imaging import RenderParams  # noqa: E402
-from ivmp_core.kinematics import PlatformMount  # noqa: E402
-from ivmp_core.path_plan import PlanParams, plan_stations, planned_pose  # noqa: E402
-from ivmp_core.render import render_rig  # noqa: E402
-from ivmp_core.scene import SceneParams, build_scene  # noqa: E402
-from ivmp_core.target_detection import ExtractionParams, detect_targets  # noqa: E402
+from ivmp_core.geometry.camera_model import default_rig  # noqa: E402
+from ivmp_core.geometry.kinematics import PlatformMount  # noqa: E402
+from ivmp_core.planning.path_plan import PlanParams, plan_stations, planned_pose  # noqa: E402
+from ivmp_core.simulation.imaging import RenderParams  # noqa: E402
+from ivmp_core.simulation.render import render_rig  # noqa: E402
+from ivmp_core.simulation.scene import SceneParams, build_scene  # noqa: E402
+from ivmp_core.targets.centre_bias import correct_centre_bias  # noqa: E402
+from ivmp_core.targets.detection import ExtractionParams, detect_targets  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 

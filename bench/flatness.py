@@ -32,10 +32,10 @@ from typing import TypeVar
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from ivmp_core.de_pso import DePsoParams, de_pso
-from ivmp_core.flatness import FlatnessParams, evaluate_flatness
-from ivmp_core.minimum_zone import chebyshev_zone, minimum_zone
-from ivmp_core.plane_fit import fit_plane, to_plane_frame
+from ivmp_core.flatness.de_pso import DePsoParams, de_pso
+from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
+from ivmp_core.flatness.minimum_zone import chebyshev_zone, minimum_zone
+from ivmp_core.flatness.plane_fit import fit_plane, to_plane_frame
 
 T = TypeVar("T")
 

@@ -22,12 +22,12 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from ivmp_core.camera_model import default_rig
-from ivmp_core.imaging import RenderParams
-from ivmp_core.kinematics import PlatformMount, invert, world_from_rig
-from ivmp_core.path_plan import PlanParams, plan_stations, planned_pose, route_length_mm
-from ivmp_core.render import render_view
-from ivmp_core.scene import SceneParams, build_scene
+from ivmp_core.geometry.camera_model import default_rig
+from ivmp_core.geometry.kinematics import PlatformMount, invert, world_from_rig
+from ivmp_core.planning.path_plan import PlanParams, plan_stations, planned_pose, route_length_mm
+from ivmp_core.simulation.imaging import RenderParams
+from ivmp_core.simulation.render import render_view
+from ivmp_core.simulation.scene import SceneParams, build_scene
 
 
 def _row(name: str, ours: float, base: float, unit: str, base_name: str) -> str:

@@ -5,7 +5,7 @@ is also a context manager. ``trigger()`` latches one exposure *now* (a software 
 the moment the trigger box fired for a hardware-triggered camera); ``grab()`` returns the
 frame of the oldest trigger not yet grabbed, so triggering both cameras of the rig first and
 grabbing afterwards keeps their exposures simultaneous. Backends are chosen by configuration
-(`CameraConfig.backend`) through `make_camera`; the real ones import their libraries lazily,
+(`CameraConfig.backend`) through `devices.camera_backends.make_camera`; the real ones import their libraries lazily,
 so the package works without the optional extras.
 """
 
@@ -14,21 +14,14 @@ from __future__ import annotations
 import abc
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
 
 from devices.errors import DeviceError
-from ivmp_core.errors import InputError
 from ivmp_core.params import Params
-
-if TYPE_CHECKING:
-    from ivmp_core.camera_model import Rig
-    from ivmp_core.imaging import RenderParams
-    from ivmp_core.scene import Scene
 
 
 class CameraError(DeviceError):
@@ -151,41 +144,3 @@ class CameraConfig(Params):
     genicam_cti: str | None = None
     genicam_serial: str | None = None
     seed: int = 0
-
-
-def make_camera(
-    config: CameraConfig,
-    name: str,
-    *,
-    scene: Scene | None = None,
-    rig: Rig | None = None,
-    render: RenderParams | None = None,
-) -> Camera:
-    """Build the configured backend for camera ``name`` ('main' or 'assistant' for the rig).
-
-    The simulated backend needs ``scene`` and ``rig`` (and optionally ``render``); the replay
-    backend reads ``replay_folder/replay_pattern`` (the pattern may contain ``{camera}``).
-    """
-    if config.backend == "sim":
-        if scene is None or rig is None:
-            raise InputError("the simulated camera needs the scene and the rig")
-        from devices.camera_sim import SimulatedCamera
-
-        return SimulatedCamera(scene, rig, name, render=render, seed=config.seed)
-    if config.backend == "replay":
-        if config.replay_folder is None:
-            raise InputError("camera.replay_folder is required for the replay backend")
-        from devices.camera_replay import ReplayCamera
-
-        return ReplayCamera.from_folder(
-            Path(config.replay_folder), config.replay_pattern.format(camera=name), name
-        )
-    if config.backend == "opencv":
-        from devices.camera_opencv import OpenCVCamera
-
-        return OpenCVCamera(config.opencv_source, name)
-    from devices.camera_genicam import GenICamCamera
-
-    if config.genicam_cti is None:
-        raise InputError("camera.genicam_cti (path of the GenTL producer) is required for genicam")
-    return GenICamCamera(config.genicam_cti, name, serial=config.genicam_serial)

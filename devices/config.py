@@ -3,7 +3,7 @@
 Files in `configs/devices/`:
 
 - `platform.toml`  -> `PlatformConfig` (buses, devices, motion timing);
-- `simulator.toml` -> `SimulatorConfig` (see `devices.sim_config`);
+- `simulator.toml` -> `SimulatorConfig` (see `devices.sim.config`);
 - every other `*.toml` is a register map (`devices.registers`), named by its file stem and
   referenced from `platform.toml` as `devices.<name>.register_map = "<stem>"`.
 
@@ -23,7 +23,7 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, ValidationError, model_validator
 
 from devices.registers import COORDINATES, MotionMap, TriggerMap, parse_register_map
-from devices.sim_config import SimulatorConfig, merge_defaults
+from devices.sim.config import SimulatorConfig, merge_defaults
 from ivmp_core.errors import InputError
 from ivmp_core.params import Params
 

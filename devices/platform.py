@@ -45,7 +45,7 @@ STATION_FIELDS: dict[str, tuple[str, str]] = {
     "roll_deg": ("roll", "angle_deg"),
 }
 MOTION_DEVICES = ("agv", "lift", "pan", "tilt", "roll")
-# Column names of `ivmp_core.path_plan.plan_stations` (yaw = pan, pitch = tilt), also accepted.
+# Column names of `ivmp_core.planning.path_plan.plan_stations` (yaw = pan, pitch = tilt), also accepted.
 STATION_ALIASES = {"lift_mm": "lift_height_mm", "yaw_deg": "pan_deg", "pitch_deg": "tilt_deg"}
 
 

@@ -1,7 +1,7 @@
 """`ivmp calibrate` (contract 8): binocular calibration of the main/assistant rig from board images.
 
 Reads the two globs, pairs the files by sorted order, decodes them (`tasks.image_files`), and
-hands grey arrays to `ivmp_core.calibration.calibrate_rig`. Prints a table, or with --json one
+hands grey arrays to `ivmp_core.calibration.binocular.calibrate_rig`. Prints a table, or with --json one
 JSON object (`RigCalibration.to_dict` plus the file lists). Bad input is one line on stderr and
 exit 2 (raised as InputError, turned into that line by `flows.cli.main`).
 """
@@ -49,8 +49,8 @@ def _check_sizes(files: list[str], images: list[np.ndarray], camera: str) -> Non
 
 def calibrate_command(args: argparse.Namespace) -> int:
     from flows.cli import _print_json
-    from ivmp_core.calibration import calibrate_rig
-    from ivmp_core.calibration_board import check_board_args
+    from ivmp_core.calibration.binocular import calibrate_rig
+    from ivmp_core.calibration.board import check_board_args
 
     board = check_board_args(args.board, args.cols, args.rows, args.spacing_mm)
     main_files = _expand(args.main, "--main")

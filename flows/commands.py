@@ -59,7 +59,7 @@ def flatness_command(args: argparse.Namespace) -> int:
     sets = [*([f'flatness.method="{args.method}"'] if args.method else []), *args.set]
     config = load_model(PointsConfig, args.config, sets)
     if args.store is None:
-        from ivmp_core.flatness import evaluate_flatness
+        from ivmp_core.flatness.evaluation import evaluate_flatness
 
         xyz, panel = _points_arrays(read_points_file(args.points))
         summary = evaluate_flatness(xyz, config.flatness, panel=panel).to_summary()
@@ -211,8 +211,8 @@ def demo_config(args: argparse.Namespace) -> Any:
     """The inspection config of `ivmp demo`: scene file, --seed, --quick, then --set."""
     from flows.config import apply_overrides, build, load_toml
     from flows.inspection_config import InspectionConfig
-    from ivmp_core.camera_model import PROFILES
-    from ivmp_core.scene import SceneParams
+    from ivmp_core.geometry.camera_model import PROFILES
+    from ivmp_core.simulation.scene import SceneParams
 
     scene_data = load_toml(args.scene) if args.scene else {}
     scene = build(SceneParams, scene_data, str(args.scene or "default scene"))  # names the file
@@ -229,7 +229,7 @@ def demo_config(args: argparse.Namespace) -> Any:
         data["scene"].setdefault("targets", {})["diameter_mm"] = targets.diameter_mm * binning
         data["camera_profile"] = "quick"
     from devices.config import load_devices_config
-    from devices.sim_cli import DEFAULT_CONFIG_DIR
+    from devices.sim.cli import DEFAULT_CONFIG_DIR
 
     if DEFAULT_CONFIG_DIR.is_dir():  # the vendor register maps and wiring of configs/devices/
         data["acquire"]["devices"] = load_devices_config(DEFAULT_CONFIG_DIR).model_dump(mode="json")
@@ -318,7 +318,7 @@ def extract_command(args: argparse.Namespace) -> int:
     import time
 
     from ivmp_core.errors import InputError
-    from ivmp_core.target_detection import ExtractionParams, detect_targets
+    from ivmp_core.targets.detection import ExtractionParams, detect_targets
     from tasks.image_files import read_image, to_grey
 
     params = ExtractionParams(code_bits=args.code_bits)
@@ -370,6 +370,6 @@ def extract_command(args: argparse.Namespace) -> int:
 
 def sim_command(args: argparse.Namespace) -> int:
     """`ivmp sim start`: every device simulator on a pty, port names printed, until stopped."""
-    from devices.sim_cli import main as sim_main
+    from devices.sim.cli import main as sim_main
 
     return sim_main(list(args.sim_args))

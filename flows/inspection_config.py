@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from ivmp_core.camera_model import Rig, default_rig
-from ivmp_core.flatness import FlatnessParams
+from ivmp_core.flatness.evaluation import FlatnessParams
+from ivmp_core.geometry.camera_model import Rig, default_rig
 from ivmp_core.params import Params
-from ivmp_core.path_plan import PlanParams
-from ivmp_core.scene import SceneParams
-from ivmp_core.target_detection import ExtractionParams
+from ivmp_core.planning.path_plan import PlanParams
+from ivmp_core.simulation.scene import SceneParams
+from ivmp_core.targets.detection import ExtractionParams
 from tasks.stage_params import AcquireParams, ReportParams
 
 

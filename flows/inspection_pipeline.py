@@ -6,7 +6,7 @@ as their stages land (flatness and report already exist and take `adjust`'s poin
 
 from __future__ import annotations
 
-from flows.pipeline import Step
+from flows.step import Step
 from tasks import acquire, extract, plan
 
 INSPECTION_PIPELINE: tuple[Step, ...] = (

@@ -14,7 +14,7 @@ from prefect.states import Completed, Failed
 
 from flows.commands import rerun_run
 from flows.config import build
-from flows.nightly import FLOW_NAME, NightlyConfig, select_runs
+from flows.nightly_config import FLOW_NAME, NightlyConfig, select_runs
 
 ARTIFACT_KEY = "ivmp-nightly"
 

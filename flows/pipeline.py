@@ -9,35 +9,21 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import Any
 
 from prefect import flow
 
 from flows.run_config import config_model
+from flows.step import Step
 from ivmp_core.params import Params
 from tasks import flatness as flatness_stage
 from tasks import points as points_stage
 from tasks import report as report_stage
 from tasks import sweep as sweep_stage
-from tasks.stage import StageResult, StageSpec
+from tasks.stage import StageResult
 from tasks.store import StageRef, Store, StoreError, code_version
-
-
-@dataclass(frozen=True)
-class Step:
-    spec: StageSpec
-    task: Any  # a Prefect Task whose signature is (store_root, params, inputs, refresh, **runtime)
-    params: Callable[[Any, Mapping[str, Any]], Params]
-    inputs: tuple[str, ...] = ()
-    runtime: Callable[[Mapping[str, Any]], dict[str, Any]] = field(default=lambda source: {})
-
-    @property
-    def name(self) -> str:
-        return self.spec.name
-
 
 POINTS_PIPELINE: tuple[Step, ...] = (
     Step(

@@ -7,7 +7,7 @@ and `--set` only override them. A flatness-only (`points`) run records only what
 
 from __future__ import annotations
 
-from ivmp_core.flatness import FlatnessParams
+from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.params import Params
 from tasks.stage_params import ReportParams
 

@@ -23,7 +23,7 @@ SWEEP_KEYS = ("population", "generations", "F", "CR", "w", "c1", "c2", "seed")
 
 def load_grid(path: Path | str) -> list[dict[str, Any]]:
     """The settings of a grid file, in a stable order (last key varies fastest)."""
-    from ivmp_core.flatness import DePsoParams
+    from ivmp_core.flatness.evaluation import DePsoParams
 
     data = load_toml(path)
     unknown = set(data) - {"grid", "base"}

@@ -28,16 +28,17 @@ import numpy as np
 import pandas as pd
 from prefect import task
 
-from devices.camera import Camera, make_camera
+from devices.camera import Camera
+from devices.camera_backends import make_camera
 from devices.camera_replay import ReplayCamera
-from devices.camera_sim import SimulatedCamera
 from devices.modbus import DeviceLog
 from devices.platform import Platform, Station
-from devices.sim_cli import run_simulators
-from ivmp_core.camera_model import CAMERAS, Rig
+from devices.sim.camera import SimulatedCamera
+from devices.sim.cli import run_simulators
 from ivmp_core.errors import InputError
-from ivmp_core.kinematics import PlatformMount, pose_record, world_from_rig
-from ivmp_core.scene import SceneParams, build_scene
+from ivmp_core.geometry.camera_model import CAMERAS, Rig
+from ivmp_core.geometry.kinematics import PlatformMount, pose_record, world_from_rig
+from ivmp_core.simulation.scene import SceneParams, build_scene
 from tasks.image_files import write_image
 from tasks.schemas import (
     DEVICE_LOG,

@@ -15,7 +15,7 @@ import pandas as pd
 from prefect import task, unmapped
 
 from ivmp_core.errors import InputError
-from ivmp_core.target_detection import ExtractionParams, detect_targets, empty_targets_table
+from ivmp_core.targets.detection import ExtractionParams, detect_targets, empty_targets_table
 from tasks.image_files import read_image
 from tasks.schemas import EXTRACTION_STATUS, IMAGES, OBSERVATIONS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from prefect import task
 
-from ivmp_core.flatness import FlatnessParams, FlatnessResult, evaluate_flatness
+from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult, evaluate_flatness
 from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store

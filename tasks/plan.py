@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from prefect import task
 
-from ivmp_core.camera_model import Rig
+from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.params import Params
-from ivmp_core.path_plan import PlanParams, plan_stations
-from ivmp_core.scene import SceneParams, build_scene
+from ivmp_core.planning.path_plan import PlanParams, plan_stations
+from ivmp_core.simulation.scene import SceneParams, build_scene
 from tasks.schemas import COVERAGE, PLAN_IMAGES, STATIONS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store

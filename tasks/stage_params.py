@@ -6,9 +6,9 @@ from typing import Literal
 
 from devices.camera import CameraConfig, CameraSettings
 from devices.config import DevicesConfig
-from devices.sim_cli import quick_config
-from ivmp_core.imaging import RenderParams
+from devices.sim.cli import quick_config
 from ivmp_core.params import Params
+from ivmp_core.simulation.imaging import RenderParams
 
 
 class ReportParams(Params):

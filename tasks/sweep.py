@@ -11,7 +11,7 @@ from __future__ import annotations
 import pandas as pd
 from prefect import task
 
-from ivmp_core.flatness import DePsoParams, FlatnessParams, evaluate_flatness
+from ivmp_core.flatness.evaluation import DePsoParams, FlatnessParams, evaluate_flatness
 from ivmp_core.params import Params
 from tasks.flatness import points_input
 from tasks.schemas import POINTS3D, SWEEP_RESULTS

@@ -13,16 +13,16 @@ from devices.camera import (
     CameraConfig,
     CameraError,
     CameraSettings,
-    make_camera,
 )
+from devices.camera_backends import make_camera
 from devices.camera_genicam import GenICamCamera
 from devices.camera_opencv import OpenCVCamera
 from devices.camera_replay import ReplayCamera
-from devices.camera_sim import SimulatedCamera
-from ivmp_core.camera_model import default_rig
+from devices.sim.camera import SimulatedCamera
 from ivmp_core.errors import InputError
-from ivmp_core.kinematics import PlatformMount, invert, world_from_rig
-from ivmp_core.scene import SceneParams, build_scene
+from ivmp_core.geometry.camera_model import default_rig
+from ivmp_core.geometry.kinematics import PlatformMount, invert, world_from_rig
+from ivmp_core.simulation.scene import SceneParams, build_scene
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from pymodbus.pdu.register_message import (
 from devices.config import BusParams
 from devices.errors import DeviceTimeoutError
 from devices.modbus import DeviceLog, RtuClient
-from devices.rtu_server import split_frame
+from devices.sim.rtu_server import split_frame
 
 
 def crc16_reference(data: bytes) -> bytes:

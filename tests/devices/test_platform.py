@@ -18,10 +18,10 @@ from devices.errors import (
 )
 from devices.modbus import DeviceLog
 from devices.platform import STATION_FIELDS, Platform, Station
-from devices.sim_cli import SimulatorSet, quick_config, run_simulators
-from devices.sim_config import FaultRates, Obstacle
-from devices.sim_devices import TriggerSim
-from devices.sim_motion import MotionSim
+from devices.sim.cli import SimulatorSet, quick_config, run_simulators
+from devices.sim.config import FaultRates, Obstacle
+from devices.sim.devices import TriggerSim
+from devices.sim.motion import MotionSim
 from ivmp_core.errors import InputError
 
 CFG = quick_config(time_scale=50.0)

@@ -9,9 +9,9 @@ import pytest
 
 from devices.errors import DeviceError, DeviceFaultError
 from devices.platform import Platform
-from devices.relay import Fault
-from devices.sim_cli import SimulatorSet, quick_config, run_simulators
-from devices.sim_devices import TriggerSim
+from devices.sim.cli import SimulatorSet, quick_config, run_simulators
+from devices.sim.devices import TriggerSim
+from devices.sim.relay import Fault
 
 CFG = quick_config(time_scale=50.0)
 BUS = CFG.platform.buses["trigger"]

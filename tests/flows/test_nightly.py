@@ -68,7 +68,7 @@ def test_config_errors_are_one_line(tmp_path: Path, toml: str, words: str) -> No
 
 
 def test_default_config_file_is_valid() -> None:
-    from flows.nightly import DEFAULT_CONFIG, NightlyConfig, load_nightly
+    from flows.nightly_config import DEFAULT_CONFIG, NightlyConfig, load_nightly
 
     assert load_nightly(None) == NightlyConfig() and DEFAULT_CONFIG.is_file()
 

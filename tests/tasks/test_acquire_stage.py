@@ -17,9 +17,9 @@ ROOT = Path(__file__).resolve().parents[2]
 # A small panel keeps the plan short (a few stations) so that two acquisitions fit in a test.
 _ACQUIRE = textwrap.dedent("""
     import sys
-    from ivmp_core.camera_model import default_rig
-    from ivmp_core.path_plan import PlanParams
-    from ivmp_core.scene import SceneParams
+    from ivmp_core.geometry.camera_model import default_rig
+    from ivmp_core.planning.path_plan import PlanParams
+    from ivmp_core.simulation.scene import SceneParams
     from tasks import acquire, plan
     from tasks.stage import run_stage
     from tasks.stage_params import AcquireParams
@@ -131,10 +131,10 @@ def test_acquired_stage_contents_and_positioning_truth(tmp_path: Path) -> None:
 def test_acquisition_on_ports_from_config(tmp_path: Path) -> None:
     """simulate=False: the drivers open the ports named in the device config (here: simulators
     started apart, as real devices would be) and the configured camera backend captures."""
-    from devices.sim_cli import run_simulators
-    from ivmp_core.camera_model import default_rig
-    from ivmp_core.path_plan import PlanParams
-    from ivmp_core.scene import SceneParams
+    from devices.sim.cli import run_simulators
+    from ivmp_core.geometry.camera_model import default_rig
+    from ivmp_core.planning.path_plan import PlanParams
+    from ivmp_core.simulation.scene import SceneParams
     from tasks import acquire, plan
     from tasks.stage import run_stage
     from tasks.stage_params import AcquireParams

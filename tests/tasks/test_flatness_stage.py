@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ivmp_core.flatness import FlatnessParams
+from ivmp_core.flatness.evaluation import FlatnessParams
 from tasks.flatness import evaluate_points_table, flatness_tables
 
 

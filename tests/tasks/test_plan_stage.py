@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from ivmp_core.camera_model import default_rig
 from ivmp_core.errors import InputError
-from ivmp_core.path_plan import PlanParams
-from ivmp_core.scene import SceneParams
+from ivmp_core.geometry.camera_model import default_rig
+from ivmp_core.planning.path_plan import PlanParams
+from ivmp_core.simulation.scene import SceneParams
 from tasks import plan
 from tasks.schemas import COVERAGE, PLAN_IMAGES, STATIONS
 from tasks.stage import run_stage

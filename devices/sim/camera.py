@@ -1,0 +1,89 @@
+"""Simulated camera: renders the scene through `ivmp_core.simulation.render` at the rig's achieved pose.
+
+The acquisition stage reads back where the AGV, the lift and the platform actually are, turns
+that into ``world_from_rig`` with `ivmp_core.geometry.kinematics.world_from_rig` and passes it to
+`SimulatedCamera.set_rig_pose` on both cameras before triggering: the image then shows what a
+real camera at that (slightly wrong) pose would see, and the frame's truth records the pose
+used. Exposure settings scale the light (exposure time relative to 10 ms) and the gain
+shrinks the full well in electrons. Each frame's noise is seeded by ``(seed, camera,
+frame_id)``, so a rerun yields the same images.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+
+from devices.camera import Camera, CameraError, CameraSettings, Frame
+from ivmp_core.geometry.camera_model import Rig
+from ivmp_core.geometry.kinematics import invert
+from ivmp_core.simulation.imaging import RenderParams
+from ivmp_core.simulation.render import render_view
+from ivmp_core.simulation.scene import Scene
+
+REFERENCE_EXPOSURE_US = 10000.0
+_LIGHT_FIELDS = ("retro_e", "panel_e", "mask_e", "bar_e", "floor_e", "far_e")
+
+
+class SimulatedCamera(Camera):
+    """Camera ``name`` ('main' or 'assistant') of ``rig`` looking at ``scene``."""
+
+    def __init__(
+        self, scene: Scene, rig: Rig, name: str, render: RenderParams | None = None, seed: int = 0
+    ) -> None:
+        super().__init__(name)
+        self._intrinsics = rig.intrinsics(name)
+        self._cam_from_rig = rig.cam_from_rig(name)
+        self._scene = scene
+        self._base = render or RenderParams()
+        self._render = self._base
+        self._seed = int(seed)
+        self._camera_index = 0 if name == "main" else 1
+        self._world_from_rig: np.ndarray | None = None
+        self._pending: collections.deque[tuple[int, int, np.ndarray]] = collections.deque()
+
+    def set_rig_pose(self, world_from_rig: np.ndarray) -> None:
+        """The rig pose (4x4, mm) that the next triggers expose at."""
+        pose = np.asarray(world_from_rig, dtype=float)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise CameraError(self.name, "rig pose must be a finite 4x4 transform")
+        self._world_from_rig = pose.copy()
+
+    def _open_backend(self) -> None:
+        self._pending.clear()
+
+    def _configure_backend(self, settings: CameraSettings) -> None:
+        light = settings.exposure_us / REFERENCE_EXPOSURE_US
+        gain = 10.0 ** (settings.gain_db / 20.0)
+        update: dict[str, float] = {f: getattr(self._base, f) * light for f in _LIGHT_FIELDS}
+        update["full_well_e"] = self._base.full_well_e / gain
+        self._render = self._base.model_copy(update=update)
+
+    def _trigger_backend(self, frame_id: int, timestamp_ns: int) -> None:
+        if self._world_from_rig is None:
+            raise CameraError(
+                self.name, "trigger before set_rig_pose(): the simulator needs the rig pose"
+            )
+        self._pending.append((frame_id, timestamp_ns, self._world_from_rig.copy()))
+
+    def _grab_backend(self, timeout_s: float) -> Frame:
+        if not self._pending:
+            raise CameraError(self.name, "grab() without a pending trigger")
+        frame_id, timestamp_ns, world_from_rig = self._pending.popleft()
+        cam_from_world = self._cam_from_rig @ invert(world_from_rig)
+        seed = int(
+            np.random.SeedSequence([self._seed, self._camera_index, frame_id]).generate_state(1)[0]
+        )
+        result = render_view(self._scene, self._intrinsics, cam_from_world, self._render, seed)
+        return Frame(
+            image=result.image,
+            camera=self.name,
+            frame_id=frame_id,
+            timestamp_ns=timestamp_ns,
+            meta={
+                "truth": result.truth,
+                "cam_from_world": result.cam_from_world,
+                "world_from_rig": world_from_rig,
+            },
+        )

@@ -1,0 +1,237 @@
+"""Circular target extraction: sub-pixel centres with sigma, and coded target IDs.
+
+Pipeline (paper section 3.2: retro-reflective targets give quasi-binary images; ellipse edges
+come from Canny with false edges removed):
+
+1. candidate blobs on a block-averaged copy (`ivmp_core.targets.candidates`);
+2. per blob, on a full-resolution patch: Canny edge pixels refined to sub-pixel along the
+   gradient (`ivmp_core.targets.subpixel_edges`), kept only where the gradient points the way the
+   target's polarity requires (this drops the inner edge of hollow dots, neighbours' edges and
+   much clutter), then a robust ellipse fit (`ivmp_core.targets.ellipse_fit`) whose residuals give the
+   centre covariance;
+3. filters: size, elongation, fit residual, edge coverage all round (cut by the border or an
+   occluding edge), contrast against noise and full scale, peaked blobs without a plateau
+   (glints); weak evidence (contrast below the full-scale floor, a fitted dot just under the
+   minimum size) is kept, flagged ``marginal``, only where the background just outside the
+   dot is clean (a retro target's black mask; not paper texture);
+4. code ring read along the scaled ellipse (`ivmp_core.targets.code_ring`);
+5. clean-up: blobs inside another target (the hole of a hollow dot), blobs on the ring of a
+   ringed target (the code segments) and marginal blobs on the ring of a larger dot-like blob
+   (the segments of a small coded target whose ring cannot be read) are dropped.
+
+Pixel convention: the centre of the first (top-left) pixel is (0, 0), u to the right, v down.
+The reported centre is the ellipse centre; see `ivmp_core.targets.centre_bias` for the (small)
+difference to the projected circle centre.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+
+from ivmp_core.targets.candidates import estimate_noise_sigma, find_candidates
+from ivmp_core.targets.codes import CodeRingGeometry
+from ivmp_core.targets.ellipse_fit import Ellipse
+from ivmp_core.targets.extraction_params import ExtractionParams
+from ivmp_core.targets.grey_image import validate_grey_image
+from ivmp_core.targets.measurement import (
+    MeasureContext,
+    MeasuredTarget,
+    marginal_near_blob,
+    measure_candidate,
+)
+
+__all__ = ["COLUMNS", "ExtractionParams", "detect_targets", "empty_targets_table"]
+
+COLUMNS: dict[str, str] = {
+    "u_px": "float64",
+    "v_px": "float64",
+    "semi_major_px": "float64",
+    "semi_minor_px": "float64",
+    "angle_deg": "float64",
+    "code_id": "Int64",
+    "sigma_px": "float64",
+    "cov_uu_px2": "float64",
+    "cov_uv_px2": "float64",
+    "cov_vv_px2": "float64",
+    "quality": "float64",
+    "contrast": "float64",
+    "snr": "float64",
+    "residual_px": "float64",
+    "edge_width_px": "float64",
+    "peak_ratio": "float64",
+    "n_edge_points": "int64",
+    "polarity": "object",
+    "is_donut": "bool",
+    "has_ring": "bool",
+    "ring_confidence": "float64",
+    "saturated": "bool",
+    "marginal": "bool",
+}
+"""Output columns and pandas dtypes of `detect_targets` (units in the names; grey levels are
+in the input image's units)."""
+
+
+def _full_scale(image: np.ndarray) -> float:
+    if image.dtype.kind == "f":
+        return 1.0
+    top = int(image.max())
+    bits = max(8, int(math.ceil(math.log2(top + 1)))) if top > 0 else 8
+    return float(2**bits - 1)
+
+
+def _suppress(targets: list[MeasuredTarget], ring: CodeRingGeometry) -> list[MeasuredTarget]:
+    """Drop blobs nested in a larger target, blobs on a ringed target's code ring, and marginal
+    blobs within a ring's reach of a larger target (segments of a code ring left unread)."""
+    if not targets:
+        return []
+    centres = np.array([t.ellipse.centre for t in targets])
+    minor = np.array([t.ellipse.semi_minor_px for t in targets])
+    area = np.array([t.ellipse.semi_major_px * t.ellipse.semi_minor_px for t in targets])
+    marginal = np.array([t.marginal for t in targets])
+    tree = cKDTree(centres)
+    dropped = np.zeros(len(targets), dtype=bool)
+    reach = ring.outer_radius_ratio + 0.5
+    for i in sorted(range(len(targets)), key=lambda k: -targets[k].ellipse.semi_major_px):
+        if dropped[i]:
+            continue
+        t = targets[i]
+        radius = t.ellipse.semi_major_px * (reach if t.ring.has_ring or marginal.any() else 1.0)
+        near = np.array([j for j in tree.query_ball_point(t.ellipse.centre, radius) if j != i])
+        if near.size == 0:
+            continue
+        rho = t.ellipse.normalised_radius(centres[near])
+        # Also catches the same blob measured from two overlapping candidates.
+        nested = rho < 1.0
+        # A small coded target's ring is not read, so its segments are only caught here.
+        nested |= marginal[near] & (rho < reach) & (area[near] < area[i])
+        if t.ring.has_ring:
+            smaller = minor[near] < 0.8 * t.ellipse.semi_minor_px
+            nested |= (rho < reach) & (smaller | (t.ring.code_id is not None))
+        dropped[near[nested]] = True
+    return [t for t, d in zip(targets, dropped, strict=True) if not d]
+
+
+def empty_targets_table() -> pd.DataFrame:
+    """A zero-row table with the columns and dtypes of `detect_targets`."""
+    return pd.DataFrame({name: pd.Series(dtype=dtype) for name, dtype in COLUMNS.items()})
+
+
+def _table(targets: list[MeasuredTarget]) -> pd.DataFrame:
+    if not targets:
+        return empty_targets_table()
+    cov = np.array([t.cov for t in targets])
+    rows = {
+        "u_px": [t.ellipse.u_px for t in targets],
+        "v_px": [t.ellipse.v_px for t in targets],
+        "semi_major_px": [t.ellipse.semi_major_px for t in targets],
+        "semi_minor_px": [t.ellipse.semi_minor_px for t in targets],
+        "angle_deg": [math.degrees(t.ellipse.angle_rad) for t in targets],
+        "code_id": pd.array([t.ring.code_id for t in targets], dtype="Int64"),
+        "sigma_px": np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1])),
+        "cov_uu_px2": cov[:, 0, 0],
+        "cov_uv_px2": cov[:, 0, 1],
+        "cov_vv_px2": cov[:, 1, 1],
+        "quality": [t.quality for t in targets],
+        "contrast": [t.contrast for t in targets],
+        "snr": [t.snr for t in targets],
+        "residual_px": [t.residual_px for t in targets],
+        "edge_width_px": [t.edge_width_px for t in targets],
+        "peak_ratio": [t.peak_ratio for t in targets],
+        "n_edge_points": [t.n_edge_points for t in targets],
+        "polarity": [t.polarity for t in targets],
+        "is_donut": [t.is_donut for t in targets],
+        "has_ring": [t.ring.has_ring for t in targets],
+        "ring_confidence": [t.ring.confidence if t.ring.has_ring else np.nan for t in targets],
+        "saturated": [t.saturated for t in targets],
+        "marginal": [t.marginal for t in targets],
+    }
+    df = pd.DataFrame(rows).astype(COLUMNS)
+    return df.sort_values(["v_px", "u_px"], ignore_index=True)
+
+
+def detect_targets(image: np.ndarray, params: ExtractionParams | None = None) -> pd.DataFrame:
+    """Find circular targets in a grey image and measure their centres.
+
+    Args:
+        image: (H, W) grey image, uint8 / uint16 / float32 / float64 (see
+            `ivmp_core.targets.grey_image.validate_grey_image`; colour raises InputError).
+        params: settings; defaults when None.
+
+    Returns:
+        One row per target, columns `COLUMNS` (u_px, v_px = ellipse centre, px, centre of the
+        first pixel = (0, 0); semi-axes px; angle_deg of the major axis from +u towards +v in
+        [0, 180); code_id (nullable Int64, <NA> = uncoded or unreadable); sigma_px = per-axis
+        1-sigma centre uncertainty, px; covariance terms px^2; quality 0..1 = edge coverage x
+        inlier fraction; ...; marginal = accepted on the clean-background test only, see
+        `ExtractionParams.min_contrast_local_snr`). Zero rows when there is no target.
+    """
+    params = params or ExtractionParams()
+    img = validate_grey_image(image)
+    if img.dtype == np.float64:
+        img = img.astype(np.float32)
+    noise = estimate_noise_sigma(img)
+    full_scale = _full_scale(img)
+    min_contrast = max(params.min_contrast_fraction * full_scale, params.min_contrast_snr * noise)
+    min_clean = max(
+        params.min_contrast_fraction_clean * full_scale, params.min_contrast_snr * noise
+    )
+    min_clean = min(min_clean, min_contrast)
+    scale = params.candidate_scale or int(min(4, max(1, params.min_diameter_px // 2)))
+    polarities = ("light", "dark") if params.polarity == "both" else (params.polarity,)
+    window = int(max(1.5 * params.max_diameter_px, 31))
+    min_area = math.pi / 4 * (0.7 * params.min_diameter_px) ** 2
+    candidates = find_candidates(
+        img,
+        scale=scale,
+        window_px=window,
+        # At the lowest accepted contrast: dim dots keep enough block-mean contrast, and a
+        # lower threshold only adds candidates (cost) on code-ring segments and texture.
+        threshold=min_clean,
+        polarities=polarities,
+        min_area_px=min_area,
+        max_size_px=params.max_diameter_px * 1.5 + 2 * scale,
+    )
+    ctx = MeasureContext(img, params, noise, min_contrast, min_clean, full_scale, min_area)
+    # Compact blobs (dots) first: once a coded target is decoded, candidates on its ring are
+    # skipped unmeasured, which saves most of the work on code-ring segments.
+    candidates.sort(key=lambda c: -c.area_px / max((c.u1 - c.u0) * (c.v1 - c.v0), 1))
+    skip = np.zeros((img.shape[0] // _SKIP_CELL + 1, img.shape[1] // _SKIP_CELL + 1), np.uint8)
+    targets: list[MeasuredTarget] = []
+    seen: dict[str, list[tuple[float, ...]]] = {pol: [] for pol in polarities}
+    for cand in candidates:
+        if skip[int(cand.v_px) // _SKIP_CELL, int(cand.u_px) // _SKIP_CELL]:
+            continue
+        for t in measure_candidate(cand, ctx, seen[cand.polarity]):
+            if isinstance(t, MeasuredTarget):
+                targets.append(t)
+                if t.ring.code_id is not None:
+                    _mark_ring(skip, t.ellipse, params.ring.outer_radius_ratio + 0.5)
+    targets = _suppress(targets, params.ring)
+    reach = params.ring.outer_radius_ratio + 0.5
+    for pol, rows in seen.items():
+        weak = [t for t in targets if t.marginal and t.polarity == pol]
+        if weak and rows:
+            blobs = np.array(rows)
+            tree = cKDTree(blobs[:, :2])
+            drop = {id(t) for t in weak if marginal_near_blob(t, blobs, tree, reach)}
+            targets = [t for t in targets if id(t) not in drop]
+    return _table(targets)
+
+
+_SKIP_CELL = 2
+
+
+def _mark_ring(skip: np.ndarray, ellipse: Ellipse, reach: float) -> None:
+    """Mark the cells of ``skip`` (one per _SKIP_CELL px) covered by the scaled ellipse."""
+    k = 1.0 / _SKIP_CELL
+    box = (
+        ((ellipse.u_px + 0.5) * k - 0.5, (ellipse.v_px + 0.5) * k - 0.5),
+        (2 * reach * ellipse.semi_major_px * k, 2 * reach * ellipse.semi_minor_px * k),
+        math.degrees(ellipse.angle_rad),
+    )
+    cv2.ellipse(skip, box, 1, -1)

@@ -1,0 +1,76 @@
+"""Parameters of target extraction (`ivmp_core.targets.detection.detect_targets`)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from ivmp_core.params import Params
+from ivmp_core.targets.codes import CodeRingGeometry
+from ivmp_core.targets.ellipse_fit import EllipseFitParams
+
+
+class ExtractionParams(Params):
+    """Settings of `detect_targets`; the defaults suit IVMP's retro-reflective targets
+    (light on dark) as well as printed dark-on-light dots."""
+
+    polarity: Literal["light", "dark", "both"] = "both"
+    code_bits: Literal[0, 12, 14] = 14
+    """Ring code length to decode; 0 = do not read rings."""
+    min_diameter_px: float = Field(default=4.0, gt=2.0)
+    """Smallest minor-axis diameter of a centre dot (fitted 0.8-1 x this: marginal)."""
+    max_diameter_px: float = Field(default=100.0, gt=4.0)
+    """Largest major-axis diameter of a centre dot; also sets the background window (1.5 x),
+    so keep it near the real size on sheets with regions of different grey levels."""
+    max_axis_ratio: float = Field(default=3.0, ge=1.0)
+    """Elongation limit: 3 allows 70 deg incidence; merged blobs and streaks exceed it."""
+    min_contrast_snr: float = Field(default=6.0, gt=0)
+    """Dot-to-background contrast must exceed this many noise sigmas..."""
+    min_contrast_fraction: float = Field(default=0.08, gt=0, lt=1)
+    """...and this fraction of full scale (2^bits - 1 for integer images, bits from the
+    maximum value; 1.0 for float images), unless the background is clean (below)."""
+    min_contrast_fraction_clean: float = Field(default=0.02, gt=0, lt=1)
+    min_contrast_local_snr: float = Field(default=10.0, gt=0)
+    """A target below the full-scale floor, or whose fitted minor axis is 0.8-1 x
+    min_diameter_px, is kept (flagged ``marginal``) when its contrast is at least
+    min_contrast_fraction_clean of full scale and min_contrast_local_snr times the spread of
+    the background just outside it (1.2533 x mean absolute deviation at 1.3 and 1.6 radii,
+    at least the image noise), both measured with the dot's own blurred edge modelled out of
+    those samples (on a 4 px dot they all lie inside its blur). Dim retro targets at steep
+    incidence sit on their uniform black mask: on default full-resolution renders their
+    contrast / spread is >= 12.8 for 99 % of the 4-6 px ones (median 22); dim dots printed on
+    synthetic paper texture reach 8.7 (tests/ivmp_core/test_target_detection.py). On a
+    background without a mask dim 4-5 px dots mostly fail."""
+    border_margin_px: float = Field(default=2.0, ge=0)
+    """The fitted ellipse plus one edge width must stay this far inside the image (targets
+    cut by the border are dropped)."""
+    max_residual_px: float = Field(default=0.3, gt=0)
+    max_residual_fraction: float = Field(default=0.012, ge=0)
+    """RMS edge residual limit = max_residual_px + max_residual_fraction * semi-major."""
+    min_coverage: float = Field(default=0.85, gt=0, le=1)
+    """Fraction of the ellipse's perimeter (angular bins) that must carry inlier edges."""
+    min_inlier_fraction: float = Field(default=0.7, gt=0, le=1)
+    max_edge_width_ratio: float = Field(default=1.2, gt=0)
+    """Glint filter: contrast / peak gradient (edge width) over the semi-minor axis; a blob
+    without a plateau (a specular glint, a Gaussian spot) has ~1.4, a target < 1."""
+    max_peak_ratio: float = Field(default=1.25, gt=1)
+    """Glint filter: (centre - background) / (dot - background) above this, on dots of at
+    least 3 px semi-minor axis, means a peaked blob without a plateau (targets: <= 1.13)."""
+    donut_level: float = Field(default=0.5, gt=0, lt=1)
+    """A dot whose centre is less than this fraction of the way from background to dot level
+    is flagged hollow (``is_donut``)."""
+    ring: CodeRingGeometry = CodeRingGeometry()
+    min_ring_confidence: float = Field(default=0.4, gt=0, le=1)
+    candidate_scale: int | None = Field(default=None, ge=1, le=8)
+    """Block size of the candidate search; None = min_diameter_px / 2, clamped to 1..4."""
+    edge_smoothing_px: float = Field(default=0.0, ge=0)
+    """Gaussian sigma applied to each patch before the gradient. 1.0 cuts the centre error
+    by a third on noisy (SNR < 50), blurred (PSF sigma >= 1 px) images but doubles it on
+    targets under 8 px across, so it is off by default."""
+    sigma_scale: float = Field(default=1.3, gt=0)
+    """Multiplies the fit-derived centre sigma. 1.3 is calibrated on rendered targets over
+    noise 0.5-5 grey levels and PSF sigma 0.5-1.2 px, where the RMS of (error / sigma) came
+    out 1.22-1.33 unscaled (0.94-1.02 scaled): harmonics 3-9 of the edge residuals carry a
+    little less power than the first, which is the one that moves the centre."""
+    ellipse_fit: EllipseFitParams = EllipseFitParams()

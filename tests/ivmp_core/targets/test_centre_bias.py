@@ -1,0 +1,96 @@
+"""Perspective centre bias: exact against a dense projected rim, IVMP's numbers, correction."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from ivmp_core.errors import InputError
+from ivmp_core.targets.centre_bias import (
+    centre_bias_px,
+    correct_centre_bias,
+    ellipse_axes_px,
+    ellipse_centres_px,
+    projected_centres_px,
+)
+
+FOCAL_PX = 24.0 / 0.0055  # IVMP: 24 mm lens, 5.5 um pixels
+K = np.array([[FOCAL_PX, 0.0, 3287.5], [0.0, FOCAL_PX, 2191.5], [0.0, 0.0, 1.0]])
+
+
+def _tilted(tilt_deg: float) -> np.ndarray:
+    t = math.radians(tilt_deg)
+    return np.array([[math.sin(t), 0.0, -math.cos(t)]])
+
+
+def _rim_ellipse(centre, normal, radius):
+    """Centre and semi-axes of the ellipse through 2000 projected rim points (independent)."""
+    n = normal / np.linalg.norm(normal)
+    e1 = np.cross(n, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    t = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+    rim = centre + radius * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2)
+    uv = projected_centres_px(K, rim)
+    (cu, cv), (w, h), _ = cv2.fitEllipse(uv.astype(np.float32))
+    return np.array([cu, cv]), sorted([w / 2, h / 2], reverse=True)
+
+
+@pytest.mark.parametrize(
+    ("centre", "tilt"), [((0, 0, 2500.0), 45.0), ((900.0, -600.0, 2500.0), 60.0)]
+)
+def test_ellipse_centre_matches_the_projected_rim(centre, tilt):
+    c = np.array([centre], dtype=float)
+    ref_centre, ref_axes = _rim_ellipse(c[0], _tilted(tilt)[0], 10.0)
+    assert np.allclose(ellipse_centres_px(K, c, _tilted(tilt), 10.0)[0], ref_centre, atol=2e-3)
+    assert np.allclose(ellipse_axes_px(K, c, _tilted(tilt), 10.0)[0], ref_axes, atol=2e-3)
+
+
+def test_no_bias_for_a_target_facing_the_camera():
+    c = np.array([[700.0, 300.0, 2500.0]])
+    assert np.abs(centre_bias_px(K, c, [[0, 0, -1.0]], 10.0)).max() < 1e-9
+
+
+def test_ivmp_geometry_numbers():
+    """2.5 m standoff, 45 deg tilt, on the optical axis: 10 mm and 20 mm diameter targets."""
+    c = np.array([[0.0, 0.0, 2500.0]])
+    small = np.linalg.norm(centre_bias_px(K, c, _tilted(45), 5.0))
+    large = np.linalg.norm(centre_bias_px(K, c, _tilted(45), 10.0))
+    assert small == pytest.approx(0.0087, abs=3e-4)
+    assert large == pytest.approx(0.0349, abs=5e-4)
+    # First-order model f (R / D)^2 sin(2 tilt) / 2.
+    assert large == pytest.approx(FOCAL_PX * (10.0 / 2500.0) ** 2 / 2, rel=0.02)
+
+
+def test_correction_returns_the_projected_centre():
+    rng = np.random.default_rng(3)
+    centres = np.column_stack(
+        [rng.uniform(-1500, 1500, 20), rng.uniform(-900, 900, 20), rng.uniform(2000, 3500, 20)]
+    )
+    normals = np.column_stack(
+        [rng.uniform(-0.8, 0.8, 20), rng.uniform(-0.5, 0.5, 20), -np.ones(20)]
+    )
+    radii = rng.uniform(5, 10, 20)
+    measured = ellipse_centres_px(K, centres, normals, radii)
+    corrected = correct_centre_bias(measured, K, centres, normals, radii)
+    assert np.abs(corrected - projected_centres_px(K, centres)).max() < 1e-9
+    # Normals wrong by ~3 deg leave a few thousandths of a pixel.
+    tilted = normals + rng.normal(0, 0.05, normals.shape)
+    approx = correct_centre_bias(measured, K, centres, tilted, radii)
+    bias = np.linalg.norm(measured - projected_centres_px(K, centres), axis=1)
+    left = np.linalg.norm(approx - projected_centres_px(K, centres), axis=1)
+    assert left.max() < 0.005 and left.mean() < 0.25 * bias.mean()
+
+
+def test_bad_input_raises():
+    with pytest.raises(InputError):
+        centre_bias_px(np.eye(2), [[0, 0, 1000.0]], [[0, 0, -1.0]], 5.0)
+    with pytest.raises(InputError):
+        centre_bias_px(K, [[0, 0, -1000.0]], [[0, 0, -1.0]], 5.0)
+    with pytest.raises(InputError):
+        centre_bias_px(K, [[0, 0, 1000.0]], [[0, 0, 0.0]], 5.0)
+    with pytest.raises(InputError):
+        correct_centre_bias(np.zeros((2, 2)), K, [[0, 0, 1000.0]], [[0, 0, -1.0]], 5.0)
