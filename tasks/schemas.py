@@ -123,6 +123,19 @@ POINTS3D = TableSchema(
     "3D target coordinates with per-axis uncertainties",
 )
 
+POINTS3D_COVARIANCE = TableSchema(
+    "points3d_covariance",
+    1,
+    (
+        _c("target_id_a", STR, "target of the row coordinate (points3d order)"),
+        _c("axis_a", STR, "'x' | 'y' | 'z' of the row coordinate"),
+        _c("target_id_b", STR, "target of the column coordinate"),
+        _c("axis_b", STR, "'x' | 'y' | 'z' of the column coordinate"),
+        _c("cov_mm2", F64, "covariance of the two coordinates"),
+    ),
+    "full 3N x 3N covariance of the panel points, upper triangle incl. diagonal, long form",
+)
+
 DEVIATIONS = TableSchema(
     "deviations",
     1,
@@ -400,6 +413,7 @@ TABLES: dict[str, TableSchema] = {
     s.name: s
     for s in (
         POINTS3D,
+        POINTS3D_COVARIANCE,
         DEVIATIONS,
         FLATNESS_SUMMARY,
         CONVERGENCE,
