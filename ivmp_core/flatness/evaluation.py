@@ -29,6 +29,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.flatness.de_pso import DePsoParams, DePsoResult, de_pso
 from ivmp_core.flatness.minimum_zone import MinimumZone, chebyshev_zone, minimum_zone
 from ivmp_core.flatness.plane_fit import FloatArray, PlaneFit, fit_plane
+from ivmp_core.flatness.uncertainty import UncertaintyParams
 from ivmp_core.params import Params
 
 __all__ = [
@@ -38,6 +39,10 @@ __all__ = [
     "evaluate_flatness",
     "validate_points",
 ]
+
+# Largest coordinate magnitude accepted, mm (1000 km): far beyond any panel, and it keeps every
+# square in the plane fit finite - 1e200 mm made LAPACK's SVD spin for ever, 1e300 overflowed.
+MAX_COORDINATE_MM = 1e9
 
 # Relative sizes below which a point set has no plane: RMS extent against the coordinate
 # magnitude (all points coincide) and second against first principal extent (collinear).
@@ -52,6 +57,7 @@ class FlatnessParams(Params):
         default="all", description="what to compute beside the exact minimum zone"
     )
     de_pso: DePsoParams = DePsoParams()
+    uncertainty: UncertaintyParams = UncertaintyParams()
     lp_tolerance_mm: float = Field(
         default=1e-9, gt=0.0, description="largest LP-vs-exact disagreement accepted"
     )
@@ -186,8 +192,14 @@ def _validated(points_mm: ArrayLike, what: str = "points") -> tuple[FloatArray, 
         finite = np.isfinite(p).all(axis=1)
         row = int(np.flatnonzero(~finite)[0])
         raise InputError(
-            f"{what}: row {row} is not finite ({', '.join(repr(float(v)) for v in p[row])}); "
-            f"{int((~finite).sum())} non-finite row(s) in total"
+            f"{what}: row {row + 1} is not finite ({', '.join(repr(float(v)) for v in p[row])}); "
+            f"{int((~finite).sum())} non-finite row(s) in total (rows counted from 1)"
+        )
+    if (big := np.abs(p) > MAX_COORDINATE_MM).any():
+        row = int(np.flatnonzero(big.any(axis=1))[0])
+        raise InputError(
+            f"{what}: row {row + 1} has a coordinate beyond +-{MAX_COORDINATE_MM:.0e} mm "
+            f"({', '.join(repr(float(v)) for v in p[row])}; rows counted from 1)"
         )
     if len(p) < 4:
         raise InputError(f"{what}: flatness needs at least 4 points; got {len(p)}")
@@ -205,8 +217,9 @@ def validate_points(points_mm: ArrayLike) -> FloatArray:
     """Check a point set for flatness evaluation.
 
     Exactly coplanar sets are valid (flatness 0). Raises InputError, with a one-line message, on:
-    non-numeric input, a shape other than (n, 3), a non-finite coordinate (the first such row is
-    named), fewer than 4 points, all points coincident, all points collinear.
+    non-numeric input, a shape other than (n, 3), a non-finite coordinate or one beyond
+    +-MAX_COORDINATE_MM (the first such row is named, counted from 1), fewer than 4 points,
+    all points coincident, all points collinear.
 
     Args:
         points_mm: (n, 3) array-like of x, y, z in mm.

@@ -1,0 +1,290 @@
+"""Uncertainty of the flatness figures by Monte Carlo propagation (GUM Supplement 1).
+
+The measured points x (n, 3) come with a covariance: the full (3n, 3n) matrix of the adjustment
+(free-network datum, x, y, z per point in point order) or independent per-axis sigmas. Each draw
+x + L z (L L^T = covariance, z standard normal) is evaluated exactly like the measurement
+(minimum zone, hull-reduced, and the LSQ peak-to-valley), for the whole set and per panel.
+Correlations are kept: a common-mode (datum) error moves every point together and leaves the
+flatness unchanged, so it must not inflate the uncertainty.
+
+Why the interval is bias-corrected: the minimum zone is the width of the extreme points, so
+noise makes it larger on average (a max of noisy values is biased upwards). The measured figure
+F is therefore biased by b = E[F] - F_true, and the Monte Carlo draws, which add a second dose
+of the same noise on top of the measured points, show the same effect: their mean exceeds F by
+b_mc = mean(F_draw) - F. Using b_mc as the estimate of b (the bootstrap principle), the
+estimate of the true flatness is F - b_mc and the 95 % interval for it is the reflected
+(basic bootstrap) interval [2F - q97.5, 2F - q2.5], whose centre is F - b_mc. GUM S1's plain
+probabilistically symmetric interval [q2.5, q97.5] of the draws is reported beside it
+(`mc_interval_mm`); it is centred on F + b_mc, i.e. twice the bias away from where the truth
+is expected, which is why it under-covers when the bias is not negligible against u. The
+coverage of both is measured in bench/coverage.py. When noise dominates the shape (a nearly
+flat surface, flatness within a few sigma), b_mc underestimates b (the bias grows like
+sqrt(noise variance), and the draws see variance 2 sigma^2 instead of sigma^2), so the corrected
+interval still sits somewhat high; the bench prints that regime too.
+
+Positive semi-definiteness: a covariance from an adjustment is PSD up to round-off, and a
+free-network one is singular (7 datum directions), so eigenvalues slightly below zero are
+normal. Rule: with lambda_max the largest eigenvalue, eigenvalues >= -psd_rel_tol * lambda_max
+are accepted (and those <= psd_rel_tol * lambda_max are treated as zero); anything more negative
+is an InputError. The matrix must also be symmetric to psd_rel_tol * max|C|.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import Field
+
+from ivmp_core.errors import InputError
+from ivmp_core.flatness.minimum_zone import minimum_zone
+from ivmp_core.flatness.plane_fit import FloatArray, fit_plane
+from ivmp_core.params import Params
+
+Method = Literal["exact", "lsq"]
+Source = Literal["covariance", "sigmas"]
+# Draws are generated and evaluated in blocks of this many, to bound memory at large n.
+_BLOCK = 256
+_METHODS: tuple[Method, Method] = ("exact", "lsq")
+
+
+class UncertaintyParams(Params):
+    """Monte Carlo settings (TOML section `flatness.uncertainty`)."""
+
+    enabled: bool = Field(default=True, description="compute the uncertainty when sigmas exist")
+    draws: int = Field(default=1000, ge=50, le=200_000, description="Monte Carlo trials M")
+    seed: int = Field(default=0, ge=0, le=2**32 - 1, description="random seed of the draws")
+    psd_rel_tol: float = Field(
+        default=1e-9,
+        gt=0.0,
+        le=1e-3,
+        description="eigenvalues >= -psd_rel_tol * largest are round-off, not an error",
+    )
+
+
+# Frozen, so one shared default instance is safe.
+DEFAULT_UNCERTAINTY = UncertaintyParams()
+
+
+@dataclass(frozen=True)
+class FigureUncertainty:
+    """Monte Carlo result for one figure (method) of one scope ('all' or a panel label).
+
+    Attributes:
+        scope, method: 'all' or the panel label; 'exact' (minimum zone) or 'lsq' (P-V).
+        value_mm: the figure of the measured points, mm.
+        u_mm: standard uncertainty: standard deviation of the draws, mm.
+        mc_mean_mm: mean of the draws, mm.
+        bias_mm: estimated noise bias of value_mm: mc_mean_mm - value_mm (>= 0 for the minimum
+            zone up to Monte Carlo noise), mm.
+        corrected_mm: value_mm - bias_mm, clamped at 0: the estimate of the true figure, mm.
+        ci95_mm: (low, high) bias-corrected 95 % coverage interval for the true figure, mm.
+        mc_interval_mm: (low, high) GUM S1 probabilistically symmetric 95 % interval of the
+            draws themselves (not bias-corrected), mm.
+        draws: Monte Carlo trials.
+    """
+
+    scope: str
+    method: Method
+    value_mm: float
+    u_mm: float
+    mc_mean_mm: float
+    bias_mm: float
+    corrected_mm: float
+    ci95_mm: tuple[float, float]
+    mc_interval_mm: tuple[float, float]
+    draws: int
+
+
+@dataclass(frozen=True)
+class FlatnessUncertainty:
+    """All figures' Monte Carlo results, with what they came from."""
+
+    figures: tuple[FigureUncertainty, ...]
+    source: Source
+    draws: int
+    seed: int
+    rank: int
+    min_eigenvalue_mm2: float
+
+    def get(self, scope: str = "all", method: Method = "exact") -> FigureUncertainty:
+        for f in self.figures:
+            if f.scope == scope and f.method == method:
+                return f
+        raise KeyError(f"no uncertainty for scope {scope!r} method {method!r}")
+
+    def summary_keys(self, scope: str = "all") -> dict[str, Any]:
+        """JSON keys for one scope (contract 10: flatness_u_mm, flatness_ci95_mm, and more)."""
+        out: dict[str, Any] = {}
+        for method, prefix in (("exact", "flatness"), ("lsq", "lsq_flatness")):
+            f = self.get(scope, method)  # type: ignore[arg-type]
+            out[f"{prefix}_u_mm"] = f.u_mm
+            out[f"{prefix}_ci95_mm"] = list(f.ci95_mm)
+            out[f"{prefix}_bias_mm"] = f.bias_mm
+            out[f"{prefix}_corrected_mm"] = f.corrected_mm
+            out[f"{prefix}_mc_interval_mm"] = list(f.mc_interval_mm)
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "method": "Monte Carlo, GUM Supplement 1; interval bias-corrected (basic bootstrap)",
+            "source": self.source,
+            "draws": self.draws,
+            "seed": self.seed,
+            "covariance_rank": self.rank,
+            "min_eigenvalue_mm2": self.min_eigenvalue_mm2,
+        }
+
+
+def covariance_factor(cov_mm2: ArrayLike, psd_rel_tol: float = 1e-9) -> tuple[FloatArray, float]:
+    """L (m, r) with L L^T = cov over its positive eigen-directions, and the smallest eigenvalue.
+
+    Raises InputError when cov is not square, not finite, not symmetric or not PSD (rule in the
+    module docstring).
+    """
+    c = np.asarray(cov_mm2, dtype=np.float64)
+    if c.ndim != 2 or c.shape[0] != c.shape[1]:
+        raise InputError(f"covariance must be a square matrix; got shape {c.shape}")
+    if not np.isfinite(c).all():
+        raise InputError("covariance has non-finite entries")
+    scale = float(np.abs(c).max()) if c.size else 0.0
+    asym = float(np.abs(c - c.T).max()) if c.size else 0.0
+    if asym > psd_rel_tol * scale:
+        raise InputError(f"covariance is not symmetric (max |C - C^T| = {asym:.3g} mm^2)")
+    lam, vec = np.linalg.eigh(0.5 * (c + c.T))
+    lam_max = max(float(lam[-1]), 0.0) if lam.size else 0.0
+    lam_min = float(lam[0]) if lam.size else 0.0
+    tol = psd_rel_tol * lam_max
+    if lam_min < -tol:
+        raise InputError(
+            f"covariance is not positive semi-definite: eigenvalue {lam_min:.3g} mm^2 below "
+            f"-{tol:.3g} (= {psd_rel_tol:g} x the largest, the round-off allowance)"
+        )
+    keep = lam > tol
+    return vec[:, keep] * np.sqrt(lam[keep]), lam_min
+
+
+def _sigmas_factor(sigmas_mm: ArrayLike, n: int) -> FloatArray:
+    s = np.asarray(sigmas_mm, dtype=np.float64)
+    if s.shape != (n, 3):
+        raise InputError(f"sigmas must have shape ({n}, 3) like the points; got {s.shape}")
+    bad = ~np.isfinite(s) | (s < 0)
+    if bad.any():
+        row, col = (int(v) for v in np.argwhere(bad)[0])
+        raise InputError(
+            f"sigma {'xyz'[col]} of point {row} is {s[row, col]!r}; need a finite value >= 0"
+        )
+    return s.reshape(-1)
+
+
+def _figures(points: FloatArray) -> tuple[float, float]:
+    fit = fit_plane(points)
+    return minimum_zone(points, fit).flatness_mm, fit.flatness_mm
+
+
+def _summarise(scope: str, method: Method, value: float, draws: FloatArray) -> FigureUncertainty:
+    lo, hi = (float(q) for q in np.quantile(draws, [0.025, 0.975]))
+    mean = float(draws.mean())
+    bias = mean - value
+    return FigureUncertainty(
+        scope=scope,
+        method=method,
+        value_mm=value,
+        u_mm=float(draws.std(ddof=1)),
+        mc_mean_mm=mean,
+        bias_mm=bias,
+        corrected_mm=max(0.0, value - bias),
+        ci95_mm=(max(0.0, 2.0 * value - hi), max(0.0, 2.0 * value - lo)),
+        mc_interval_mm=(lo, hi),
+        draws=len(draws),
+    )
+
+
+def _panel_members(panel: ArrayLike | None, n: int) -> dict[str, NDArray[np.intp]]:
+    if panel is None:
+        return {}
+    labels = np.asarray(panel)
+    if labels.shape != (n,):
+        raise InputError(f"panel labels must have shape ({n},); got {labels.shape}")
+    names, inverse = np.unique(labels, return_inverse=True)
+    return {
+        str(name.item() if hasattr(name, "item") else name): np.flatnonzero(inverse == k)
+        for k, name in enumerate(names)
+    }
+
+
+def flatness_uncertainty(
+    points_mm: ArrayLike,
+    params: UncertaintyParams = DEFAULT_UNCERTAINTY,
+    *,
+    covariance_mm2: ArrayLike | None = None,
+    sigmas_mm: ArrayLike | None = None,
+    panel: ArrayLike | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> FlatnessUncertainty:
+    """Monte Carlo uncertainty of the exact minimum zone and the LSQ P-V, whole set and per panel.
+
+    Args:
+        points_mm: (n, 3) float64 measured points, mm (validated as for evaluate_flatness).
+        params: draws, seed, PSD tolerance.
+        covariance_mm2: (3n, 3n) covariance, mm^2, coordinates ordered x0, y0, z0, x1, ...
+        sigmas_mm: (n, 3) independent 1-sigma of x, y, z, mm (used when no covariance).
+        panel: optional (n,) panel labels; each panel's figures are propagated too.
+        progress: called as progress(done, total) after each block of draws.
+    Returns:
+        FlatnessUncertainty; identical for identical inputs and seed.
+    Raises:
+        InputError: neither or both of covariance/sigmas, wrong shapes, a covariance that is not
+            PSD (see module docstring), a negative or non-finite sigma.
+    """
+    points = np.asarray(points_mm, dtype=np.float64)
+    n = len(points)
+    if (covariance_mm2 is None) == (sigmas_mm is None):
+        raise InputError("flatness uncertainty needs exactly one of a covariance or sigmas")
+    factor: FloatArray | None = None
+    scale: FloatArray | None = None
+    if covariance_mm2 is not None:
+        cov = np.asarray(covariance_mm2, dtype=np.float64)
+        if cov.shape != (3 * n, 3 * n):
+            raise InputError(
+                f"covariance is {cov.shape}, expected ({3 * n}, {3 * n}) for {n} points"
+            )
+        factor, lam_min = covariance_factor(cov, params.psd_rel_tol)
+        rank, source = factor.shape[1], "covariance"
+    else:
+        assert sigmas_mm is not None
+        scale = _sigmas_factor(sigmas_mm, n)
+        rank, lam_min, source = int((scale > 0).sum()), float((scale**2).min()), "sigmas"
+    scopes: dict[str, NDArray[np.intp] | None] = {"all": None, **_panel_members(panel, n)}
+    values = {s: _figures(points if idx is None else points[idx]) for s, idx in scopes.items()}
+    out = {s: np.empty((params.draws, 2)) for s in scopes}
+    rng = np.random.default_rng(params.seed)
+    for start in range(0, params.draws, _BLOCK):
+        m = min(_BLOCK, params.draws - start)
+        if factor is not None:
+            deltas = rng.standard_normal((m, factor.shape[1])) @ factor.T
+        else:
+            assert scale is not None
+            deltas = rng.standard_normal((m, 3 * n)) * scale
+        for k in range(m):
+            drawn = points + deltas[k].reshape(n, 3)
+            for s, idx in scopes.items():
+                out[s][start + k] = _figures(drawn if idx is None else drawn[idx])
+        if progress is not None:
+            progress(start + m, params.draws)
+    figures = tuple(
+        _summarise(s, method, values[s][col], out[s][:, col])
+        for s in scopes
+        for col, method in enumerate(_METHODS)
+    )
+    return FlatnessUncertainty(
+        figures=figures,
+        source=source,  # type: ignore[arg-type]
+        draws=params.draws,
+        seed=params.seed,
+        rank=int(rank),
+        min_eigenvalue_mm2=lam_min,
+    )
