@@ -32,6 +32,13 @@ def _print_flatness(summary: dict[str, Any]) -> None:
         f"flatness (exact MZ)  {summary['flatness_mm']:.6f} mm   normal ({n[0]:+.6f}, {n[1]:+.6f}, {n[2]:+.6f})"
     )
     print(f"flatness (LSQ P-V)   {summary['lsq_flatness_mm']:.6f} mm")
+    if summary.get("flatness_u_mm") is not None:
+        lo, hi = summary["flatness_ci95_mm"]
+        print(
+            f"uncertainty (MC)     u {summary['flatness_u_mm']:.6f} mm   95 % [{lo:.6f}, {hi:.6f}]"
+            f" mm   noise bias {summary['flatness_bias_mm']:+.6f} mm"
+            f" (corrected {summary['flatness_corrected_mm']:.6f} mm)"
+        )
     if summary.get("de_pso_flatness_mm") is not None:
         print(
             f"flatness (DE-PSO)    {summary['de_pso_flatness_mm']:.6f} mm   gap to exact "
@@ -61,8 +68,13 @@ def flatness_command(args: argparse.Namespace) -> int:
     if args.store is None:
         from ivmp_core.flatness.evaluation import evaluate_flatness
 
-        xyz, panel = _points_arrays(read_points_file(args.points))
-        summary = evaluate_flatness(xyz, config.flatness, panel=panel).to_summary()
+        from tasks.flatness_uncertainty import points_uncertainty, summary_with_uncertainty
+
+        points = read_points_file(args.points)
+        xyz, panel = _points_arrays(points)
+        result = evaluate_flatness(xyz, config.flatness, panel=panel)
+        # sx_mm, sy_mm, sz_mm columns (contract 10) -> Monte Carlo uncertainty; none -> none.
+        summary = summary_with_uncertainty(result, points_uncertainty(points, config.flatness))
     else:
         record = run_points_pipeline(
             Path(args.points), config, quiet=args.json, refresh=args.refresh

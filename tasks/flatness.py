@@ -1,22 +1,41 @@
 """Stage `flatness`: minimum-zone, least-squares and DE-PSO flatness of the measured points.
 
-Reads: `points3d.parquet` of the upstream `points` (import) or `adjust` stage.
+Reads: `points3d.parquet` of the upstream `points` (import) or `adjust` stage, and the adjust
+stage's `points3d_covariance.parquet` when it has one.
 Writes: `deviations.parquet` (per point), `flatness_summary.parquet` (per scope and method),
-`convergence.parquet` (DE-PSO history), `summary.json` (the CLI's JSON object).
+`convergence.parquet` (DE-PSO history), `flatness_uncertainty.parquet` (Monte Carlo, per scope
+and method: from the full covariance when the input has it, else from the sx/sy/sz columns when
+every point has them, else no rows), `summary.json` (the CLI's JSON object, with
+`flatness_u_mm`, `flatness_ci95_mm`, `flatness_bias_mm`, ... when an uncertainty was computed).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from prefect import task
 
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult, evaluate_flatness
-from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
+from tasks.flatness_uncertainty import (
+    points_uncertainty,
+    summary_with_uncertainty,
+    uncertainty_table,
+)
+from tasks.schemas import (
+    CONVERGENCE,
+    DEVIATIONS,
+    FLATNESS_SUMMARY,
+    FLATNESS_UNCERTAINTY,
+    POINTS3D,
+    POINTS3D_COVARIANCE,
+)
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("flatness", 1)
+# 2: Monte Carlo uncertainty (flatness_uncertainty table, summary keys).
+SPEC = StageSpec("flatness", 2)
 
 
 def points_input(inputs: dict[str, StageRef]) -> StageRef:
@@ -102,13 +121,18 @@ def evaluate_points_table(points: pd.DataFrame, params: FlatnessParams) -> Flatn
 def _compute(
     writer: StageWriter, params: FlatnessParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
-    points = store.read_table(points_input(inputs), POINTS3D)
+    source = points_input(inputs)
+    points = store.read_table(source, POINTS3D)
     result = evaluate_points_table(points, params)
     tables = flatness_tables(points, result)
+    has_cov = (Path(source.dir) / f"{POINTS3D_COVARIANCE.name}.parquet").is_file()
+    cov = store.read_table(source, POINTS3D_COVARIANCE) if has_cov else None
+    unc = points_uncertainty(points, params, cov)
     writer.write_table(DEVIATIONS, tables["deviations"])
     writer.write_table(FLATNESS_SUMMARY, tables["flatness_summary"])
     writer.write_table(CONVERGENCE, tables["convergence"])
-    writer.write_json("summary.json", result.to_summary())
+    writer.write_table(FLATNESS_UNCERTAINTY, uncertainty_table(unc))
+    writer.write_json("summary.json", summary_with_uncertainty(result, unc))
 
 
 @task(**stage_task_options(SPEC))

@@ -172,6 +172,27 @@ FLATNESS_SUMMARY = TableSchema(
     "one row per scope and method",
 )
 
+FLATNESS_UNCERTAINTY = TableSchema(
+    "flatness_uncertainty",
+    1,
+    (
+        _c("scope", STR, "'all' or a panel label"),
+        _c("method", STR, "exact (minimum zone) | lsq (peak-to-valley)"),
+        _c("flatness_mm", F64, "figure of the measured points"),
+        _c("u_mm", F64, "standard uncertainty (standard deviation of the Monte Carlo draws)"),
+        _c("mc_mean_mm", F64, "mean of the draws"),
+        _c("bias_mm", F64, "estimated noise bias: mc_mean_mm - flatness_mm"),
+        _c("corrected_mm", F64, "bias-corrected estimate (flatness_mm - bias_mm, >= 0)"),
+        _c("ci95_low_mm", F64, "bias-corrected 95 % coverage interval, low end"),
+        _c("ci95_high_mm", F64, "bias-corrected 95 % coverage interval, high end"),
+        _c("mc_low_mm", F64, "2.5 % quantile of the draws (GUM S1 interval, not corrected)"),
+        _c("mc_high_mm", F64, "97.5 % quantile of the draws"),
+        _c("draws", I64, "Monte Carlo trials"),
+        _c("source", STR, "covariance (full, from the adjustment) | sigmas (independent)"),
+    ),
+    "Monte Carlo uncertainty of the flatness figures (GUM Supplement 1), per scope and method",
+)
+
 CONVERGENCE = TableSchema(
     "convergence",
     1,
@@ -409,6 +430,181 @@ DEVICE_LOG = TableSchema(
     "every device exchange of the acquisition, timed",
 )
 
+# -- photogrammetry stages (calibrate, reconstruct, adjust): written by tasks/{calibrate,
+# reconstruct,adjust}.py; the core may add columns (allow_extra) without a schema change here.
+_POSE_COLUMNS = (
+    _c("qw", F64, "rig_from_world rotation quaternion w (COLMAP convention; NaN if unregistered)"),
+    _c("qx", F64, "quaternion x"),
+    _c("qy", F64, "quaternion y"),
+    _c("qz", F64, "quaternion z"),
+    _c("tx_mm", F64, "rig_from_world translation x"),
+    _c("ty_mm", F64, "rig_from_world translation y"),
+    _c("tz_mm", F64, "rig_from_world translation z"),
+)
+
+CALIBRATION_QUALITY = TableSchema(
+    "calibration_quality",
+    1,
+    (
+        _c("camera", STR, "'main', 'assistant' or 'rig'"),
+        _c(
+            "parameter", STR, "fx, fy, cx, cy, k1..k3, rx/ry/rz (rotation vector), tx..tz, rms, ..."
+        ),
+        _c("value", F64, "calibrated value"),
+        _c("sigma", F64, "1-sigma (NaN where not defined, 0 where held fixed)"),
+        _c("unit", STR, "px, 1, deg, mm"),
+    ),
+    "the processing rig's parameters with their standard deviations and the fit quality",
+)
+
+CALIBRATION_VIEWS = TableSchema(
+    "calibration_views",
+    1,
+    (
+        _c("view", I64, "plate presentation (pair) number"),
+        _c("distance_mm", F64, "plate centre from the main camera (NaN for a calibration file)"),
+        _c("tilt_deg", F64, "plate normal against the viewing ray (NaN for a calibration file)"),
+        _c("main_points", I64, "plate dots found in the main image"),
+        _c("assistant_points", I64, "plate dots found in the assistant image"),
+        _c("used", BOOL, "the pair entered the stereo calibration"),
+        _c("reason", STR, "why the pair was not used", nullable=True),
+        _c("main_rms_px", F64, "reprojection RMS of the pair in the main camera (NaN if unused)"),
+        _c("assistant_rms_px", F64, "reprojection RMS in the assistant camera (NaN if unused)"),
+    ),
+    "one row per calibration image pair",
+)
+
+RECON_POSES = TableSchema(
+    "recon_poses",
+    1,
+    (
+        _c("station_id", I64, "station (one rig frame)"),
+        _c("registered", BOOL, "the station was registered"),
+        _c("method", STR, "how: 'stereo' (first station), 'gp3p', ... or '' if not registered"),
+        _c("reason", STR, "why a station was not registered", nullable=True),
+        _c("n_inliers", I64, "inlier correspondences of the registration"),
+        *_POSE_COLUMNS,
+    ),
+    "initial station poses of the reconstruction (rig = main camera frame)",
+    allow_extra=True,
+)
+
+TRACKS = TableSchema(
+    "tracks",
+    1,
+    (
+        _c("obs_index", I64, "row of the observation in the extract stage's observations"),
+        _c("image_id", STR, "image"),
+        _c("target_id", STR, "target label: code as decimal string, or 'u0001'..."),
+        _c("how", STR, "'code', 'epipolar' or 'projection': how the correspondence was found"),
+        _c("residual_px", F64, "reprojection residual in the initial reconstruction"),
+    ),
+    "observation -> target correspondences",
+    allow_extra=True,
+)
+
+RECON_POINTS = TableSchema(
+    "recon_points",
+    1,
+    (
+        _c("target_id", STR, "target label"),
+        _c("x_mm", F64, "initial x, reconstruction frame"),
+        _c("y_mm", F64, "initial y"),
+        _c("z_mm", F64, "initial z"),
+        _c("n_obs", I64, "observations in the track"),
+        _c("coded", BOOL, "coded target"),
+    ),
+    "initial 3D target positions",
+    allow_extra=True,
+)
+
+MATCH_LOG = TableSchema(
+    "match_log",
+    1,
+    (
+        _c("image_id", STR, "image"),
+        _c("obs_index", I64, "observation row"),
+        _c("candidates", STR, "candidate target labels, comma separated ('' = none)"),
+        _c("reason", STR, "ambiguous / no match / ..."),
+    ),
+    "uncoded observations left unmatched, with the reason",
+    allow_extra=True,
+)
+
+SCALE_BARS = TableSchema(
+    "scale_bars",
+    1,
+    (
+        _c("bar_id", I64, "scale bar (certificate)"),
+        _c("target_id_a", STR, "end target A"),
+        _c("target_id_b", STR, "end target B"),
+        _c("length_mm", F64, "measured distance between the end-target centres (NaN if unseen)"),
+        _c("certified_length_mm", F64, "length on the certificate"),
+        _c("residual_mm", F64, "measured minus certified"),
+        _c("limit_mm", F64, "QA gate on |residual| (default L/50,000 + 5 um)"),
+        _c("passed", BOOL, "|residual| within the limit"),
+    ),
+    "scale-bar check (contract 3)",
+    allow_extra=True,
+)
+
+RESIDUALS = TableSchema(
+    "residuals",
+    1,
+    (
+        _c("obs_index", I64, "observation row"),
+        _c("image_id", STR, "image"),
+        _c("target_id", STR, "target label"),
+        _c("du_px", F64, "observed minus projected u"),
+        _c("dv_px", F64, "observed minus projected v"),
+        _c("residual_px", F64, "residual length"),
+        _c("sigma_px", F64, "a-priori 1-sigma of the observation"),
+        _c("used", BOOL, "the observation is in the final adjustment"),
+    ),
+    "per-observation residuals of the final bundle adjustment",
+    allow_extra=True,
+)
+
+REJECTED_OBSERVATIONS = TableSchema(
+    "rejected_observations",
+    1,
+    (
+        _c("obs_index", I64, "observation row"),
+        _c("image_id", STR, "image"),
+        _c("target_id", STR, "target label"),
+        _c("u_px", F64, "observed u"),
+        _c("v_px", F64, "observed v"),
+        _c("residual_px", F64, "residual when rejected"),
+        _c("sigma_px", F64, "a-priori 1-sigma"),
+        _c("iteration", I64, "rejection iteration"),
+        _c("reason", STR, "why it was rejected"),
+    ),
+    "observations rejected as outliers, with the reason",
+    allow_extra=True,
+)
+
+ADJUSTED_POSES = TableSchema(
+    "adjusted_poses",
+    1,
+    (_c("station_id", I64, "station"), *_POSE_COLUMNS),
+    "adjusted station poses, rig_from_world in the antenna datum",
+    allow_extra=True,
+)
+
+QA = TableSchema(
+    "qa",
+    1,
+    (
+        _c("gate", STR, "QA gate"),
+        _c("value", F64, "measured value"),
+        _c("limit", F64, "limit"),
+        _c("unit", STR, "unit of value and limit"),
+        _c("passed", BOOL, "the gate passed"),
+        _c("detail", STR, "explanation", nullable=True),
+    ),
+    "quality gates of the bundle adjustment",
+)
+
 TABLES: dict[str, TableSchema] = {
     s.name: s
     for s in (
@@ -416,10 +612,22 @@ TABLES: dict[str, TableSchema] = {
         POINTS3D_COVARIANCE,
         DEVIATIONS,
         FLATNESS_SUMMARY,
+        FLATNESS_UNCERTAINTY,
         CONVERGENCE,
         SWEEP_RESULTS,
         IMAGES,
         OBSERVATIONS,
         EXTRACTION_STATUS,
+        CALIBRATION_QUALITY,
+        CALIBRATION_VIEWS,
+        RECON_POSES,
+        TRACKS,
+        RECON_POINTS,
+        MATCH_LOG,
+        SCALE_BARS,
+        RESIDUALS,
+        REJECTED_OBSERVATIONS,
+        ADJUSTED_POSES,
+        QA,
     )
 }

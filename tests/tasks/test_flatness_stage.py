@@ -53,3 +53,52 @@ def test_per_panel_deviations_and_summary(labels: tuple[object, object]) -> None
     assert dev["is_contact"].sum() >= 4
     conv = tables["convergence"]
     assert len(conv) == result.de_pso_iterations and conv["gap_to_exact_mm"].iloc[-1] < 1e-6
+
+
+def _rigid_only_covariance(points: pd.DataFrame) -> np.ndarray:
+    """A pure common translation of 0.1 mm (datum error): flatness must not move."""
+    n = len(points)
+    jac = np.tile(np.eye(3), (n, 1))
+    return jac @ (0.01 * np.eye(3)) @ jac.T
+
+
+def test_uncertainty_from_covariance_table_sigmas_or_none() -> None:
+    from ivmp_core.errors import InputError
+    from tasks.covariance_table import covariance_to_table
+    from tasks.flatness_uncertainty import (
+        points_uncertainty,
+        summary_with_uncertainty,
+        uncertainty_table,
+    )
+    from tasks.schemas import FLATNESS_UNCERTAINTY
+
+    points = _two_panels("A", "B").iloc[:40].reset_index(drop=True)
+    points["panel"] = np.where(np.arange(40) < 20, "A", "B")
+    params = FlatnessParams(method="lsq", uncertainty={"draws": 60, "seed": 2})
+    result = evaluate_points_table(points, params)
+
+    assert points_uncertainty(points, params) is None  # sigma columns all NaN
+    FLATNESS_UNCERTAINTY.to_arrow(uncertainty_table(None))  # an empty table is still valid
+
+    cov = covariance_to_table(points["target_id"], _rigid_only_covariance(points))
+    unc = points_uncertainty(points, params, cov)
+    assert unc is not None and unc.source == "covariance"
+    table = uncertainty_table(unc)
+    FLATNESS_UNCERTAINTY.to_arrow(table)
+    assert sorted(set(table.scope)) == ["A", "B", "all"] and len(table) == 6
+    assert table.u_mm.max() < 1e-9  # common mode: no flatness uncertainty
+    summary = summary_with_uncertainty(result, unc)
+    assert summary["flatness_u_mm"] < 1e-9
+    assert (
+        summary["flatness_ci95_mm"][0]
+        <= summary["flatness_mm"]
+        <= summary["flatness_ci95_mm"][1] + 1e-9
+    )
+    assert "flatness_u_mm" in summary["per_panel"]["A"]
+
+    sig = points.assign(sx_mm=0.002, sy_mm=0.002, sz_mm=0.002)
+    unc_s = points_uncertainty(sig, params)
+    assert unc_s is not None and unc_s.source == "sigmas" and unc_s.get().u_mm > 1e-4
+    sig.loc[5, "sy_mm"] = np.nan
+    with pytest.raises(InputError, match="'T5': sy_mm missing"):
+        points_uncertainty(sig, params)

@@ -1,0 +1,96 @@
+"""The flatness stage's Monte Carlo uncertainty: choosing its source, its table and JSON keys.
+
+Prefect-free (unlike `tasks.flatness`) so that `ivmp flatness POINTS` reports the uncertainty of
+a point file with sx_mm, sy_mm, sz_mm columns without importing the orchestration.
+Source, in order: the adjust stage's full covariance (`points3d_covariance`), else the sigma
+columns when every point has all three, else none (a file without sigmas has no uncertainty).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ivmp_core.errors import InputError
+from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult
+from ivmp_core.flatness.uncertainty import FlatnessUncertainty, flatness_uncertainty
+from tasks.covariance_table import covariance_from_table
+from tasks.schemas import FLATNESS_UNCERTAINTY
+
+_SIGMAS = ["sx_mm", "sy_mm", "sz_mm"]
+
+
+def point_sigmas(points: pd.DataFrame) -> np.ndarray | None:
+    """(n, 3) sx, sy, sz when every point has all three; None when none has any."""
+    s = points[_SIGMAS].to_numpy(dtype=np.float64)
+    known = np.isfinite(s)
+    if not known.any():
+        return None
+    if not known.all():
+        row, col = (int(v) for v in np.argwhere(~known)[0])
+        raise InputError(
+            f"point {points['target_id'].iloc[row]!r}: {_SIGMAS[col]} missing while other "
+            f"sigmas are given; give sx_mm, sy_mm, sz_mm for every point or for none"
+        )
+    return s
+
+
+def points_uncertainty(
+    points: pd.DataFrame,
+    params: FlatnessParams,
+    covariance: pd.DataFrame | None = None,
+) -> FlatnessUncertainty | None:
+    """Monte Carlo uncertainty from the covariance table, else the sigma columns, else None."""
+    if not params.uncertainty.enabled:
+        return None
+    xyz = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=np.float64)
+    panel = points["panel"].to_numpy() if points["panel"].notna().any() else None
+    if covariance is not None:
+        cov = covariance_from_table(covariance, points["target_id"].astype(str).tolist())
+        return flatness_uncertainty(xyz, params.uncertainty, covariance_mm2=cov, panel=panel)
+    sigmas = point_sigmas(points)
+    if sigmas is None:
+        return None
+    return flatness_uncertainty(xyz, params.uncertainty, sigmas_mm=sigmas, panel=panel)
+
+
+def uncertainty_table(unc: FlatnessUncertainty | None) -> pd.DataFrame:
+    rows = (
+        []
+        if unc is None
+        else [
+            {
+                "scope": f.scope,
+                "method": f.method,
+                "flatness_mm": f.value_mm,
+                "u_mm": f.u_mm,
+                "mc_mean_mm": f.mc_mean_mm,
+                "bias_mm": f.bias_mm,
+                "corrected_mm": f.corrected_mm,
+                "ci95_low_mm": f.ci95_mm[0],
+                "ci95_high_mm": f.ci95_mm[1],
+                "mc_low_mm": f.mc_interval_mm[0],
+                "mc_high_mm": f.mc_interval_mm[1],
+                "draws": f.draws,
+                "source": unc.source,
+            }
+            for f in unc.figures
+        ]
+    )
+    return pd.DataFrame(rows, columns=FLATNESS_UNCERTAINTY.column_names)
+
+
+def summary_with_uncertainty(
+    result: FlatnessResult, unc: FlatnessUncertainty | None
+) -> dict[str, Any]:
+    """The stage's (and the CLI's) JSON object: FlatnessResult.to_summary + contract 10 keys."""
+    summary = result.to_summary()
+    if unc is None:
+        return summary
+    summary.update(unc.summary_keys("all"))
+    summary["uncertainty"] = unc.describe()
+    for label, sub in (summary.get("per_panel") or {}).items():
+        sub.update(unc.summary_keys(label))
+    return summary
