@@ -1,0 +1,409 @@
+"""Rig-constrained bundle adjustment (paper section 3.2, Eqs. 3-7) with scale bars and sigmas.
+
+Unknowns are the main camera's pose per station (pycolmap ``Frame.rig_from_world``) and the
+targets; the assistant's pose is the main pose composed with the calibrated
+``assistant_from_main`` (``refine_sensor_from_rig`` off, pycolmap's default is on). The gauge is
+ONE fixed frame (the station with most observations): a calibrated baseline already fixes
+scale, and pycolmap's two-cameras gauge would remove a seventh, real degree of freedom.
+
+Steps: pycolmap solves with a robust loss (scale = a few sigma_px); observations whose
+residual exceeds ``reject_k`` robust sigma0 are rejected (the worst per target per round, each
+with its reason) and the adjustment repeats until none is; a few Gauss-Newton steps then weigh
+each observation by its own sigma_px (pycolmap cannot). With the rig refined, scale comes from
+the bars' certificates (a similarity about the origin); without, the bars only check it. The
+result is moved into the antenna datum (`datum`), and the full marginal covariance of the panel
+points comes from `covariance` in the free-network datum, scaled by sigma0^2.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+import pycolmap
+from pydantic import Field
+
+from ivmp_core.errors import InputError
+from ivmp_core.geometry.camera_model import Rig
+from ivmp_core.params import Params
+from ivmp_core.photogrammetry.adjust_tables import (
+    check_rig_fits_images,
+    qa_table,
+    rejected_table,
+    residual_table,
+)
+from ivmp_core.photogrammetry.colmap_model import (
+    ColmapModel,
+    apply_network,
+    build_model,
+    read_points,
+    read_poses,
+    to_network,
+)
+from ivmp_core.photogrammetry.colmap_rig import CAMERA_IDS, rig_from_colmap
+from ivmp_core.photogrammetry.covariance import (
+    add_bar_scale_uncertainty,
+    axis_sigmas,
+    network_covariance,
+)
+from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
+from ivmp_core.photogrammetry.network import Network, residuals_px, weighted_refinement
+from ivmp_core.photogrammetry.scale_bars import (
+    ScaleBarGateParams,
+    ScaleBarSpec,
+    bar_scale_factor,
+    bar_target_ids,
+    check_bar_specs,
+    evaluate_bars,
+)
+
+# Median of a 2-D standard normal vector's length (Rayleigh): sqrt(2 ln 2).
+_RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
+_LOSSES = {
+    "huber": pycolmap.LossFunctionType.HUBER,
+    "cauchy": pycolmap.LossFunctionType.CAUCHY,
+    "soft_l1": pycolmap.LossFunctionType.SOFT_L1,
+    "trivial": pycolmap.LossFunctionType.TRIVIAL,
+}
+
+
+class AdjustParams(Params):
+    """``[adjust]`` parameters. Defaults: the paper's rig-constrained, calibrated adjustment."""
+
+    refine_sensor_from_rig: bool = False  # True: baseline free, scale from the bars
+    refine_focal_length: bool = False  # self-calibration per camera: fx, fy
+    refine_principal_point: bool = False  # cx, cy
+    refine_distortion: bool = False  # k1, k2, p1, p2 (needs k3 = 0 in the calibration)
+    loss: Literal["huber", "cauchy", "soft_l1", "trivial"] = "huber"
+    loss_scale_sigmas: float = Field(default=3.0, gt=0.0, le=1000.0, allow_inf_nan=False)
+    reject_k: float = Field(default=5.0, ge=2.0, le=100.0, allow_inf_nan=False)
+    max_rejection_rounds: int = Field(default=10, ge=0, le=100)
+    max_solver_iterations: int = Field(default=100, ge=1, le=10000)
+    weighted_steps: int = Field(default=3, ge=0, le=20)
+    fixed_station: int | None = Field(default=None, ge=0)
+    min_rays: int = Field(default=2, ge=2, le=100)
+    compute_covariance: bool = True
+    # QA gates
+    sigma0_min: float = Field(default=0.5, gt=0.0, le=100.0, allow_inf_nan=False)
+    sigma0_max: float = Field(default=2.0, gt=0.0, le=100.0, allow_inf_nan=False)
+    max_rms_px: float = Field(default=0.5, gt=0.0, le=100.0, allow_inf_nan=False)
+    max_rejected_fraction: float = Field(default=0.02, ge=0.0, le=1.0, allow_inf_nan=False)
+    min_rays_gate: int = Field(default=3, ge=2, le=100)
+    bar_gate: ScaleBarGateParams = ScaleBarGateParams()
+
+
+@dataclass(frozen=True)
+class AdjustResult:
+    """Adjusted network; tables as agreed (COMMON.md / contract 3), all in the antenna datum.
+
+    ``points3d``: target_id str, x_mm, y_mm, z_mm, sx_mm, sy_mm, sz_mm float64, n_obs int64,
+    coded bool (panel targets only). ``covariance_mm2``: (3N, 3N) in points3d row order.
+    ``scale_bars``: bar_id, target_id_a, target_id_b, length_mm, certified_length_mm,
+    residual_mm, limit_mm, passed, detail. ``residuals``: obs_index, image_id, target_id, du_px,
+    dv_px, residual_px, sigma_px, used. ``rejected``: obs_index, image_id, target_id, u_px,
+    v_px, residual_px, sigma_px, iteration, reason. ``poses``: station_id, qw..tz_mm
+    (rig_from_world, antenna datum). ``qa``: gate, value, limit, unit, passed, detail.
+    """
+
+    points3d: pd.DataFrame
+    covariance_mm2: np.ndarray
+    scale_bars: pd.DataFrame
+    residuals: pd.DataFrame
+    rejected: pd.DataFrame
+    poses: pd.DataFrame
+    qa: pd.DataFrame
+    summary: dict[str, Any]
+    rig: Rig
+    model: pycolmap.Reconstruction
+
+
+def _free_intrinsics(p: AdjustParams) -> tuple[str, ...]:
+    names: list[str] = []
+    if p.refine_focal_length:
+        names += ["fx", "fy"]
+    if p.refine_principal_point:
+        names += ["cx", "cy"]
+    if p.refine_distortion:
+        names += ["k1", "k2", "p1", "p2"]
+    return tuple(names)
+
+
+def _use_opencv_model(model: ColmapModel, rig: Rig) -> None:
+    """Self-calibrating distortion: COLMAP refines all extra parameters of a model at once, and
+    FULL_OPENCV's rational k4..k6 are not ours; OPENCV (k1, k2, p1, p2) is, when k3 = 0."""
+    for cam, cid in CAMERA_IDS.items():
+        if rig.intrinsics(cam).dist[4] != 0.0:
+            raise InputError(
+                f"self-calibration of distortion refines k1, k2, p1, p2 with k3 = 0, but the "
+                f"{cam} camera's calibration has k3 = {rig.intrinsics(cam).dist[4]:g}"
+            )
+        camera = model.reconstruction.camera(cid)
+        params = list(np.asarray(camera.params, dtype=float)[:8])
+        camera.model = pycolmap.CameraModelId.OPENCV
+        camera.params = params
+
+
+def _solve(model: ColmapModel, params: AdjustParams, fixed_frame: int, loss_px: float) -> None:
+    opt = pycolmap.BundleAdjustmentOptions()
+    opt.refine_sensor_from_rig = params.refine_sensor_from_rig
+    opt.refine_focal_length = params.refine_focal_length
+    opt.refine_principal_point = params.refine_principal_point
+    opt.refine_extra_params = params.refine_distortion
+    opt.print_summary = False
+    opt.min_track_length = params.min_rays
+    opt.ceres.loss_function_type = _LOSSES[params.loss]
+    opt.ceres.loss_function_scale = loss_px
+    so = opt.ceres.solver_options
+    so.max_num_iterations = params.max_solver_iterations
+    # Residuals are ~0.01 px: Ceres's default absolute gradient tolerance (1e-4) stops early.
+    so.gradient_tolerance = 1e-12
+    so.function_tolerance = 1e-12
+    so.parameter_tolerance = 1e-12
+    so.num_threads = 1  # deterministic, and the network is small
+    cfg = pycolmap.BundleAdjustmentConfig()
+    rec = model.reconstruction
+    for image_id in rec.reg_image_ids():
+        cfg.add_image(image_id)
+    if not _free_intrinsics(params):
+        for cid in CAMERA_IDS.values():
+            cfg.set_constant_cam_intrinsics(cid)
+    cfg.set_constant_rig_from_world_pose(fixed_frame)
+    summary = pycolmap.create_default_bundle_adjuster(opt, cfg, rec).solve()
+    if not summary.is_solution_usable():
+        raise InputError(f"bundle adjustment failed: {summary.termination_type}")
+
+
+def _fixed_frame(model: ColmapModel, params: AdjustParams) -> tuple[int, int]:
+    counts = model.obs["station_id"].value_counts(sort=False).sort_index()
+    station = params.fixed_station
+    if station is None:
+        station = int(counts.index[int(np.argmax(counts.to_numpy()))])
+    elif station not in model.frame_of_station:
+        raise InputError(f"fixed_station {station} is not a registered, observed station")
+    return int(station), model.frame_of_station[int(station)]
+
+
+def _reject(
+    net: Network, obs: pd.DataFrame, k: float, round_no: int
+) -> tuple[list[dict[str, Any]], float]:
+    """The worst observation per target whose residual exceeds ``k`` robust sigma0."""
+    w = np.linalg.norm(residuals_px(net), axis=1) / net.sigma
+    s0 = float(np.median(w)) / _RAYLEIGH_MEDIAN
+    bad = np.flatnonzero(w > k * max(s0, 1e-12))
+    out: list[dict[str, Any]] = []
+    seen: set[int] = set()
+    for i in bad[np.argsort(-w[bad])]:
+        if int(net.point[i]) in seen:
+            continue
+        seen.add(int(net.point[i]))
+        row = obs.iloc[i]
+        res = float(w[i] * net.sigma[i])
+        out.append(
+            {
+                "obs_index": int(row["obs_index"]),
+                "iteration": round_no,
+                "reason": (
+                    f"residual {res:.4f} px = {w[i] / s0:.1f} x sigma_px {net.sigma[i]:.4f} "
+                    f"x robust sigma0 {s0:.2f} > {k:g} (round {round_no})"
+                ),
+            }
+        )
+    return out, s0
+
+
+def adjust(
+    observations: pd.DataFrame,
+    images: pd.DataFrame,
+    rig: Rig,
+    poses: pd.DataFrame,
+    tracks: pd.DataFrame,
+    points: pd.DataFrame,
+    bars: Sequence[ScaleBarSpec],
+    params: AdjustParams,
+) -> AdjustResult:
+    """Adjust the reconstruction; see the module docstring and `AdjustResult`.
+
+    Args:
+        observations: the OBSERVATIONS table (row position = obs_index).
+        images: image_id, station_id, camera (and width_px, height_px when known: checked
+            against the calibration).
+        rig: the calibration (never the simulator's truth).
+        poses, tracks, points: RECON's tables (`reconstruction.InitialReconstruction`).
+        bars: scale-bar certificates; their end targets are excluded from points3d.
+    """
+    t0 = time.perf_counter()
+    check_bar_specs(bars)
+    check_rig_fits_images(rig, images)
+    if params.sigma0_min >= params.sigma0_max:
+        raise InputError("adjust: sigma0_min must be below sigma0_max")
+    if len(tracks) < 6:
+        raise InputError(f"only {len(tracks)} matched observations; an adjustment needs more")
+    free = _free_intrinsics(params)
+    excluded: dict[int, dict[str, Any]] = {}
+    cur_rig, cur_poses, cur_points = rig, poses, points
+    model: ColmapModel | None = None
+    rounds = 0
+    img_station = dict(zip(images["image_id"], images["station_id"].astype(int), strict=True))
+    loss_px = params.loss_scale_sigmas * float(np.median(observations["sigma_px"]))
+    for round_no in range(1, params.max_rejection_rounds + 2):
+        rounds = round_no
+        live = tracks[~tracks["obs_index"].isin(list(excluded))]
+        model = build_model(
+            cur_rig, images, cur_poses, live, cur_points, observations, params.min_rays
+        )
+        # Matched observations of registered stations that did not make it into the model
+        # belong to targets with too few rays: logged, not silently dropped.
+        live_idx = live["obs_index"].to_numpy(dtype=np.int64)
+        live_station = observations["image_id"].iloc[live_idx].map(img_station).to_numpy()
+        lost = ~np.isin(live_idx, model.obs["obs_index"].to_numpy()) & np.isin(
+            live_station, list(model.frame_of_station)
+        )
+        for oi in live_idx[lost]:
+            excluded[int(oi)] = {
+                "obs_index": int(oi),
+                "iteration": round_no,
+                "reason": f"target seen in fewer than {params.min_rays} registered images",
+            }
+        if params.refine_distortion:
+            _use_opencv_model(model, cur_rig)
+        fixed_station, fixed_frame = _fixed_frame(model, params)
+        _solve(model, params, fixed_frame, loss_px)
+        cur_rig = rig_from_colmap(
+            {c: model.reconstruction.camera(i) for c, i in CAMERA_IDS.items()},
+            model.reconstruction.rig(1),
+            rig,
+        )
+        net, _, _ = to_network(model, cur_rig, (free, free), params.refine_sensor_from_rig)
+        if round_no > params.max_rejection_rounds:
+            break
+        new, _ = _reject(net, model.obs, params.reject_k, round_no)
+        if not new:
+            break
+        excluded.update({r["obs_index"]: r for r in new})
+        cur_points = read_points(model)
+        cur_poses = read_poses(model)
+    assert model is not None
+    net, targets, stations = to_network(model, cur_rig, (free, free), params.refine_sensor_from_rig)
+    used = np.arange(len(net.uv))
+    fixed_index = stations.index(fixed_station)
+    steps = weighted_refinement(net, used, fixed_index, params.weighted_steps)
+
+    bar_ids = bar_target_ids(bars)
+    n_img = {str(k): int(v) for k, v in model.obs["target_id"].value_counts().items()}
+    scale, scale_u, scale_note = 1.0, 0.0, "calibrated baseline"
+    point_of = {t: i for i, t in enumerate(targets)}
+    if params.refine_sensor_from_rig:
+        ends = {t: net.X[point_of[t]] for t in bar_ids if t in point_of and n_img.get(t, 0) >= 2}
+        try:
+            scale, scale_u = bar_scale_factor(bars, ends)
+            scale_note = "scale bars (rig relative pose refined)"
+        except InputError:
+            scale_note = "NONE: no bar measured; baseline refined, scale undetermined"
+        net.X *= scale
+        net.t *= scale
+        net.assistant_from_main[:3, 3] *= scale
+    panel = np.array([i for i, t in enumerate(targets) if t not in bar_ids], dtype=int)
+    if len(panel) < 3:
+        raise InputError(f"only {len(panel)} panel targets were adjusted; need >= 3")
+    centres = -np.einsum("fji,fj->fi", net.R, net.t)
+    a_from_w = antenna_from_world(net.X[panel], centres, net.R[:, 0, :])
+    ra, ta = a_from_w[:3, :3], a_from_w[:3, 3]
+    net.X = net.X @ ra.T + ta
+    net.t = net.t - np.einsum("fij,j->fi", net.R @ ra.T, ta)
+    net.R = net.R @ ra.T
+    apply_network(model, net, targets, stations)
+
+    cov_panel = np.full((3 * len(panel),) * 2, np.nan)
+    sigma0 = float("nan")
+    if params.compute_covariance:
+        cov = network_covariance(net, used, panel, params.refine_sensor_from_rig)
+        sigma0 = cov.sigma0
+        rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
+        bar_rows = [
+            (
+                point_of[b.target_id_a],
+                point_of[b.target_id_b],
+                b.certified_length_mm,
+                b.certificate_u_mm,
+            )
+            for b in bars
+            if b.target_id_a in point_of and b.target_id_b in point_of
+        ]
+        if params.refine_sensor_from_rig and bar_rows:
+            cov_panel = add_bar_scale_uncertainty(cov.points_mm2, net.X, panel, bar_rows)
+        else:
+            cov_panel = cov.points_mm2[np.ix_(rows, rows)]
+    final_rig = rig_from_colmap(
+        {c: model.reconstruction.camera(i) for c, i in CAMERA_IDS.items()},
+        model.reconstruction.rig(1),
+        rig,
+    )
+    sig = axis_sigmas(cov_panel)
+    coded_of = (
+        dict(zip(points["target_id"].astype(str), points["coded"].astype(bool), strict=True))
+        if "coded" in points
+        else {}
+    )
+    order = [
+        str(t)
+        for t in points["target_id"].astype(str)
+        if str(t) in point_of and str(t) not in bar_ids
+    ]
+    pos_in_panel = {targets[i]: k for k, i in enumerate(panel)}
+    perm = np.array([pos_in_panel[t] for t in order], dtype=int)
+    rows3 = (3 * perm[:, None] + np.arange(3)).reshape(-1)
+    xyz = net.X[[point_of[t] for t in order]]
+    points3d = pd.DataFrame(
+        {
+            "target_id": order,
+            "x_mm": xyz[:, 0],
+            "y_mm": xyz[:, 1],
+            "z_mm": xyz[:, 2],
+            "sx_mm": sig[perm, 0],
+            "sy_mm": sig[perm, 1],
+            "sz_mm": sig[perm, 2],
+            "n_obs": np.array([n_img[t] for t in order], dtype=np.int64),
+            "coded": [bool(coded_of.get(t, t.isdigit())) for t in order],
+        }
+    )
+    ends_mm = {t: net.X[point_of[t]] for t in bar_ids if t in point_of}
+    bars_df = evaluate_bars(bars, ends_mm, params.bar_gate, n_img)
+    residuals = residual_table(
+        net, model.obs, observations, tracks, excluded, targets, stations, images
+    )
+    rejected = rejected_table(observations, excluded, residuals)
+    seconds = time.perf_counter() - t0
+    summary: dict[str, Any] = {
+        "sigma0": sigma0,
+        "iterations": rounds,
+        "weighted_steps": steps,
+        "n_observations": int(len(used)),
+        "n_rejected": int(len(rejected)),
+        "n_points": int(len(targets)),
+        "n_panel_points": int(len(points3d)),
+        "fixed_station": fixed_station,
+        "scale_source": scale_note,
+        "scale_factor": scale,
+        "scale_factor_u": scale_u,
+        "datum": DATUM_DESCRIPTION,
+        "rig_used": "self-calibrated" if free else "calibrated",
+        "refine_sensor_from_rig": params.refine_sensor_from_rig,
+        "seconds": seconds,
+    }
+    qa = qa_table(params, summary, net, residuals, bars_df, points3d, poses, points, rig, final_rig)
+    return AdjustResult(
+        points3d=points3d,
+        covariance_mm2=cov_panel[np.ix_(rows3, rows3)],
+        scale_bars=bars_df,
+        residuals=residuals,
+        rejected=rejected,
+        poses=read_poses(model),
+        qa=qa,
+        summary=summary,
+        rig=final_rig,
+        model=model.reconstruction,
+    )

@@ -1,0 +1,160 @@
+"""Full marginal point covariance of the adjusted network in a free-network datum.
+
+pycolmap's ``estimate_ba_covariance`` gives point covariances conditional on the poses (held
+fixed), which underestimates the errors by 10-25 % on our networks, and it is not scaled by the
+a-posteriori variance factor. Here the weighted normal matrix ``N = J^T J`` of every unknown
+(frame poses, the assistant's pose if refined, free intrinsics, all points; `network.jacobian`)
+is inverted under inner constraints on the datum points' coordinates:
+
+    [ N   C ] [Q  .]
+    [ C^T 0 ] [.  .]  = inverse,   C = the similarity motions of the datum points (zero on
+                                   every other unknown),
+
+so ``Q`` is the minimum-trace (over the datum points) generalized inverse: the covariance of
+the points after a least-squares rigid alignment of the datum points to the truth, which is how
+the accuracy bench measures errors. ``C`` has 6 columns (translation, rotation) with a calibrated
+rig, whose baseline fixes scale; 7 (plus scale) when the rig's relative pose is refined, where
+scale comes from the bars and `add_bar_scale_uncertainty` adds its variance. Everything is
+multiplied by ``sigma0^2`` (a-posteriori). Calibrated intrinsics and baseline are treated as
+exact: their errors are systematic and not in this covariance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ivmp_core.errors import InputError
+from ivmp_core.photogrammetry.network import Network, jacobian
+
+
+@dataclass(frozen=True)
+class NetworkCovariance:
+    """``points_mm2`` (3P, 3P) float64 covariance of every point of the network (x, y, z per
+    point, network order), datum as in the module docstring, scaled by ``sigma0**2``;
+    ``sigma0`` a posteriori (unitless, 1 = the stated sigma_px); ``redundancy`` = residuals minus
+    unknowns plus datum defect; ``datum_defect`` 6 or 7."""
+
+    points_mm2: np.ndarray
+    sigma0: float
+    redundancy: int
+    datum_defect: int
+
+
+def datum_basis(X: np.ndarray, scale: bool) -> np.ndarray:
+    """(3P, 6 or 7) infinitesimal rigid (+ scale) motions of points ``X`` (P, 3) about their
+    centroid: translation x, y, z, rotation about x, y, z, then scale."""
+    c = X - X.mean(axis=0)
+    p = len(X)
+    cols = []
+    for k in range(3):
+        v = np.zeros((p, 3))
+        v[:, k] = 1.0
+        cols.append(v.reshape(-1))
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1.0
+        cols.append(np.cross(e, c).reshape(-1))
+    if scale:
+        cols.append(c.reshape(-1))
+    return np.stack(cols, 1)
+
+
+def network_covariance(
+    net: Network, used: np.ndarray, datum_points: np.ndarray, scale_free: bool
+) -> NetworkCovariance:
+    """Covariance of all points of ``net`` from the observations ``used`` (indices).
+
+    Args:
+        net: the adjusted network (its state is the linearisation point).
+        used: observation indices that took part in the adjustment (not rejected).
+        datum_points: point indices whose coordinates carry the inner constraints (the panel).
+        scale_free: True when the rig's relative pose was refined (datum defect 7).
+    """
+    jac, res = jacobian(net, used)
+    n_mat = (jac.T @ jac).toarray()
+    m = n_mat.shape[0]
+    defect = 7 if scale_free else 6
+    redundancy = len(res) - m + defect
+    if redundancy <= 0:
+        raise InputError(
+            f"{len(res) // 2} observations cannot determine {m} unknowns (no redundancy)"
+        )
+    sigma0 = float(np.sqrt(res @ res / redundancy))
+    diag = np.diag(n_mat).copy()
+    if (diag <= 0).any():
+        raise InputError(f"{int((diag <= 0).sum())} unknowns are not observed at all")
+    d = 1.0 / np.sqrt(diag)  # Jacobi scaling: radians, mm and distortion terms differ by 1e6
+    c = np.zeros((m, defect))
+    rows = net.point_col0 + (3 * np.asarray(datum_points)[:, None] + np.arange(3)).reshape(-1)
+    basis, _ = np.linalg.qr(datum_basis(net.X[datum_points], scale_free))
+    c[rows] = basis
+    cs = c / d[:, None]  # constraint C^T dx = 0 with dx = D dy
+    cs /= np.linalg.norm(cs, axis=0)
+    bordered = np.block([[n_mat * d[:, None] * d[None, :], cs], [cs.T, np.zeros((defect,) * 2)]])
+    try:
+        inverse = np.linalg.inv(bordered)
+    except np.linalg.LinAlgError:
+        inverse = np.full_like(bordered, np.nan)
+    # A rank defect beyond the datum (a disconnected block of images, a point on one ray) makes
+    # the bordered matrix singular; checking the inverse is cheaper than its condition number.
+    check = np.abs(bordered @ inverse - np.eye(len(bordered))).max()
+    if not np.isfinite(check) or check > 1e-6:
+        raise InputError(
+            "the network is not determined beyond its datum: disconnected images, "
+            "or a point or frame with too few observations"
+        )
+    q_scaled = inverse[:m, :m]
+    pc = slice(net.point_col0, m)
+    q_pts = q_scaled[pc, pc] * d[pc][:, None] * d[pc][None, :]
+    q_pts = 0.5 * (q_pts + q_pts.T)
+    return NetworkCovariance(q_pts * sigma0**2, sigma0, int(redundancy), defect)
+
+
+def add_bar_scale_uncertainty(
+    cov_mm2: np.ndarray,
+    X: np.ndarray,
+    panel: np.ndarray,
+    bar_ends: list[tuple[int, int, float, float]],
+) -> np.ndarray:
+    """Panel covariance (3K, 3K) including the error of a scale taken from the bars.
+
+    The points were scaled by the weighted fit of measured to certified bar lengths
+    (`scale_bars.bar_scale_factor`), so each panel point also moves by ``ds * (x - centroid)``
+    where ``ds`` depends linearly on the bar ends' errors (correlated with the panel's, hence
+    the full transform ``T``) and on the certificates. The result is projected back onto the
+    6-parameter inner datum of the panel (scale stays: the bars define it).
+
+    Args:
+        cov_mm2: (3P, 3P) covariance of all points, 7-parameter datum, already scaled.
+        X: (P, 3) scaled points, mm; ``panel``: (K,) indices of the panel points.
+        bar_ends: (index a, index b, certified_length_mm, certificate_u_mm) per bar used.
+    """
+    p = len(X)
+    grad = np.zeros(3 * p)  # d(relative scale correction)/d(point coordinates), scaled frame
+    lengths = np.array([np.linalg.norm(X[b] - X[a]) for a, b, _, _ in bar_ends])
+    weights = np.array([1.0 / max(u, 1e-3) ** 2 for *_, u in bar_ends])
+    denom = float(np.sum(weights * lengths**2))
+    cert_var = 0.0
+    for (a, b, _, u), m, w in zip(bar_ends, lengths, weights, strict=True):
+        unit = (X[b] - X[a]) / m
+        g = -w * m / denom  # d(relative scale)/d(measured length) at measured = certified
+        grad[3 * b : 3 * b + 3] += g * unit
+        grad[3 * a : 3 * a + 3] -= g * unit
+        cert_var += (w * m / denom) ** 2 * u**2
+    rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
+    centred = (X[panel] - X[panel].mean(axis=0)).reshape(-1)
+    t = np.zeros((len(rows), 3 * p))
+    t[np.arange(len(rows)), rows] = 1.0
+    t += np.outer(centred, grad)
+    cov = t @ cov_mm2 @ t.T + cert_var * np.outer(centred, centred)
+    g6, _ = np.linalg.qr(datum_basis(X[panel], scale=False))
+    proj = np.eye(len(rows)) - g6 @ g6.T
+    cov = proj @ cov @ proj
+    return 0.5 * (cov + cov.T)
+
+
+def axis_sigmas(cov_mm2: np.ndarray) -> np.ndarray:
+    """(P, 3) standard deviations sx, sy, sz (mm) from a (3P, 3P) covariance."""
+    return np.sqrt(np.clip(np.diag(cov_mm2), 0.0, None)).reshape(-1, 3)
