@@ -1,0 +1,298 @@
+"""Uncoded-target matching over the registered stations (paper section 3.2).
+
+Uncoded targets carry no ID, so correspondences come from geometry alone, in four steps:
+
+1. Observations that fall on the projection of a coded point are that coded target (a ring
+   that did not decode) and leave the pool.
+2. Within each registered station's calibrated pair, every main/assistant pair closer to the
+   epipolar line than the epipolar tolerance, in front of both cameras, is a hypothesis; it is
+   triangulated from the two rays.
+3. Each hypothesis is projected into every other registered image: an image where exactly one
+   observation lies within the projection tolerance supports it (two = that image is
+   ambiguous and does not count). A hypothesis needs ``min_support_images`` supports; when a
+   main or assistant observation keeps two supported hypotheses, neither is taken (logged
+   ambiguous: no guess).
+4. Accepted hypotheses and their supports are joined into tracks (connected components); an
+   image contributing two observations to one track drops both (logged); each track is
+   triangulated from all its rays, observations off by more than the projection tolerance
+   leave it, and a last projection pass adds observations of registered images that only
+   back-projection can find (mutually nearest, one to one).
+
+Tolerances come from the data: the epipolar one from the coded pairs' epipolar distances
+(this is where a calibration error shows), the projection one from the coded points'
+reprojection residuals (pose and point quality), each ``tolerance_sigma_factor`` robust sigmas,
+bounded below and above by the parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from ivmp_core.geometry.camera_model import Rig
+from ivmp_core.photogrammetry.rays import (
+    UNCODED,
+    Views,
+    cams_from_world,
+    epipolar_distance_px,
+    match_projections,
+    reprojection_px,
+    triangulate,
+    world_rays,
+)
+from ivmp_core.photogrammetry.registration import Registration, outlier_limit_px
+
+if TYPE_CHECKING:
+    from ivmp_core.photogrammetry.reconstruction import ReconstructParams
+
+
+@dataclass(frozen=True)
+class LogEntry:
+    """An observation left unmatched: ``row``; candidate observation rows and candidate points
+    (``candidate_tracks``: uncoded track indices; ``candidate_codes``: coded target ids)."""
+
+    row: int
+    reason: str
+    candidate_rows: tuple[int, ...] = ()
+    candidate_tracks: tuple[int, ...] = ()
+    candidate_codes: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class Matching:
+    """Result per observation row (N): ``track`` (N,) int64 uncoded track index or -1,
+    ``coded_as`` (N,) int64 coded target an uncoded row was assigned to by projection or -1,
+    ``how`` (N,) object 'epipolar' / 'projection' / ''. ``points`` (T, 3) mm per track.
+    ``log``: rows left unmatched with a reason. Tolerances used, px."""
+
+    track: np.ndarray
+    coded_as: np.ndarray
+    how: np.ndarray
+    points: np.ndarray
+    log: tuple[LogEntry, ...]
+    epipolar_tolerance_px: float
+    projection_tolerance_px: float
+
+
+def epipolar_tolerance_px(
+    views: Views, rig: Rig, reg: Registration, params: ReconstructParams
+) -> float:
+    """The coded pairs' robust epipolar spread times the tolerance factor (px), bounded."""
+    used = np.flatnonzero(reg.coded_used)
+    d = []
+    for s in reg.poses:
+        rows = used[views.station[used] == s]
+        m = rows[views.camera[rows] == 0]
+        a = rows[views.camera[rows] == 1]
+        common, im, ia = np.intersect1d(views.code[m], views.code[a], return_indices=True)
+        if len(common):
+            d.append(np.diag(epipolar_distance_px(views.xy[m[im]], views.xy[a[ia]], rig)))
+    dist = np.concatenate(d) if d else np.zeros(0)
+    # |epipolar distance| of a true pair is half-normal: median = 0.6745 sigma.
+    sigma = float(np.median(dist)) / 0.6745 if len(dist) else 0.0
+    floor = float(np.median(views.sigma_px[used])) * np.sqrt(2.0) if len(used) else 0.0
+    k = params.tolerance_sigma_factor * max(sigma, floor)
+    return float(np.clip(k, params.epipolar_min_tolerance_px, params.max_tolerance_px))
+
+
+def match_uncoded(views: Views, rig: Rig, reg: Registration, params: ReconstructParams) -> Matching:
+    """Tracks of the uncoded targets seen by the registered stations (see the module doc)."""
+    n = len(views.code)
+    cfw = cams_from_world(views, rig, reg.poses)
+    in_reg = np.isin(views.image, list(cfw))
+    pool = (views.code == UNCODED) & in_reg
+    reason: dict[int, LogEntry] = {}
+    used = np.flatnonzero(reg.coded_used)
+    codes = np.array(sorted(reg.coded_points), dtype=np.int64)
+    code_pts = np.array([reg.coded_points[int(c)] for c in codes]).reshape(-1, 3)
+    if len(used):
+        pts_used = np.array([reg.coded_points[int(c)] for c in views.code[used]])
+        res = np.linalg.norm(reprojection_px(views, used, pts_used, rig, cfw), axis=1)
+    else:
+        res = np.zeros(0)
+    tol_p = outlier_limit_px(res, params)
+    tol_e = epipolar_tolerance_px(views, rig, reg, params)
+
+    # 1. Undecoded coded targets.
+    coded_as = np.full(n, -1, dtype=np.int64)
+    hit = match_projections(views, rig, cfw, pool, code_pts, tol_p)
+    coded_as[hit.rows] = codes[hit.point_ids]
+    pool[hit.rows] = False
+    for r, cand in zip(hit.ambiguous_rows.tolist(), hit.ambiguous_candidates, strict=True):
+        reason[r] = LogEntry(
+            r,
+            "ambiguous: two coded targets project within tolerance",
+            candidate_codes=tuple(int(c) for c in codes[cand]),
+        )
+    pool[hit.ambiguous_rows] = False
+
+    # 2. Epipolar hypotheses per station.
+    hyp_i, hyp_j, hyp_s = [], [], []
+    for s in sorted(reg.poses):
+        rows = np.flatnonzero(pool & (views.station == s))
+        m = rows[views.camera[rows] == 0]
+        a = rows[views.camera[rows] == 1]
+        if len(m) == 0 or len(a) == 0:
+            continue
+        ii, jj = np.nonzero(epipolar_distance_px(views.xy[m], views.xy[a], rig) <= tol_e)
+        hyp_i.append(m[ii])
+        hyp_j.append(a[jj])
+        hyp_s.append(np.full(len(ii), s, dtype=np.int64))
+    hi = np.concatenate(hyp_i) if hyp_i else np.zeros(0, np.int64)
+    hj = np.concatenate(hyp_j) if hyp_j else np.zeros(0, np.int64)
+    hs = np.concatenate(hyp_s) if hyp_s else np.zeros(0, np.int64)
+    nh = len(hi)
+    rows2 = np.concatenate([hi, hj])
+    centres, dirs = world_rays(views, rows2, cfw)
+    grp = np.concatenate([np.arange(nh), np.arange(nh)])
+    hx, spread = triangulate(centres, dirs, grp, nh)
+    ahead = np.ones(nh, dtype=bool)
+    for half in (slice(0, nh), slice(nh, 2 * nh)):
+        ahead &= np.einsum("mi,mi->m", hx - centres[half], dirs[half]) > 0
+    valid = np.isfinite(hx).all(axis=1) & ahead & (spread >= params.min_triangulation_angle_deg)
+
+    # 3. Support from the other registered images.
+    sup = match_projections(
+        views,
+        rig,
+        cfw,
+        pool,
+        np.where(valid[:, None], hx, np.nan),
+        tol_p,
+        mutual=False,
+        skip_station=hs,
+    )
+    support = np.bincount(sup.point_ids, minlength=nh)
+    passing = valid & (support >= params.min_support_images)
+    per_i = np.bincount(hi[passing], minlength=n)
+    per_j = np.bincount(hj[passing], minlength=n)
+    accepted = passing & (per_i[hi] == 1) & (per_j[hj] == 1)
+    for side, other, per in ((hi, hj, per_i), (hj, hi, per_j)):
+        for r in np.unique(side[passing & (per[side] > 1)]).tolist():
+            cand = tuple(sorted(int(x) for x in other[passing & (side == r)]))
+            reason[r] = LogEntry(
+                r,
+                f"ambiguous: {len(cand)} epipolar candidates supported by other images",
+                candidate_rows=cand,
+            )
+
+    # 4. Tracks.
+    how = np.full(n, "", dtype=object)
+    sup_ok = accepted[sup.point_ids]
+    src = np.concatenate([hi[accepted], hi[sup.point_ids[sup_ok]]])
+    dst = np.concatenate([hj[accepted], sup.rows[sup_ok]])
+    how[sup.rows[sup_ok]] = "projection"
+    how[hi[accepted]] = "epipolar"
+    how[hj[accepted]] = "epipolar"
+    track = _components(src, dst, n)
+    track = _drop_image_conflicts(views, track, reason)
+    points, track = _triangulate_tracks(views, rig, cfw, track, tol_p, params, reason)
+    free = pool & (track < 0)
+    late = match_projections(views, rig, cfw, free, points, tol_p)
+    track[late.rows] = late.point_ids
+    how[late.rows] = "projection"
+    for r, cand in zip(late.ambiguous_rows.tolist(), late.ambiguous_candidates, strict=True):
+        reason[r] = LogEntry(
+            r,
+            "ambiguous: two uncoded targets project within tolerance",
+            candidate_tracks=tuple(int(c) for c in cand),
+        )
+    points, track = _triangulate_tracks(views, rig, cfw, track, tol_p, params, reason)
+    how[track < 0] = ""
+    for r in np.flatnonzero(pool & (track < 0)).tolist():
+        if r not in reason:
+            reason[r] = LogEntry(
+                r, "no match: no supported epipolar candidate and no track projects onto it"
+            )
+    for r in np.flatnonzero((views.code == UNCODED) & ~in_reg).tolist():
+        reason[r] = LogEntry(r, "image of a station that is not registered")
+    log = tuple(reason[r] for r in sorted(reason) if track[r] < 0 and coded_as[r] < 0)
+    return Matching(
+        track=track,
+        coded_as=coded_as,
+        how=how,
+        points=points,
+        log=log,
+        epipolar_tolerance_px=tol_e,
+        projection_tolerance_px=tol_p,
+    )
+
+
+def _components(src: np.ndarray, dst: np.ndarray, n: int) -> np.ndarray:
+    """(N,) int64 component index of rows joined by edges src-dst, -1 for rows on no edge;
+    components numbered in order of their smallest row (deterministic)."""
+    track = np.full(n, -1, dtype=np.int64)
+    if len(src) == 0:
+        return track
+    graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    members = np.unique(np.concatenate([src, dst]))
+    _, first = np.unique(labels[members], return_index=True)
+    order = {int(labels[members[f]]): k for k, f in enumerate(sorted(first))}
+    track[members] = [order[int(labels[m])] for m in members]
+    return track
+
+
+def _drop_image_conflicts(
+    views: Views, track: np.ndarray, reason: dict[int, LogEntry]
+) -> np.ndarray:
+    """A target is seen once per image: rows of one track in one image all leave it."""
+    rows = np.flatnonzero(track >= 0)
+    key = track[rows] * len(views.image_ids) + views.image[rows]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    bad = rows[counts[inv] > 1]
+    for r in bad.tolist():
+        others = tuple(int(x) for x in rows[(key == key[rows == r][0]) & (rows != r)])
+        reason[r] = LogEntry(
+            r,
+            "conflict: another observation of this image joined the same track",
+            candidate_rows=others,
+        )
+    out = track.copy()
+    out[bad] = -1
+    return out
+
+
+def _triangulate_tracks(
+    views: Views,
+    rig: Rig,
+    cfw: dict[int, np.ndarray],
+    track: np.ndarray,
+    tol_px: float,
+    params: ReconstructParams,
+    reason: dict[int, LogEntry],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (T, 3) of the tracks that survive; rows with residuals above ``tol_px`` leave
+    their track; tracks left with fewer than two stations' worth of rays vanish. Renumbers."""
+    out = track.copy()
+    for _ in range(2):
+        rows = np.flatnonzero(out >= 0)
+        ids, grp = np.unique(out[rows], return_inverse=True)
+        centres, dirs = world_rays(views, rows, cfw)
+        pts, spread = triangulate(centres, dirs, grp, len(ids))
+        ok = np.isfinite(pts).all(axis=1) & (spread >= params.min_triangulation_angle_deg)
+        err = np.full(len(rows), np.inf)
+        good = ok[grp]
+        err[good] = np.linalg.norm(
+            reprojection_px(views, rows[good], pts[grp[good]], rig, cfw), axis=1
+        )
+        bad = ~(err <= tol_px)
+        for r, e in zip(rows[bad].tolist(), err[bad].tolist(), strict=True):
+            reason[r] = LogEntry(r, f"left its track: residual {e:.2f} px > {tol_px:.2f} px")
+        out[rows[bad]] = -1
+    rows = np.flatnonzero(out >= 0)
+    ids, grp = np.unique(out[rows], return_inverse=True)
+    n_img = np.bincount(grp, minlength=len(ids))
+    keep = n_img >= params.min_track_images
+    centres, dirs = world_rays(views, rows, cfw)
+    pts, _ = triangulate(centres, dirs, grp, len(ids))
+    remap = np.full(len(ids), -1, dtype=np.int64)
+    remap[keep] = np.arange(int(keep.sum()))
+    out[rows] = remap[grp]
+    for r in rows[~keep[grp]].tolist():
+        reason[r] = LogEntry(r, f"track too short (< {params.min_track_images} images)")
+    return pts[keep], out

@@ -1,0 +1,264 @@
+"""Station registration from coded targets (paper section 3.2), planar-safe.
+
+A coded target's ID is its correspondence across images, and the rig is calibrated, so no
+essential/fundamental/homography model is needed (those degenerate on a planar field): the
+station that sees the most coded targets in both cameras is triangulated from its calibrated
+pair and defines the world frame (its rig frame; metric, because the baseline is); the station
+with the most already-triangulated coded targets is registered next with pycolmap's
+generalized absolute pose (both cameras at once, LO-RANSAC + refinement); its new coded
+targets are triangulated; repeat. A station seeing too few coded targets for RANSAC but at
+least two in both cameras is registered afterwards against every known point, uncoded ones
+included (`ivmp_core.photogrammetry.guided_registration`).
+Each station that stays unregistered keeps its reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pycolmap
+
+from ivmp_core.errors import InputError
+from ivmp_core.geometry.camera_model import Rig
+from ivmp_core.photogrammetry.colmap_rig import (
+    rig_to_colmap,
+    rigid_from_colmap,
+    rigid_to_colmap,
+    to_colmap_pixels,
+)
+from ivmp_core.photogrammetry.rays import (
+    UNCODED,
+    Poses,
+    Views,
+    cams_from_world,
+    reprojection_px,
+    triangulate,
+    world_rays,
+)
+
+if TYPE_CHECKING:
+    from ivmp_core.photogrammetry.reconstruction import ReconstructParams
+
+
+@dataclass
+class Registration:
+    """Registered stations and coded points (world = the first station's rig frame, mm).
+
+    ``poses`` station -> rig_from_world 4x4; ``method`` / ``n_inliers`` per registered station;
+    ``reasons`` per station that is not registered; ``coded_points`` code -> (3,) mm;
+    ``coded_used`` (N,) bool coded rows that support their point; ``rejected`` row -> reason
+    for coded rows that do not; ``first_station``; ``rig_fit_rms_px`` of the first station.
+    """
+
+    poses: Poses
+    method: dict[int, str]
+    n_inliers: dict[int, int]
+    reasons: dict[int, str]
+    coded_points: dict[int, np.ndarray]
+    coded_used: np.ndarray
+    rejected: dict[int, str] = field(default_factory=dict)
+    first_station: int = -1
+    rig_fit_rms_px: float = float("nan")
+
+
+class PoseSolver:
+    """pycolmap's generalized absolute pose for our rig (cameras built once)."""
+
+    def __init__(self, rig: Rig, params: ReconstructParams) -> None:
+        colmap = rig_to_colmap(rig)
+        self.cameras = [colmap.cameras["main"], colmap.cameras["assistant"]]
+        self.cams_from_rig = [pycolmap.Rigid3d(), rigid_to_colmap(rig.assistant_from_main)]
+        self.params = params
+
+    def pose(
+        self, views: Views, rows: np.ndarray, points: np.ndarray, seed: int
+    ) -> tuple[np.ndarray | None, np.ndarray]:
+        """rig_from_world (4x4) or None, and the inlier mask (M,) of rows."""
+        p = self.params
+        ransac = pycolmap.RANSACOptions(
+            max_error=p.ransac_max_error_px,
+            confidence=p.ransac_confidence,
+            min_num_trials=p.ransac_min_trials,
+            max_num_trials=p.ransac_max_trials,
+            random_seed=int(seed),
+        )
+        refine = pycolmap.AbsolutePoseRefinementOptions(
+            refine_focal_length=False, refine_extra_params=False
+        )
+        res = pycolmap.estimate_and_refine_generalized_absolute_pose(
+            to_colmap_pixels(views.uv_px[rows]),
+            np.asarray(points, dtype=float),
+            views.camera[rows].tolist(),
+            self.cams_from_rig,
+            self.cameras,
+            ransac,
+            refine,
+        )
+        if res is None:
+            return None, np.zeros(len(rows), dtype=bool)
+        return rigid_from_colmap(res["rig_from_world"]), np.asarray(res["inlier_mask"], bool)
+
+
+def triangulate_codes(
+    views: Views, rows: np.ndarray, rig: Rig, poses: Poses, min_angle_deg: float
+) -> dict[int, np.ndarray]:
+    """code -> point from the given coded rows (registered images only)."""
+    cfw = cams_from_world(views, rig, poses)
+    rows = rows[np.isin(views.image[rows], list(cfw))]
+    codes, group = np.unique(views.code[rows], return_inverse=True)
+    centres, dirs = world_rays(views, rows, cfw)
+    pts, spread = triangulate(centres, dirs, group, len(codes))
+    ok = np.isfinite(pts).all(axis=1) & (spread >= min_angle_deg)
+    return {int(c): pts[k] for k, c in enumerate(codes) if ok[k]}
+
+
+def _rms(res: np.ndarray) -> float:
+    return float(np.sqrt(np.nanmean((res**2).sum(axis=1)))) if len(res) else float("nan")
+
+
+def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registration:
+    """Register every station that its coded targets alone can place (see the module doc).
+
+    Raises InputError when there are no coded targets, when no station sees enough of them in
+    both cameras, or when the rig does not fit the first station's observations.
+    """
+    coded = np.flatnonzero(views.code != UNCODED)
+    if len(coded) == 0:
+        raise InputError("no coded targets in the observations: stations cannot be registered")
+    station = views.station
+    both: dict[int, np.ndarray] = {}
+    for s in views.stations.tolist():
+        rows = coded[station[coded] == s]
+        per_cam = [set(views.code[rows[views.camera[rows] == c]].tolist()) for c in (0, 1)]
+        both[s] = np.array(sorted(per_cam[0] & per_cam[1]), dtype=np.int64)
+    first = max(views.stations.tolist(), key=lambda s: (len(both[s]), -s))
+    if len(both[first]) < params.min_first_station_targets:
+        raise InputError(
+            f"no station sees {params.min_first_station_targets} coded targets in both cameras "
+            f"(best: station {first} with {len(both[first])})"
+        )
+    poses: Poses = {first: np.eye(4)}
+    rows0 = coded[(station[coded] == first) & np.isin(views.code[coded], both[first])]
+    points = triangulate_codes(views, rows0, rig, poses, 0.0)
+    cfw = cams_from_world(views, rig, poses)
+    res = reprojection_px(
+        views, rows0, np.array([points[int(c)] for c in views.code[rows0]]), rig, cfw
+    )
+    fit_rms = _rms(res)
+    sigma = float(np.median(views.sigma_px[rows0]))
+    limit = max(params.rig_fit_min_px, params.rig_fit_sigma_factor * sigma)
+    if not fit_rms <= limit:
+        raise InputError(
+            f"the rig does not fit the images: station {first}'s {len(both[first])} coded targets "
+            f"reproject with RMS {fit_rms:.2f} px (limit {limit:.2f} px, sigma {sigma:.3f} px); "
+            "is the calibration from these cameras?"
+        )
+    reg = Registration(
+        poses=poses,
+        method={first: "stereo"},
+        n_inliers={first: len(rows0)},
+        reasons={},
+        coded_points=points,
+        coded_used=np.zeros(len(views.code), dtype=bool),
+        first_station=first,
+        rig_fit_rms_px=fit_rms,
+    )
+    solver = PoseSolver(rig, params)
+    excluded = np.zeros(len(views.code), dtype=bool)
+    while True:
+        todo = [s for s in views.stations.tolist() if s not in poses and s not in reg.reasons]
+        known = {
+            s: coded[(station[coded] == s) & np.isin(views.code[coded], list(points))] for s in todo
+        }
+        n_known = {s: len(np.unique(views.code[r])) for s, r in known.items()}
+        if not todo:
+            break
+        s = max(todo, key=lambda k: (n_known[k], -k))
+        if n_known[s] < params.min_coded_targets:
+            break
+        rows = known[s]
+        pose, inl = solver.pose(
+            views, rows, np.array([points[int(c)] for c in views.code[rows]]), params.seed + s
+        )
+        n_in = len(np.unique(views.code[rows[inl]]))
+        if pose is None or n_in < params.min_coded_targets:
+            reg.reasons[s] = (
+                f"RANSAC found no pose consistent with {params.min_coded_targets} of its "
+                f"{n_known[s]} known coded targets ({n_in} consistent)"
+            )
+            continue
+        trial = {s: pose}
+        res = reprojection_px(
+            views,
+            rows[inl],
+            np.array([points[int(c)] for c in views.code[rows[inl]]]),
+            rig,
+            cams_from_world(views, rig, trial),
+        )
+        if not _rms(res) <= params.max_station_rms_px:
+            reg.reasons[s] = f"inconsistent: coded targets reproject with RMS {_rms(res):.2f} px"
+            continue
+        poses[s] = pose
+        reg.method[s] = "coded"
+        reg.n_inliers[s] = int(inl.sum())
+        excluded[rows[~inl]] = True
+        new = coded[~excluded[coded] & ~np.isin(views.code[coded], list(points))]
+        points.update(triangulate_codes(views, new, rig, poses, params.min_triangulation_angle_deg))
+    refine_coded_points(views, rig, reg, params, excluded)
+    for s in views.stations.tolist():
+        if s not in poses and s not in reg.reasons:
+            n = len(
+                np.unique(
+                    views.code[
+                        coded[
+                            (station[coded] == s)
+                            & np.isin(views.code[coded], list(reg.coded_points))
+                        ]
+                    ]
+                )
+            )
+            reg.reasons[s] = (
+                f"sees {n} coded targets shared with the registered stations "
+                f"(needs {params.min_coded_targets})"
+                if n
+                else "shares no coded targets with the registered stations"
+            )
+    return reg
+
+
+def refine_coded_points(
+    views: Views, rig: Rig, reg: Registration, params: ReconstructParams, excluded: np.ndarray
+) -> None:
+    """Retriangulate every coded point from all registered rows, twice, rejecting rows whose
+    residual exceeds the outlier limit (a misread code, a merged blob); updates ``reg``."""
+    coded = np.flatnonzero((views.code != UNCODED) & ~excluded)
+    cfw = cams_from_world(views, rig, reg.poses)
+    coded = coded[np.isin(views.image[coded], list(cfw))]
+    for _ in range(2):
+        reg.coded_points = triangulate_codes(
+            views, coded, rig, reg.poses, params.min_triangulation_angle_deg
+        )
+        coded = coded[np.isin(views.code[coded], list(reg.coded_points))]
+        pts = np.array([reg.coded_points[int(c)] for c in views.code[coded]]).reshape(-1, 3)
+        err = np.linalg.norm(reprojection_px(views, coded, pts, rig, cfw), axis=1)
+        limit = outlier_limit_px(err, params)
+        bad = ~(err <= limit)
+        for r, e in zip(coded[bad].tolist(), err[bad].tolist(), strict=True):
+            reg.rejected[r] = (
+                f"coded observation inconsistent: residual {e:.2f} px > {limit:.2f} px"
+            )
+        coded = coded[~bad]
+    reg.coded_used[:] = False
+    reg.coded_used[coded] = True
+
+
+def outlier_limit_px(residual_px: np.ndarray, params: ReconstructParams) -> float:
+    """Residual limit (px) for an observation to belong to its point: the tolerance factor
+    times the robust RMS of the residuals, bounded by the parameter range."""
+    good = residual_px[np.isfinite(residual_px)]
+    # The norm of a 2D Gaussian residual is Rayleigh: median = 1.1774 sigma per axis.
+    sigma = float(np.median(good)) / 1.1774 if len(good) else 0.0
+    k = params.tolerance_sigma_factor * sigma
+    return float(np.clip(k, params.projection_min_tolerance_px, params.max_tolerance_px))
