@@ -3,7 +3,9 @@
 Reads: `images.parquet` of the upstream `acquire` stage and the image files it lists.
 Writes: `observations.parquet` (one row per target per image, schema OBSERVATIONS) and
 `extraction_status.parquet` (one row per image: counts, or the one-line error that stopped it;
-the other images go on). Per-image work is a Prefect task mapped over the images.
+the other images go on). Per-image work is a Prefect task mapped over the images on the flow's
+task runner (`tasks.fan_out.map_items`: threads, processes or a Dask cluster); extraction is
+deterministic per image, so the tables are bit-identical whatever the runner.
 """
 
 from __future__ import annotations
@@ -12,10 +14,11 @@ import time
 from pathlib import Path
 
 import pandas as pd
-from prefect import task, unmapped
+from prefect import task
 
 from ivmp_core.errors import InputError
 from ivmp_core.targets.detection import ExtractionParams, detect_targets, empty_targets_table
+from tasks.fan_out import map_items
 from tasks.image_files import read_image
 from tasks.schemas import EXTRACTION_STATUS, IMAGES, OBSERVATIONS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
@@ -37,10 +40,12 @@ def extract_file(
     return targets, error, time.perf_counter() - t0, time.thread_time() - c0
 
 
-@task(name="extract-image", task_run_name="extract-{image_id}")
+@task(name="extract-image", task_run_name="extract-{image[1]}")
 def extract_image_task(
-    path: str, image_id: str, params: ExtractionParams
+    image: tuple[str, str], params: ExtractionParams
 ) -> tuple[pd.DataFrame, dict]:
+    """One image (path, image_id): its targets (with image_id) and its status row."""
+    path, image_id = image
     targets, error, seconds, cpu_seconds = extract_file(path, params)
     status = {
         "image_id": image_id,
@@ -59,8 +64,9 @@ def _compute(
     acquire = inputs["acquire"]
     images = store.read_table(acquire, IMAGES)
     paths = [str(Path(acquire.dir) / p) for p in images["path"]]
-    futures = extract_image_task.map(paths, list(images["image_id"]), unmapped(params))
-    results = [f.result() for f in futures]
+    results = map_items(
+        extract_image_task, list(zip(paths, images["image_id"], strict=True)), params
+    )
     tables = [t for t, _ in results if len(t)]
     obs = (
         pd.concat(tables, ignore_index=True)
@@ -78,4 +84,7 @@ def _compute(
 def extract_task(
     store_root: str, params: ExtractionParams, inputs: dict[str, StageRef], refresh: bool = False
 ) -> StageResult:
-    return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
+    try:
+        return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
+    except InputError as exc:  # the CLI's one line names the stage that refused the input
+        raise InputError(f"stage {SPEC.name}: {exc}") from None

@@ -524,10 +524,11 @@ MATCH_LOG = TableSchema(
     (
         _c("image_id", STR, "image"),
         _c("obs_index", I64, "observation row"),
-        _c("candidates", STR, "candidate target labels, comma separated ('' = none)"),
+        _c("candidate_target_ids", STR, "candidate target labels, comma separated ('' = none)"),
+        _c("candidate_obs_index", STR, "candidate observation rows, comma separated"),
         _c("reason", STR, "ambiguous / no match / ..."),
     ),
-    "uncoded observations left unmatched, with the reason",
+    "observations left without a target (ambiguous, no match, unregistered image), with why",
     allow_extra=True,
 )
 

@@ -1,0 +1,125 @@
+"""Stage `adjust`: rig-constrained bundle adjustment with scale bars, QA gates and covariance.
+
+Reads: `observations.parquet` (extract), `images.parquet` (acquire), the processing rig
+(`calibrate`'s `rig.json`), and reconstruct's `recon_poses`, `tracks`, `recon_points`. The
+scale bars are certificates (`ScaleBarSpec`: end-target labels and certified length) in the
+stage parameters, from the scene's bar definitions in a simulation or the `[adjust] scale_bars`
+config list; never a truth table. Calls `ivmp_core.photogrammetry.bundle_adjustment.adjust`.
+
+Writes (read by flatness, report and the uncertainty tools): `points3d.parquet` (contract 3:
+panel targets, antenna datum, sx/sy/sz), `points3d_covariance.parquet` (long upper triangle of
+the full covariance, `tasks.covariance_table`), `scale_bars.parquet`, `residuals.parquet`,
+`rejected_observations.parquet`, `adjusted_poses.parquet`, `qa.parquet`, `adjust_summary.json`
+(sigma0, iterations, counts, datum, the rig used) and the adjusted model in `colmap/`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any
+
+import numpy as np
+from prefect import task
+
+from ivmp_core.errors import InputError
+from ivmp_core.params import Params
+from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
+from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
+from tasks.calibrate import read_rig
+from tasks.covariance_table import covariance_to_table
+from tasks.reconstruct import stage_inputs
+from tasks.schemas import (
+    ADJUSTED_POSES,
+    POINTS3D,
+    POINTS3D_COVARIANCE,
+    QA,
+    RECON_POINTS,
+    RECON_POSES,
+    REJECTED_OBSERVATIONS,
+    RESIDUALS,
+    SCALE_BARS,
+    TRACKS,
+)
+from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.store import StageRef, StageWriter, Store
+
+SPEC = StageSpec("adjust", 1)
+
+
+class AdjustStageParams(Params):
+    """What the adjustment depends on: its parameters and the scale-bar certificates."""
+
+    adjust: AdjustParams = AdjustParams()
+    scale_bars: tuple[ScaleBarSpec, ...] = ()
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Params):
+        return obj.model_dump(mode="json")
+    return obj
+
+
+def _compute(
+    writer: StageWriter, params: AdjustStageParams, inputs: dict[str, StageRef], store: Store
+) -> None:
+    observations, images = stage_inputs(store, inputs)
+    rig = read_rig(inputs["calibrate"].dir)
+    recon = inputs["reconstruct"]
+    result = adjust(
+        observations,
+        images,
+        rig,
+        store.read_table(recon, RECON_POSES),
+        store.read_table(recon, TRACKS),
+        store.read_table(recon, RECON_POINTS),
+        params.scale_bars,
+        params.adjust,
+    )
+    points = result.points3d.assign(panel=None)
+    writer.write_table(POINTS3D, points[POINTS3D.column_names])
+    writer.write_table(
+        POINTS3D_COVARIANCE, covariance_to_table(list(points["target_id"]), result.covariance_mm2)
+    )
+    writer.write_table(SCALE_BARS, result.scale_bars)
+    writer.write_table(RESIDUALS, result.residuals)
+    writer.write_table(REJECTED_OBSERVATIONS, result.rejected)
+    writer.write_table(ADJUSTED_POSES, result.poses)
+    writer.write_table(QA, result.qa)
+    summary = _json_safe(dict(result.summary))
+    summary["rig_used"] = json.loads(result.rig.model_dump_json())
+    summary["n_points"] = int(len(points))
+    summary["qa_passed"] = bool(result.qa["passed"].all()) if len(result.qa) else True
+    writer.write_json("adjust_summary.json", summary)
+    model_dir = writer.file("colmap/.keep").parent
+    result.model.write(str(model_dir))
+    (model_dir / ".keep").unlink(missing_ok=True)
+    # A failed gate is a result the report shows, not a crash; say it where the user looks.
+    for gate in result.qa[~result.qa["passed"]].to_dict(orient="records"):
+        detail = f" - {gate['detail']}" if gate["detail"] else ""
+        print(
+            f"adjust: QA gate {gate['gate']} failed: {gate['value']:.4g} {gate['unit']} "
+            f"(limit {gate['limit']:.4g}){detail}",
+            file=sys.stderr,
+        )
+
+
+@task(**stage_task_options(SPEC))
+def adjust_task(
+    store_root: str,
+    params: AdjustStageParams,
+    inputs: dict[str, StageRef],
+    refresh: bool = False,
+) -> StageResult:
+    try:
+        return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
+    except InputError as exc:  # the CLI's one line names the stage that refused the input
+        raise InputError(f"stage {SPEC.name}: {exc}") from None

@@ -1,0 +1,90 @@
+"""Stage `reconstruct`: stations registered from coded targets, uncoded targets matched.
+
+Reads: `observations.parquet` (extract; row position = obs_index), `images.parquet` (acquire:
+image_id, station_id, camera, size) and the processing rig (`calibrate`'s `rig.json`, never the
+simulator's cameras). Calls `ivmp_core.photogrammetry.reconstruction.reconstruct`.
+Writes: `recon_poses.parquet` (one row per station: registered or the reason it is not),
+`tracks.parquet` (observation -> target, and how it was found), `recon_points.parquet`,
+`match_log.parquet` (uncoded observations left unmatched, with the reason),
+`reconstruct_summary.json`, and the model in COLMAP's own formats: `colmap/` (binary
+cameras/images/points3D/rigs/frames .bin) and `colmap_text/` (the same as .txt), which COLMAP's
+GUI opens (File > Import model).
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import pandas as pd
+from prefect import task
+
+from ivmp_core.errors import InputError
+from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
+from tasks.calibrate import read_rig
+from tasks.schemas import IMAGES, MATCH_LOG, OBSERVATIONS, RECON_POINTS, RECON_POSES, TRACKS
+from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.store import StageRef, StageWriter, Store
+
+SPEC = StageSpec("reconstruct", 1)
+
+IMAGE_COLUMNS = ["image_id", "station_id", "camera", "width_px", "height_px"]
+
+
+def stage_inputs(store: Store, inputs: dict[str, StageRef]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(observations, images) of the run: the extract table as stored, the image index."""
+    observations = store.read_table(inputs["extract"], OBSERVATIONS)
+    images = store.read_table(inputs["acquire"], IMAGES)[IMAGE_COLUMNS]
+    return observations, images
+
+
+def _summary(result: Any) -> dict[str, Any]:
+    poses, tracks, points = result.poses, result.tracks, result.points
+    unregistered = poses[~poses["registered"]]
+    return {
+        "n_stations": int(len(poses)),
+        "n_registered": int(poses["registered"].sum()),
+        "unregistered": {
+            str(int(r.station_id)): str(r.reason) for r in unregistered.itertuples(index=False)
+        },
+        "n_points": int(len(points)),
+        "n_coded_points": int(points["coded"].sum()),
+        "n_tracks_rows": int(len(tracks)),
+        "tracks_by_how": {str(k): int(v) for k, v in tracks["how"].value_counts().items()},
+        "n_unmatched_logged": int(len(result.match_log)),
+    }
+
+
+def _compute(
+    writer: StageWriter, params: ReconstructParams, inputs: dict[str, StageRef], store: Store
+) -> None:
+    observations, images = stage_inputs(store, inputs)
+    rig = read_rig(inputs["calibrate"].dir)
+    result = reconstruct(observations, images, rig, params)
+    writer.write_table(RECON_POSES, result.poses)
+    writer.write_table(TRACKS, result.tracks)
+    writer.write_table(RECON_POINTS, result.points)
+    writer.write_table(MATCH_LOG, result.match_log)
+    binary, text = writer.file("colmap/.keep").parent, writer.file("colmap_text/.keep").parent
+    result.model.write(str(binary))
+    result.model.write_text(str(text))
+    for keep in (binary / ".keep", text / ".keep"):
+        keep.unlink(missing_ok=True)
+    summary = _summary(result)
+    writer.write_json("reconstruct_summary.json", summary)
+    # Excluded stations are a result, not an error: say so where the user looks.
+    for station, reason in summary["unregistered"].items():
+        print(f"reconstruct: station {station} not registered: {reason}", file=sys.stderr)
+
+
+@task(**stage_task_options(SPEC))
+def reconstruct_task(
+    store_root: str,
+    params: ReconstructParams,
+    inputs: dict[str, StageRef],
+    refresh: bool = False,
+) -> StageResult:
+    try:
+        return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
+    except InputError as exc:  # the CLI's one line names the stage that refused the input
+        raise InputError(f"stage {SPEC.name}: {exc}") from None

@@ -1,0 +1,139 @@
+"""Calibrate stage: a simulated plate campaign recovers the simulator's cameras; calibration files.
+
+The simulated campaign runs at the quick (4 x 4 binned) camera with few views to stay fast; the
+truth rig appears only here, to check what the stage produced.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from ivmp_core.errors import InputError
+from ivmp_core.geometry.camera_model import default_rig
+from ivmp_core.simulation.calibration_views import PlateParams, ViewParams, plate_views
+from ivmp_core.simulation.imaging import RenderParams
+from tasks import calibrate
+from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
+from tasks.stage import run_stage
+from tasks.store import Store
+
+TRUE_RIG = default_rig("quick")
+
+
+def _campaign(n_views: int = 8) -> calibrate.CalibrateStageParams:
+    config = calibrate.CalibrateParams(views=ViewParams(n_views=n_views))
+    return calibrate.stage_params(config, TRUE_RIG, RenderParams(), seed=1, simulated=True)
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, Path]:
+    store = Store(tmp_path_factory.mktemp("store"))
+    res = run_stage(store, calibrate.SPEC, _campaign(), {}, calibrate._compute)
+    return store, Path(res.ref.dir)
+
+
+def test_views_are_tilted_spread_and_seen_whole() -> None:
+    views = plate_views(TRUE_RIG, PlateParams(), ViewParams(n_views=16, seed=3))
+    tilts = np.array([v.tilt_deg for v in views])
+    dist = np.array([v.distance_mm for v in views])
+    assert len(views) == 16
+    assert tilts.max() > 20 and np.median(tilts) > 15
+    assert 2000 < dist.min() and dist.max() < 4100
+    # Spread over the field: the plate centres' directions differ by more than 20 deg.
+    dirs = np.array([np.linalg.inv(v.world_from_rig)[:3, 3] for v in views])
+    assert len({tuple(np.round(d, 6)) for d in dirs}) == 16
+
+
+def test_simulated_campaign_recovers_the_cameras(simulated: tuple[Store, Path]) -> None:
+    store, stage = simulated
+    rig = calibrate.read_rig(stage)
+    for cam in ("main", "assistant"):
+        got, true = rig.intrinsics(cam), TRUE_RIG.intrinsics(cam)
+        assert (got.width_px, got.height_px) == (true.width_px, true.height_px)
+        # 1091 px focal length: 0.1 px is 1e-4; the principal point is the weakest parameter.
+        assert abs(got.fx_px - true.fx_px) < 0.15 and abs(got.fy_px - true.fy_px) < 0.15
+        assert abs(got.cx_px - true.cx_px) < 0.4 and abs(got.cy_px - true.cy_px) < 0.4
+        assert abs(got.dist[0] - true.dist[0]) < 2e-3
+    t_err = np.asarray(rig.t_mm) - np.asarray(TRUE_RIG.t_mm)
+    assert np.linalg.norm(t_err) < 0.3, t_err
+    dr = cv2.Rodrigues(np.asarray(rig.R) @ np.asarray(TRUE_RIG.R).T)[0]
+    assert np.degrees(np.linalg.norm(dr)) < 0.01
+    quality = pd.read_parquet(stage / "calibration_quality.parquet")
+    rms = quality.query("parameter == 'rms'")["value"].item()
+    assert 0.002 < rms < 0.05  # the panel images' noise level, not a perfect fit
+    fx_sigma = quality.query("camera == 'main' and parameter == 'fx'")["sigma"].item()
+    assert 0 < fx_sigma < 0.2
+    views = store.read_table(store.lookup("calibrate", stage.name), CALIBRATION_VIEWS)  # type: ignore[arg-type]
+    assert len(views) == 8 and views["used"].sum() >= 5
+    assert set(quality.columns) == set(CALIBRATION_QUALITY.column_names)
+
+
+def test_calibration_file_round_trip_and_key(simulated: tuple[Store, Path], tmp_path: Path) -> None:
+    store, stage = simulated
+    # What `ivmp calibrate --json` prints: image_size_px instead of width_px/height_px.
+    obj = json.loads((stage / "rig.json").read_text())
+    for cam in ("main", "assistant"):
+        c = obj[cam]
+        c["image_size_px"] = [c.pop("width_px"), c.pop("height_px")]
+    path = tmp_path / "rig_cal.json"
+    path.write_text(json.dumps(obj))
+    params = calibrate.stage_params(
+        calibrate.CalibrateParams(rig_file=str(path)), TRUE_RIG, RenderParams(), 1, False
+    )
+    res = run_stage(store, calibrate.SPEC, params, {}, calibrate._compute)
+    assert calibrate.read_rig(res.ref.dir) == calibrate.read_rig(stage)
+    assert (Path(res.ref.dir) / "source_rig.json").read_bytes() == path.read_bytes()
+    # The key covers the content: another file content -> another stage key.
+    obj["rms_px"] = 0.5
+    path.write_text(json.dumps(obj))
+    params2 = calibrate.stage_params(
+        calibrate.CalibrateParams(rig_file=str(path)), TRUE_RIG, RenderParams(), 1, False
+    )
+    assert params2.rig_file_sha256 != params.rig_file_sha256
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("x, y, z\n1, 2, 3\n", "not JSON"),
+        ('{"points": []}', "not a rig calibration"),
+        (
+            '{"main": {"fx": 1}, "assistant": {}, "assistant_from_main": '
+            '{"R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t_mm": [-1000, 0, 0]}}',
+            "camera 'main'",
+        ),
+        ('{"main": {}, "assistant": {}, "assistant_from_main": {"R": 1}}', "R \\(3 x 3"),
+    ],
+)
+def test_a_file_that_is_no_calibration_is_one_line(
+    tmp_path: Path, content: str, message: str
+) -> None:
+    path = tmp_path / "cal.json"
+    path.write_text(content)
+    params = calibrate.stage_params(
+        calibrate.CalibrateParams(rig_file=str(path)), TRUE_RIG, RenderParams(), 1, False
+    )
+    store = Store(tmp_path / "store")
+    with pytest.raises(InputError, match=message) as err:
+        run_stage(store, calibrate.SPEC, params, {}, calibrate._compute)
+    assert "\n" not in str(err.value)
+    assert not list((tmp_path / "store" / "stages" / "calibrate").glob("[0-9a-f]*"))
+
+
+def test_real_images_without_a_calibration_file_are_refused() -> None:
+    with pytest.raises(InputError, match="calibrate.rig_file"):
+        calibrate.stage_params(calibrate.CalibrateParams(), TRUE_RIG, RenderParams(), 0, False)
+    with pytest.raises(InputError, match="file not found"):
+        calibrate.stage_params(
+            calibrate.CalibrateParams(rig_file="/nonexistent/rig.json"),
+            TRUE_RIG,
+            RenderParams(),
+            0,
+            False,
+        )
