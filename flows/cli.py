@@ -145,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("server", help="the local Prefect server: start | stop | status")
     p.add_argument("action", choices=["start", "stop", "status"])
+    p.add_argument(
+        "--no-ui", action="store_true", help="start: API only, no Prefect web UI (default: UI on)"
+    )
 
     p = sub.add_parser(
         "sim", help="device simulators on pseudo-terminals: start (prints port names)"

@@ -48,10 +48,10 @@ def _print_flatness(summary: dict[str, Any]) -> None:
         f"deviations           max {summary['max_dev_mm']:+.6f}  min {summary['min_dev_mm']:+.6f}  "
         f"rms {summary['rms_mm']:.6f} mm"
     )
-    if "lp_agrees" in summary:
+    if summary.get("lp_agrees") is not None:  # None: the method ran no LP cross-check
         print(
             f"LP cross-check       {'agrees' if summary['lp_agrees'] else 'DISAGREES'} "
-            f"({summary.get('lp_disagreement_mm', float('nan')):.1e} mm)"
+            f"({summary['lp_disagreement_mm']:.1e} mm)"
         )
     for label, sub in (summary.get("per_panel") or {}).items():
         print(f"  panel {label:<12} {sub['flatness_mm']:.6f} mm  ({sub['n_points']} points)")
@@ -119,14 +119,45 @@ def stage_summary(record: dict[str, Any], stage: str) -> dict[str, Any]:
     return summary
 
 
-def rerun_config(parent_id: str, sets: list[str]) -> tuple[dict[str, Any], Any]:
-    """The stored run `parent_id` and its config with `sets` applied (no Prefect, no server)."""
+# `--set` keys that name a run's source rather than a stage parameter: a new point file is a new
+# `points` key (its content hash is taken now), never new content under the old one.
+SOURCE_SETS = {"points.path": "points"}
+
+
+def _rerun_source(parent: dict[str, Any], sets: list[str]) -> tuple[dict[str, Any], list[str]]:
+    """(the rerun's source, the remaining --set items) with source overrides applied."""
+    from flows.config import ConfigError, parse_value
+
+    source = dict(parent.get("source") or {})
+    rest = []
+    for item in sets:
+        key, _, raw = item.partition("=")
+        pipeline = SOURCE_SETS.get(key.strip())
+        if pipeline is None:
+            rest.append(item)
+            continue
+        if str(parent.get("pipeline", "")).partition(":")[0] != pipeline:
+            raise ConfigError(f"--set {key.strip()}: only for a {pipeline} run")
+        from tasks.point_files import read_points_file, source_params
+
+        path = Path(str(parse_value(raw.strip()))).resolve()
+        read_points_file(path)  # a bad file fails before anything is started or stored
+        source["points"] = source_params(path).model_dump()
+        source["points_path"] = str(path)
+    return source, rest
+
+
+def rerun_config(parent_id: str, sets: list[str]) -> tuple[dict[str, Any], Any, dict[str, Any]]:
+    """The stored run `parent_id`, its config and its source with `sets` applied (no Prefect,
+    no server)."""
     from flows.run_config import config_model
     from tasks.store import Store, validate_run_id
 
     validate_run_id(parent_id)
     parent = Store().read_run(parent_id)
-    return parent, load_model(config_model(parent["pipeline"]), None, sets, base=parent["config"])
+    source, config_sets = _rerun_source(parent, sets)
+    model = config_model(parent["pipeline"])
+    return parent, load_model(model, None, config_sets, base=parent["config"]), source
 
 
 def rerun_run(
@@ -141,12 +172,14 @@ def rerun_run(
     from tasks.store import Store
 
     store = Store()
-    parent, config = rerun_config(parent_id, sets)
-    from flows.pipeline import new_run_record, plan_rerun, run_flow
+    parent, config, source = rerun_config(parent_id, sets)
+    from flows.pipeline import check_outside, new_run_record, plan_rerun, run_flow
 
-    reuse, recompute = plan_rerun(store, parent, from_stage, config)
+    # Refused before anything is recorded: a damaged reused stage, or an outside input (a
+    # point file, replayed images) whose content is no longer what the keys record.
+    reuse, _ = plan_rerun(store, parent, from_stage, config, source)
+    check_outside(parent["pipeline"], config, source, skip=tuple(reuse))
     run_id = store.new_run_id()
-    source = parent.get("source", {})
     record = new_run_record(
         run_id, parent["pipeline"], config, source, parent=parent_id, from_stage=from_stage
     )
@@ -157,8 +190,7 @@ def rerun_run(
         parent["pipeline"],
         config,
         source,
-        reuse=reuse,
-        refresh=recompute,
+        reuse=reuse,  # the rest is computed, or reused when its key is already stored intact
         record=record,
         quiet=quiet,
     )
@@ -188,6 +220,27 @@ def rerun_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_status(record: dict[str, Any]) -> str:
+    """The recorded status, or "interrupted" for a "running" run whose process is gone
+    (killed with SIGKILL, or the machine went down): nothing will ever finish it."""
+    import os
+    import socket
+
+    status = str(record.get("status"))
+    pid = record.get("pid")
+    if status != "running" or not isinstance(pid, int) or pid <= 0:
+        return status
+    if record.get("host") not in (None, socket.gethostname()):
+        return status  # another machine's process: cannot tell from here
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return "interrupted"
+    except PermissionError:
+        pass  # alive, another user's
+    return status
+
+
 def runs_command(args: argparse.Namespace) -> int:
     from tasks.store import Store, StoreError
 
@@ -203,7 +256,7 @@ def runs_command(args: argparse.Namespace) -> int:
             {
                 "run_id": run_id,
                 "pipeline": rec.get("pipeline"),
-                "status": rec.get("status"),
+                "status": run_status(rec),
                 "parent_run": rec.get("parent_run"),
                 "stages": list(rec.get("stages", {})),
             }

@@ -16,6 +16,7 @@ from typing import Any
 from prefect import flow
 
 from flows.run_config import config_model
+from flows.server import flow_run_link
 from flows.step import Step
 from ivmp_core.params import Params
 from tasks import flatness as flatness_stage
@@ -41,7 +42,7 @@ POINTS_PIPELINE: tuple[Step, ...] = (
     Step(
         report_stage.SPEC,
         report_stage.report_task,
-        lambda cfg, src: cfg.report,
+        report_stage.stage_params,
         inputs=("points", "flatness"),
     ),
 )
@@ -119,7 +120,10 @@ def run_flow(
     store = Store(store_root)
     reuse = reuse or {}
     record = record or new_run_record(run_id, pipeline, config, source)
+    record["prefect_flow_run"] = flow_run_link()
     store.write_run(run_id, record)
+    if not quiet:
+        _progress(f"Prefect flow run {run_id}: {record['prefect_flow_run']['url']}")
     refs: dict[str, StageRef] = {}
     try:
         steps = pipeline_steps(pipeline)
@@ -135,7 +139,8 @@ def run_flow(
                     )
                 result = StageResult(ref, cached=True, seconds=time.perf_counter() - t0)
             else:
-                params = step.params(config, source)
+                # The run id reaches the parameters (the report names its run), not run.json.
+                params = step.params(config, {**source, "run_id": run_id})
                 state = step.task(
                     store_root,
                     params,

@@ -2,30 +2,29 @@
 
 Reads: a user file with columns `x,y,z` in mm (or `x_mm,y_mm,z_mm`), optional `id`/`target_id`
 and `panel`. Writes: `points3d.parquet` (schema POINTS3D; sigmas NaN when the file has none).
-The key holds the file's sha256, not its path, so a moved file is still a cache hit.
+The key holds the file's sha256, not its path, so a moved file is still a cache hit. The file is
+an outside input (see `tasks.stage`): read once, hashed as read, refused if it no longer has the
+content the key records.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+from collections.abc import Mapping
+from typing import Any
 
 from prefect import task
 
-from ivmp_core.errors import InputError
-from ivmp_core.params import Params
-from tasks.point_files import read_points_file
+from tasks.point_files import PointsSource, read_points_file, source_params
 from tasks.schemas import POINTS3D
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
-from tasks.store import StageRef, StageWriter, Store, sha256_file
-
-SPEC = StageSpec("points", 1)
+from tasks.store import OutsideInput, StageRef, StageWriter, Store
 
 
-class PointsSource(Params):
-    """Identity of an imported file: its content hash and format (the path is not identity)."""
+def _outside(params: Any, runtime: Mapping[str, Any]) -> list[OutsideInput]:
+    return [OutsideInput("points_file", str(runtime["path"]), params.sha256)]
 
-    sha256: str
-    format: str
+
+SPEC = StageSpec("points", 1, outside=_outside)
 
 
 def _compute(
@@ -36,15 +35,8 @@ def _compute(
     *,
     path: str,
 ) -> None:
-    df = read_points_file(path)
+    df = read_points_file(path, data=writer.read_outside("points_file"))
     writer.write_table(POINTS3D, df)
-
-
-def source_params(path: Path | str) -> PointsSource:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: file not found")
-    return PointsSource(sha256=sha256_file(path), format=path.suffix.lower().lstrip("."))
 
 
 @task(**stage_task_options(SPEC))
@@ -56,3 +48,6 @@ def points_task(
     path: str = "",
 ) -> StageResult:
     return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh, path=path)
+
+
+__all__ = ["SPEC", "PointsSource", "points_task", "source_params"]

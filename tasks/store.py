@@ -6,12 +6,25 @@ Layout under the store root (see README "Store layout"):
     stages/<stage>/.tmp-<key>-...    a stage being written (never looks complete: no manifest)
     stages/<stage>/.partial-<key>/   a resumable stage in progress (acquisition)
     stages/<stage>/.damaged-<key>-*  a damaged directory moved aside by a recomputation
-    stages/<stage>/.superseded-<key>-* an intact one moved aside by a forced refresh
+    stages/<stage>/.rejected-<key>-* a recomputation whose content differs from what the key names
     runs/<run_id>/run.json           one run: resolved config, versions, stage references
     locks/<stage>-<key>.lock         per-key locks, so concurrent runs never corrupt a stage
 
 Only this module knows paths and Parquet. A stage key is a hash of stage name, stage version,
 parameters and input keys; the same key names the directory, so variants live side by side.
+
+A key must always name the same content:
+
+- Outside inputs (files a stage reads from outside the store: a point file, replayed images, a
+  calibration JSON) are read through `StageWriter.read_outside`, which hashes the bytes it
+  returns and compares them with the sha256 the key records (declared by the stage, see
+  `tasks.stage`); the manifest keeps every read-hash under `outside_inputs` for `ivmp audit`.
+- When a stage is recomputed under a key that already has a directory (a forced refresh, or a
+  damaged directory), the new files are compared with the stored ones: equal content (columns
+  and JSON keys that measure wall-clock time excepted) keeps the stored directory, a damaged one
+  is moved aside as `.damaged-*`; different content is refused (`StoreError`) and the new files
+  are left in `.rejected-*` for inspection - non-determinism or a changed input, never silently
+  a replacement.
 """
 
 from __future__ import annotations
@@ -38,17 +51,24 @@ import pyarrow.parquet as pq
 from filelock import FileLock
 
 from tasks.schemas import TABLES, SchemaError, TableSchema
+from tasks.stage_files import (
+    MANIFEST,
+    OutsideInput,
+    RunRecordError,
+    StageWriter,
+    StoreError,
+    canonical_json,
+    content_differences,
+    sha256_file,
+    verify_stage_dir,
+)
 
-MANIFEST = "manifest.json"
 RUN_FILE = "run.json"
 STORE_ENV = "IVMP_STORE"
 KEY_HEX_CHARS = 20
 _RUN_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 _STAGE_RE = re.compile(r"^[a-z][a-z0-9_]{0,39}$")
-
-
-class StoreError(Exception):
-    """A problem with the store or a run in it; the message is one line naming it."""
+_KEY_RE = re.compile(rf"^[0-9a-f]{{{KEY_HEX_CHARS}}}$")
 
 
 @dataclass(frozen=True)
@@ -64,10 +84,6 @@ def default_root() -> Path:
     return Path(os.environ.get(STORE_ENV) or Path.cwd() / "artifacts")
 
 
-def canonical_json(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True, default=str)
-
-
 def stage_key(
     stage: str, version: int, params: Mapping[str, Any], inputs: Mapping[str, str]
 ) -> str:
@@ -78,12 +94,11 @@ def stage_key(
     return hashlib.sha256(payload.encode()).hexdigest()[:KEY_HEX_CHARS]
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def validate_key(key: object) -> str:
+    """A stage key as stored in run.json: exactly KEY_HEX_CHARS lower-case hex digits."""
+    if not isinstance(key, str) or not _KEY_RE.fullmatch(key):
+        raise StoreError(f"invalid stage key {key!r}: expected {KEY_HEX_CHARS} hex digits")
+    return key
 
 
 @lru_cache(maxsize=1)
@@ -160,40 +175,13 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-class StageWriter:
-    """Writes one stage into a private directory; `Store.write_stage` renames it into place."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.schemas: dict[str, int] = {}
-
-    def write_table(self, schema: TableSchema, df: pd.DataFrame, name: str | None = None) -> Path:
-        """Write `df` as `<name or schema.name>.parquet`, cast to the declared schema."""
-        table = schema.to_arrow(df)
-        out = self.path / f"{name or schema.name}.parquet"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(table, out)
-        self.schemas[out.stem] = schema.version
-        return out
-
-    def write_json(self, name: str, obj: Any) -> Path:
-        out = self.path / name
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-        return out
-
-    def file(self, relpath: str) -> Path:
-        """Path for an arbitrary file (image, HTML, COLMAP model) inside the stage directory."""
-        out = self.path / relpath
-        out.parent.mkdir(parents=True, exist_ok=True)
-        return out
-
-
 class Store:
     """The stage store rooted at `root`."""
 
     def __init__(self, root: Path | str | None = None) -> None:
         self.root = Path(root) if root is not None else default_root()
+        if self.root.exists() and not self.root.is_dir():
+            raise StoreError(f"store {self.root}: is a file, not a directory")
 
     # -- paths ---------------------------------------------------------------------------------
     def stage_dir(self, stage: str, key: str) -> Path:
@@ -213,36 +201,7 @@ class Store:
     # -- verification --------------------------------------------------------------------------
     def verify_stage_dir(self, path: Path, key: str | None = None, deep: bool = True) -> list[str]:
         """Problems with a stage directory (empty list = intact). `deep` checks every sha256."""
-        if not path.is_dir():
-            return [f"{path}: stage directory missing"]
-        mpath = path / MANIFEST
-        if not mpath.is_file():
-            return [f"{mpath}: manifest missing"]
-        try:
-            manifest = json.loads(mpath.read_text())
-            files: dict[str, dict[str, Any]] = manifest["files"]
-        except (json.JSONDecodeError, KeyError, TypeError):
-            return [f"{mpath}: manifest unreadable"]
-        problems: list[str] = []
-        if key is not None and manifest.get("key") != key:
-            problems.append(f"{mpath}: manifest key {manifest.get('key')} != {key}")
-        for rel, meta in sorted(files.items()):
-            fpath = path / rel
-            if not fpath.is_file():
-                problems.append(f"{fpath}: missing")
-                continue
-            if fpath.stat().st_size != meta.get("bytes"):
-                problems.append(
-                    f"{fpath}: size {fpath.stat().st_size} != {meta.get('bytes')} (modified)"
-                )
-            elif deep and sha256_file(fpath) != meta.get("sha256"):
-                problems.append(f"{fpath}: sha256 mismatch (modified)")
-        listed = set(files)
-        for fpath in sorted(p for p in path.rglob("*") if p.is_file()):
-            rel = fpath.relative_to(path).as_posix()
-            if rel != MANIFEST and rel not in listed:
-                problems.append(f"{fpath}: not in manifest (added)")
-        return problems
+        return verify_stage_dir(path, key=key, deep=deep)
 
     def lookup(self, stage: str, key: str, deep: bool = True) -> StageRef | None:
         """Reference to an intact stage directory, or None (missing or damaged = cache miss)."""
@@ -325,6 +284,7 @@ class Store:
             "inputs": dict(inputs),
             "files": files,
             "schemas": writer.schemas,
+            "outside_inputs": dict(sorted(writer.outside.items())),
             "code_version": code_version(),
             "timings": {
                 "started_utc": datetime.fromtimestamp(started, UTC).isoformat(),
@@ -336,13 +296,36 @@ class Store:
         # The manifest is written last: a directory without one never looks complete.
         write_json_atomic(work / MANIFEST, manifest)
         _fsync_dir(work)
-        if final.exists():
-            # Never delete what was stored: a damaged or refreshed directory is moved aside.
-            label = "damaged" if self.verify_stage_dir(final, key=key, deep=False) else "superseded"
-            aside = final.parent / f".{label}-{key}-{int(time.time())}-{secrets.token_hex(2)}"
-            os.rename(final, aside)
+        if final.exists() and not self._replace_existing(stage, key, final, work):
+            return  # the stored directory already holds this content: keep it
         os.rename(work, final)
         _fsync_dir(final.parent)
+
+    def _replace_existing(self, stage: str, key: str, final: Path, work: Path) -> bool:
+        """A key recomputed over an existing directory: True to put `work` in place.
+
+        Equal content keeps the stored directory (and drops `work`); a damaged directory is moved
+        aside; different content is refused, `work` kept as `.rejected-*` for inspection.
+        """
+        stamp = f"{int(time.time())}-{secrets.token_hex(2)}"
+        differences = content_differences(final, work)
+        if differences:
+            rejected = final.parent / f".rejected-{key}-{stamp}"
+            os.rename(work, rejected)
+            shown = ", ".join(differences[:3]) + (
+                f" (+{len(differences) - 3} more)" if len(differences) > 3 else ""
+            )
+            raise StoreError(
+                f"stage {stage} {key}: recomputed content differs from what the key already names "
+                f"({shown}): a non-deterministic stage or a changed input; the stored stage is kept "
+                f"and the new result left in {rejected}"
+            )
+        if not self.verify_stage_dir(final, key=key, deep=True):
+            shutil.rmtree(work)
+            return False
+        # Never delete what was stored: the damaged directory is moved aside.
+        os.rename(final, final.parent / f".damaged-{key}-{stamp}")
+        return True
 
     # -- reading -------------------------------------------------------------------------------
     def read_table(
@@ -378,13 +361,47 @@ class Store:
         return path
 
     def read_run(self, run_id: str) -> dict[str, Any]:
+        """The run record, checked for shape (a tampered record is a RunRecordError)."""
         path = self.run_dir(run_id) / RUN_FILE
         if not path.is_file():
             raise StoreError(f"run {run_id} not found in store {self.root}")
         try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError:
-            raise StoreError(f"{path}: run record unreadable") from None
+            record = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise RunRecordError(f"{path}: run record unreadable (not JSON)") from None
+        problems = self.run_record_problems(run_id, record, strict=False)
+        if problems:
+            raise RunRecordError(f"{path}: {problems[0]}")
+        return dict(record)
+
+    def run_record_problems(self, run_id: str, record: Any, strict: bool = True) -> list[str]:
+        """What is malformed in a run record: its shape and stage keys; `strict` (the audit)
+        also its run_id and that every stage `dir` is this store's directory for the key."""
+        if not isinstance(record, dict):
+            return [f"not a run record (a JSON {type(record).__name__}, expected an object)"]
+        problems = []
+        if strict and record.get("run_id") != run_id:
+            problems.append(f"run_id {record.get('run_id')!r} is not the run's own id {run_id!r}")
+        stages = record.get("stages")
+        if not isinstance(stages, dict):
+            return [*problems, f"stages is {type(stages).__name__}, expected an object"]
+        for name, entry in stages.items():
+            if not isinstance(entry, dict):
+                problems.append(f"stages.{name} is not an object")
+                continue
+            try:
+                validate_stage_name(str(name))
+                key = validate_key(entry.get("key"))
+            except StoreError as exc:
+                problems.append(f"stages.{name}: {exc}")
+                continue
+            own = self.stage_dir(str(name), key).resolve()
+            recorded = entry.get("dir")
+            if strict and (not isinstance(recorded, str) or Path(recorded).resolve() != own):
+                problems.append(
+                    f"stages.{name}.dir {entry.get('dir')!r} is not the store's directory {own}"
+                )
+        return problems
 
     def list_runs(self) -> list[str]:
         runs = self.root / "runs"
@@ -399,8 +416,21 @@ class Store:
             entry = run["stages"][stage]
         except KeyError:
             raise StoreError(f"run {run.get('run_id')} has no stage {stage!r}") from None
-        # Resolve through the store rather than trusting the recorded path: the store may move.
-        return StageRef(stage=stage, key=entry["key"], dir=str(self.stage_dir(stage, entry["key"])))
+        # Resolve through the store rather than trusting the recorded path; a key that is not
+        # hex would otherwise be followed as a path ("../../../tmp").
+        key = validate_key(entry.get("key") if isinstance(entry, dict) else None)
+        return StageRef(stage=stage, key=key, dir=str(self.stage_dir(stage, key)))
 
 
-__all__ = ["TABLES", "Store", "StageRef", "StageWriter", "StoreError", "stage_key"]
+__all__ = [
+    "TABLES",
+    "OutsideInput",
+    "RunRecordError",
+    "StageRef",
+    "StageWriter",
+    "Store",
+    "StoreError",
+    "content_differences",
+    "stage_key",
+    "validate_key",
+]

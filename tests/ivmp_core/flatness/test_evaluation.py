@@ -190,7 +190,7 @@ def test_exactly_coplanar_is_fine() -> None:
         (np.zeros((5, 2)), r"shape \(n, 3\); got \(5, 2\)"),
         (np.zeros(12), r"shape \(n, 3\); got \(12,\)"),
         ([["a", "b", "c"]] * 5, r"must be numeric"),
-        (np.vstack([np.eye(3), [[1.0, np.nan, 2.0]], np.ones((2, 3))]), r"row 3 is not finite"),
+        (np.vstack([np.eye(3), [[1.0, np.nan, 2.0]], np.ones((2, 3))]), r"row 4 is not finite"),
         (np.vstack([np.eye(3), [[np.inf, 0, 0]], [[0, 0, -np.inf]]]), r"2 non-finite row"),
         (np.eye(3), r"at least 4 points; got 3"),
         (np.full((6, 3), 1e4), r"all 6 points coincide"),
