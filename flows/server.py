@@ -13,6 +13,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -20,6 +21,8 @@ import urllib.error
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
+
+from flows.server_identity import describe_port_holder, is_home_server, port_holder, process_info
 
 HOME_ENV = "IVMP_HOME"
 PORT_ENV = "IVMP_PREFECT_PORT"
@@ -59,6 +62,9 @@ def client_env() -> dict[str, str]:
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
         "PREFECT_LOCAL_STORAGE_PATH": str(home / "storage"),
         "PREFECT_LOGGING_LEVEL": os.environ.get("PREFECT_LOGGING_LEVEL", "WARNING"),
+        # Never a throwaway ephemeral server: a process without an API URL fails loudly instead
+        # of recording its runs in a temporary database.
+        "PREFECT_SERVER_EPHEMERAL_ENABLED": "false",
     }
 
 
@@ -90,27 +96,60 @@ def status() -> ServerInfo | None:
     external = os.environ.get("PREFECT_API_URL")
     if external:
         return ServerInfo(external, None, False, "external") if healthy(external) else None
-    state = _read_state()
-    if state and healthy(str(state["api_url"])):
-        return ServerInfo(
-            str(state["api_url"]), int(str(state["pid"])), True, str(state["database"])
-        )
-    url = f"http://{HOST}:{_port()}/api"
-    return ServerInfo(url, None, True, "unknown") if healthy(url) else None
+    # Only this home's server is adopted (never another checkout's on the same port): the
+    # process holding the port must be `prefect server start` with this home's PREFECT_HOME.
+    port = _port()
+    url = f"http://{HOST}:{port}/api"
+    if not healthy(url):
+        return None
+    holder = port_holder(port)
+    if holder is None or not is_home_server(holder.pid, port, prefect_home()):
+        return None
+    state = _read_state() or {}
+    if state.get("pid") != holder.pid:  # a state file lost or overwritten by a racing start
+        state = {**state, "api_url": url, "pid": holder.pid, "port": port}
+        state.setdefault("database", "unknown")
+        state_file().write_text(json.dumps(state, indent=2))
+    return ServerInfo(url, holder.pid, True, str(state.get("database", "unknown")))
 
 
-def start(progress: bool = True) -> ServerInfo:
-    """Start the project-local server in the background (or return the running one)."""
+def foreign_server_note() -> str | None:
+    """What holds this home's port when it is not this home's server (None: port free/ours)."""
+    port = _port()
+    if os.environ.get("PREFECT_API_URL") or not _port_in_use(port) or status() is not None:
+        return None
+    return f"port {port} is held by {describe_port_holder(port)}"
+
+
+def _port_in_use(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(1.0)
+        return s.connect_ex((HOST, port)) == 0
+
+
+def start(progress: bool = True, ui: bool = True) -> ServerInfo:
+    """Start the project-local server in the background (or return the running one).
+
+    With `ui` the server also serves the Prefect web UI (on 127.0.0.1 like the API): where
+    nightly runs, sweeps and the report artifacts are watched.
+    """
     if (info := status()) is not None:
         return info
     if os.environ.get("PREFECT_API_URL"):
         raise ServerError(f"PREFECT_API_URL={os.environ['PREFECT_API_URL']} is not reachable")
+    if (note := foreign_server_note()) is not None:
+        raise ServerError(
+            f"{note}, not this home's Prefect server ({prefect_home()}); stop it or set "
+            f"{PORT_ENV} to a free port"
+        )
     home = prefect_home()
     home.mkdir(parents=True, exist_ok=True)
     port = _port()
     url = f"http://{HOST}:{port}/api"
     env = {**os.environ, **client_env()}
     env.pop("PREFECT_API_URL", None)
+    # The UI's pages call the API at this URL; unset, it would be Prefect's default port.
+    env["PREFECT_UI_API_URL"] = url
     database = env.get("PREFECT_SERVER_DATABASE_CONNECTION_URL") or f"sqlite:{home / 'prefect.db'}"
     log = (home / "server.log").open("ab")
     proc = subprocess.Popen(
@@ -125,7 +164,7 @@ def start(progress: bool = True) -> ServerInfo:
             "--port",
             str(port),
             "--analytics-off",
-            "--no-ui",
+            *([] if ui else ["--no-ui"]),
         ],
         env=env,
         stdout=log,
@@ -140,15 +179,21 @@ def start(progress: bool = True) -> ServerInfo:
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise ServerError(
-                f"Prefect server exited with code {proc.returncode}; see {home / 'server.log'}"
+            held = (
+                f"; port {port} is held by {describe_port_holder(port)}"
+                if _port_in_use(port)
+                else ""
             )
-        if healthy(url, timeout_s=1.0):
+            raise ServerError(
+                f"Prefect server exited with code {proc.returncode}{held}; see {home / 'server.log'}"
+            )
+        if healthy(url, timeout_s=1.0) and is_home_server(proc.pid, port, home):
             state = {
                 "api_url": url,
                 "pid": proc.pid,
                 "port": port,
                 "database": _redact(database),
+                "ui": ui,
                 "started_unix": time.time(),
             }
             state_file().write_text(json.dumps(state, indent=2))
@@ -169,11 +214,29 @@ def _redact(url: str) -> str:
 
 
 def stop() -> bool:
-    """Stop the project-local server started by the CLI; True if one was running."""
+    """Stop the project-local server started by the CLI; True if one was running.
+
+    Signals only a process group that the CLI created for this home's server: a stale state
+    file whose pid now belongs to another process is removed and nothing is signalled.
+    """
     state = _read_state()
     if not state:
         return False
-    pid = int(str(state["pid"]))
+    try:
+        pid, port = int(str(state["pid"])), int(str(state.get("port", _port())))
+    except (KeyError, ValueError):
+        state_file().unlink(missing_ok=True)
+        return False
+    if not is_home_server(pid, port, prefect_home()):
+        info = process_info(pid)
+        if info is not None:
+            print(
+                f"stale {state_file()}: pid {pid} is not this home's Prefect server "
+                f"({info.describe()}); nothing signalled",
+                file=sys.stderr,
+            )
+        state_file().unlink(missing_ok=True)
+        return False
     try:
         os.killpg(pid, signal.SIGTERM)
     except (ProcessLookupError, PermissionError):
@@ -186,9 +249,35 @@ def stop() -> bool:
             break
         time.sleep(0.1)
     else:
-        os.killpg(pid, signal.SIGKILL)
+        if is_home_server(pid, port, prefect_home()):  # still the same process, still ours
+            os.killpg(pid, signal.SIGKILL)
     state_file().unlink(missing_ok=True)
     return True
+
+
+def ui_enabled() -> bool:
+    """Whether the server in use serves the web UI (an external server is assumed to)."""
+    state = _read_state()
+    if state is None or state.get("api_url") != os.environ.get("PREFECT_API_URL"):
+        return True
+    return bool(state.get("ui", False))  # state files written before the UI default had none
+
+
+def flow_run_link() -> dict[str, str | None]:
+    """The current Prefect flow run's id and its page in the UI (call inside a flow)."""
+    from prefect.runtime import flow_run
+
+    run_id = flow_run.get_id()
+    if run_id is None:
+        return {"id": None, "url": "not a Prefect flow run"}
+    if not ui_enabled():
+        return {"id": run_id, "url": f"(UI off: `ivmp server start` without --no-ui) {run_id}"}
+    api = os.environ.get("PREFECT_API_URL", "")
+    if api.rstrip("/").endswith("/api"):
+        # A self-hosted server (Prefect 3.9): the current UI's route; Prefect's own
+        # `flow_run.ui_url` names a path that only the old UI ever had.
+        return {"id": run_id, "url": f"{api.rstrip('/')[:-4]}/v2/runs/flow-run/{run_id}"}
+    return {"id": run_id, "url": flow_run.get_flow_run_ui_url()}
 
 
 def use_server(progress: bool = True) -> ServerInfo:
@@ -206,7 +295,7 @@ def server_command(args: argparse.Namespace) -> int:
     """`ivmp server start|stop|status`."""
     action = args.action
     if action == "start":
-        info = start()
+        info = start(ui=not getattr(args, "no_ui", False))
         print(
             f"Prefect server running at {info.api_url} (pid {info.pid}, database {info.database})"
         )
@@ -217,7 +306,8 @@ def server_command(args: argparse.Namespace) -> int:
     else:
         info_or_none = status()
         if info_or_none is None:
-            print("no Prefect server reachable")
+            note = foreign_server_note()
+            print(f"no Prefect server of this home reachable{'; ' + note if note else ''}")
             return 1
         pid = f" (pid {info_or_none.pid})" if info_or_none.pid else ""
         print(f"Prefect server reachable at {info_or_none.api_url}{pid}")

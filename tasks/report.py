@@ -1,189 +1,166 @@
-"""Stage `report`: one self-contained HTML file (figures inlined) that a quality engineer can sign.
+"""Stage `report`: the inspection report a quality engineer signs, and its Prefect artifacts.
 
-Reads: `points3d` (from `points` or `adjust`), the `flatness` stage tables, and the keys of every
-upstream stage (the lineage). Writes: `report.html`, `figures/*.png`, `report.json` (the figures'
-numbers). The report states the exact minimum zone as the result, and LSQ and DE-PSO beside it
-with their gaps, so nobody mistakes a heuristic's figure for the measurement.
+Reads: `points3d` (from `points` or `adjust`), the `flatness` stage, and whatever else the run
+has: the adjust stage's residuals, rejected observations, scale bars and QA gates, a `compare`
+stage, the acquire stage's simulated truth (for the labelled simulation check only), and the
+manifests of every upstream stage (the lineage). Missing tables are named on the page.
+Writes: `report.html` (self-contained), `figures/*.png` (the same images), `report.json` (the
+verdict and the numbers behind it).
+
+The run id is part of the stage's parameters: the page names its run, so two runs never share
+one report directory (a shared one would name only the first).
 """
 
 from __future__ import annotations
 
-import base64
-import html
-import io
-import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 from prefect import task
 
-from tasks.flatness import points_input
-from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
+from ivmp_core.params import Params
+from tasks import report_figures as rf
+from tasks.report_content import ReportContent, collect
+from tasks.report_html import render_page
+from tasks.schemas import FLATNESS_SUMMARY
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import ReportParams
-from tasks.store import StageRef, StageWriter, Store
+from tasks.store import StageRef, StageWriter, Store, code_version
 
-SPEC = StageSpec("report", 1)
-
-
-def _png(fig: Any) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    return buf.getvalue()
+SPEC = StageSpec("report", 2)
 
 
-def _figures(
-    points: pd.DataFrame, dev: pd.DataFrame, conv: pd.DataFrame, exact_mm: float, dpi: int
-) -> dict[str, bytes]:
-    import matplotlib
+class ReportStageParams(Params):
+    """What the report stage is keyed by: the `[report]` config and the run it reports on."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    report: ReportParams = ReportParams()
+    run_id: str | None = None
 
-    figs: dict[str, bytes] = {}
-    fig, ax = plt.subplots(figsize=(9, 3.6), dpi=dpi)
-    lim = float(np.nanmax(np.abs(dev["dev_mm"]))) or 1.0
-    sc = ax.scatter(
-        points["x_mm"],
-        points["y_mm"],
-        c=dev["dev_mm"],
-        cmap="coolwarm",
-        vmin=-lim,
-        vmax=lim,
-        s=18,
-        edgecolors="none",
-    )
-    contact = dev["is_contact"].to_numpy()
-    ax.scatter(
-        points["x_mm"][contact],
-        points["y_mm"][contact],
-        facecolors="none",
-        edgecolors="k",
-        s=60,
-        linewidths=1.0,
-        label="minimum-zone contact points",
-    )
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [mm]")
-    ax.set_ylabel("y [mm]")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.colorbar(sc, ax=ax, label="deviation from minimum-zone mid plane [mm]")
-    figs["deviation_map"] = _png(fig)
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=dpi)
-    ax.hist(dev["dev_mm"], bins=30, color="#4477aa")
-    ax.set_xlabel("deviation [mm]")
-    ax.set_ylabel("points")
-    figs["deviation_histogram"] = _png(fig)
-    plt.close(fig)
+def stage_params(config: Any, source: Mapping[str, Any]) -> ReportStageParams:
+    """The Step parameter function: `config.report` plus the run id the flow puts in `source`."""
+    return ReportStageParams(report=config.report, run_id=source.get("run_id"))
 
-    if len(conv):
-        fig, ax = plt.subplots(figsize=(5, 3.2), dpi=dpi)
-        gap = np.maximum(conv["gap_to_exact_mm"].to_numpy(), 1e-16)
-        ax.semilogy(conv["generation"], gap)
-        ax.set_xlabel("generation")
-        ax.set_ylabel("DE-PSO best minus exact [mm]")
-        ax.set_title(f"exact minimum zone {exact_mm:.6f} mm", fontsize=9)
-        figs["de_pso_convergence"] = _png(fig)
-        plt.close(fig)
+
+def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
+    """Every figure whose data exists, by name (the name is the file stem and the HTML id)."""
+    s = c.summary
+    normal = np.asarray(s["normal"], dtype=float)
+    figs = {
+        "deviation_map": rf.deviation_map(
+            c.points, c.deviations, normal, s["contact_upper"], s["contact_lower"], dpi
+        ),
+        "deviation_histogram": rf.deviation_histogram(c.deviations, dpi),
+    }
+    if c.points[["sx_mm", "sy_mm", "sz_mm"]].notna().all(axis=None):
+        figs["sigma_along_panel"] = rf.sigma_along_panel(c.points, normal, dpi)
+    if "residuals" in c.adjust and len(c.adjust["residuals"]):
+        figs["residuals_per_image"] = rf.residuals_per_image(c.adjust["residuals"], dpi)
+        figs["residual_histogram"] = rf.residual_histogram(c.adjust["residuals"], dpi)
+    if len(c.adjust.get("scale_bars", [])):
+        figs["scale_bar_check"] = rf.scale_bar_check(c.adjust["scale_bars"], dpi)
+    if len(c.convergence):
+        figs["de_pso_convergence"] = rf.convergence(c.convergence, s["flatness_mm"], dpi)
+    if c.truth_errors is not None and len(c.truth_errors):
+        figs["truth_errors"] = rf.truth_errors(c.truth_errors, dpi)
     return figs
 
 
-def _table(df: pd.DataFrame) -> str:
-    return df.to_html(index=False, float_format=lambda v: f"{v:.6g}", border=0, classes="t")
-
-
-def render_html(
-    title: str,
-    summary: dict[str, Any],
-    table: pd.DataFrame,
-    lineage: dict[str, str],
-    figures: dict[str, bytes],
-    software: dict[str, Any],
-) -> str:
-    imgs = "".join(
-        f'<figure><img alt="{k}" src="data:image/png;base64,{base64.b64encode(v).decode()}">'
-        f"<figcaption>{k.replace('_', ' ')}</figcaption></figure>"
-        for k, v in figures.items()
-    )
-    gap = summary.get("de_pso_flatness_mm")
-    gap_txt = (
-        f"DE-PSO {gap:.6f} mm (gap {gap - summary['flatness_mm']:+.2e} mm)"
-        if gap is not None
-        else "DE-PSO not run"
-    )
-    lp = "agrees" if summary.get("lp_agrees", True) else "DISAGREES"
-    lineage_rows = "".join(
-        f"<tr><td>{html.escape(k)}</td><td><code>{html.escape(v)}</code></td></tr>"
-        for k, v in lineage.items()
-    )
-    return f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}}
-.result{{font-size:1.6em;margin:.3em 0}} table.t{{border-collapse:collapse}}
-table.t td,table.t th{{padding:2px 8px;border-bottom:1px solid #ddd;text-align:right}}
-figure{{display:inline-block;margin:.5em}} img{{max-width:100%}}</style></head><body>
-<h1>{html.escape(title)}</h1>
-<p class="result">Flatness (minimum zone, ISO 12781): <b>{summary["flatness_mm"]:.6f} mm</b>
-over {summary["n_points"]} points</p>
-<p>Least-squares peak-to-valley {summary["lsq_flatness_mm"]:.6f} mm; {gap_txt};
-LP cross-check {lp}. Deviations max {summary["max_dev_mm"]:+.6f} mm, min {summary["min_dev_mm"]:+.6f}
-mm, rms {summary["rms_mm"]:.6f} mm.</p>
-<h2>By method and scope</h2>{_table(table)}
-<h2>Figures</h2>{imgs}
-<h2>Lineage</h2><table class="t"><tr><th>stage</th><th>key</th></tr>{lineage_rows}</table>
-<p>Software: ivmp {html.escape(str(software.get("package")))}, git
-{html.escape(str(software.get("git_sha")))}{" (dirty)" if software.get("dirty") else ""}.</p>
-</body></html>"""
-
-
 def _compute(
-    writer: StageWriter, params: ReportParams, inputs: dict[str, StageRef], store: Store
+    writer: StageWriter, params: ReportStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
-    from tasks.store import code_version
-
-    flat = inputs["flatness"]
-    points = store.read_table(points_input(inputs), POINTS3D)
-    dev = store.read_table(flat, DEVIATIONS)
-    summary_table = store.read_table(flat, FLATNESS_SUMMARY)
-    conv = store.read_table(flat, CONVERGENCE)
-    summary = json.loads((Path(flat.dir) / "summary.json").read_text())
-    figures = _figures(points, dev, conv, summary["flatness_mm"], params.figure_dpi)
-    for name, data in figures.items():
+    p = params.report
+    content = collect(store, inputs, p.title, p.tolerance_mm, params.run_id)
+    figs = figures(content, p.figure_dpi)
+    for name, data in figs.items():
         writer.file(f"figures/{name}.png").write_bytes(data)
-    lineage = {name: ref.key for name, ref in sorted(inputs.items())}
-    page = render_html(params.title, summary, summary_table, lineage, figures, code_version())
-    writer.file("report.html").write_text(page)
-    writer.write_json("report.json", {"summary": summary, "lineage": lineage})
+    software = code_version()
+    writer.file("report.html").write_text(render_page(content, figs, software, p.max_table_rows))
+    assert content.verdict is not None
+    writer.write_json(
+        "report.json",
+        {
+            "run_id": params.run_id,
+            "verdict": vars(content.verdict),
+            "tolerance_mm": p.tolerance_mm,
+            "summary": content.summary,
+            "simulation_check": content.truth_check,
+            "missing": content.missing,
+            "figures": sorted(figs),
+            "lineage": {st["stage"]: st["key"] for st in content.lineage},
+            "software": software,
+        },
+    )
 
 
-def publish_artifact(result: StageResult) -> None:
-    """A Prefect markdown artifact with the result and where the report is (shown in the UI)."""
-    from prefect.artifacts import create_markdown_artifact
-
-    summary = json.loads((Path(result.ref.dir) / "report.json").read_text())["summary"]
-    de = summary.get("de_pso_flatness_mm")
+def _markdown(report: dict[str, Any], path: Path) -> str:
+    s, v = report["summary"], report["verdict"]
+    u = s.get("flatness_u_mm")
+    tol = report["tolerance_mm"]
     rows = [
-        ("flatness, minimum zone (mm)", f"{summary['flatness_mm']:.6f}"),
-        ("flatness, LSQ peak-to-valley (mm)", f"{summary['lsq_flatness_mm']:.6f}"),
-        ("flatness, DE-PSO (mm)", f"{de:.6f}" if de is not None else "not run"),
-        ("points", str(summary["n_points"])),
-        ("report", f"`{Path(result.ref.dir) / 'report.html'}`"),
+        ("verdict", f"**{v['headline']}**: {v['reason']}"),
+        (
+            "flatness, minimum zone",
+            f"{s['flatness_mm']:.4f} mm"
+            + (f" ± {2 * u:.4f} mm (U, k = 2)" if u is not None else " (no uncertainty)"),
+        ),
+        ("tolerance", "no tolerance given" if tol is None else f"{tol:.4f} mm"),
+        ("flatness, LSQ peak-to-valley", f"{s['lsq_flatness_mm']:.4f} mm"),
+        (
+            "flatness, DE-PSO",
+            "not run"
+            if s.get("de_pso_flatness_mm") is None
+            else f"{s['de_pso_flatness_mm']:.6f} mm (gap {s['de_pso_gap_mm']:+.1e} mm)",
+        ),
+        ("targets", str(s["n_points"])),
+        ("report", f"`{path}`"),
     ]
-    table = "\n".join(f"| {k} | {v} |" for k, v in rows)
+    if (sim := report.get("simulation_check")) and sim.get("flatness_error_mm") is not None:
+        rows.append(("simulation: measured - true flatness", f"{sim['flatness_error_mm']:+.4f} mm"))
+    table = "\n".join(f"| {k} | {val} |" for k, val in rows)
+    return f"## {v['headline']}: panel flatness\n\n| | |\n|---|---|\n{table}\n"
+
+
+def publish_artifacts(store: Store, result: StageResult, flatness: StageRef) -> None:
+    """Prefect artifacts of the run: a markdown summary, the flatness table, a link to the page."""
+    import json
+
+    from prefect.artifacts import (
+        create_link_artifact,
+        create_markdown_artifact,
+        create_table_artifact,
+    )
+
+    stage_dir = Path(result.ref.dir)
+    report = json.loads((stage_dir / "report.json").read_text())
+    path = stage_dir / "report.html"
     create_markdown_artifact(
-        key="ivmp-report",
-        markdown=f"| | |\n|---|---|\n{table}\n",
-        description="IVMP flatness report",
+        key="ivmp-report", markdown=_markdown(report, path), description="IVMP inspection summary"
+    )
+    flat = store.read_table(flatness, FLATNESS_SUMMARY)
+    rows = [
+        {str(k): (None if isinstance(v, float) and v != v else v) for k, v in r.items()}
+        for r in flat[["scope", "method", "flatness_mm", "gap_to_exact_mm", "n_points"]].to_dict(
+            orient="records"
+        )
+    ]
+    create_table_artifact(
+        key="ivmp-flatness", table=rows, description="Flatness by scope and method (mm)"
+    )
+    create_link_artifact(
+        key="ivmp-report-link",
+        link=path.as_uri(),
+        link_text=f"inspection report ({report['verdict']['headline']})",
+        description="The self-contained HTML report of this run (open on the store's machine)",
     )
 
 
 @task(**stage_task_options(SPEC))
 def report_task(
-    store_root: str, params: ReportParams, inputs: dict[str, StageRef], refresh: bool = False
+    store_root: str, params: ReportStageParams, inputs: dict[str, StageRef], refresh: bool = False
 ) -> StageResult:
     result = run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
-    publish_artifact(result)
+    publish_artifacts(Store(store_root), result, inputs["flatness"])
     return result

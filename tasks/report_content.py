@@ -1,0 +1,281 @@
+"""What the report says, gathered from the store: the verdict, the tables that exist, the lineage.
+
+Every section of the report is optional except the flatness: a run imported from a points file
+has no adjustment, a run without a comparison has no repeatability table. `collect` reads what
+the run's stages hold and records, for each missing section, one line saying why it is missing;
+the page shows that line instead of an empty section. Truth (simulated runs only) is read from
+the acquire stage's `truth_targets.parquet` and used by the labelled simulation check alone.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
+from tasks import schemas
+from tasks.flatness import points_input
+from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D, TRUTH_TARGETS
+from tasks.store import StageRef, Store
+
+# Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).
+ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The decision on the panel: `status` is pass | fail | inconclusive | no-tolerance |
+    no-uncertainty | not-valid; `headline` the word shown; `reason` one sentence."""
+
+    status: str
+    headline: str
+    reason: str
+
+
+@dataclass
+class ReportContent:
+    title: str
+    run_id: str | None
+    tolerance_mm: float | None
+    summary: dict[str, Any]
+    points: pd.DataFrame
+    deviations: pd.DataFrame
+    flatness_table: pd.DataFrame
+    convergence: pd.DataFrame
+    adjust: dict[str, pd.DataFrame] = field(default_factory=dict)
+    adjust_summary: dict[str, Any] | None = None
+    compare: dict[str, pd.DataFrame] = field(default_factory=dict)
+    compare_summary: dict[str, Any] | None = None
+    truth_errors: pd.DataFrame | None = None
+    truth_check: dict[str, Any] | None = None
+    lineage: list[dict[str, Any]] = field(default_factory=list)
+    missing: dict[str, str] = field(default_factory=dict)
+    verdict: Verdict | None = None
+
+
+def decide(
+    flatness_mm: float,
+    tolerance_mm: float | None,
+    u_mm: float | None,
+    ci95_mm: tuple[float, float] | None,
+    failed_gates: list[str],
+) -> Verdict:
+    """Conformance decision on the flatness (ISO 14253-1: the uncertainty counts against the
+    party that claims conformance, so PASS needs the whole 95 % interval inside the tolerance
+    and FAIL the whole interval outside it)."""
+    if failed_gates:
+        return Verdict(
+            "not-valid",
+            "NOT VALID",
+            f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement result.",
+        )
+    if tolerance_mm is None:
+        return Verdict(
+            "no-tolerance",
+            "NO TOLERANCE GIVEN",
+            "set report.tolerance_mm in the run's config to get a pass/fail decision.",
+        )
+    if ci95_mm is None and u_mm is not None:
+        ci95_mm = (flatness_mm - 2.0 * u_mm, flatness_mm + 2.0 * u_mm)
+    if ci95_mm is None:
+        side = "below" if flatness_mm <= tolerance_mm else "above"
+        return Verdict(
+            "no-uncertainty",
+            "NO DECISION",
+            f"flatness {flatness_mm:.4f} mm is {side} the tolerance {tolerance_mm:.4f} mm, but"
+            " its uncertainty was not evaluated (no covariance or sigmas), so conformance is"
+            " not proven either way.",
+        )
+    lo, hi = ci95_mm
+    if hi <= tolerance_mm:
+        return Verdict(
+            "pass",
+            "PASS",
+            f"the whole 95 % interval [{lo:.4f}, {hi:.4f}] mm is within the tolerance"
+            f" {tolerance_mm:.4f} mm.",
+        )
+    if lo > tolerance_mm:
+        return Verdict(
+            "fail",
+            "FAIL",
+            f"the whole 95 % interval [{lo:.4f}, {hi:.4f}] mm exceeds the tolerance"
+            f" {tolerance_mm:.4f} mm.",
+        )
+    return Verdict(
+        "inconclusive",
+        "INCONCLUSIVE",
+        f"the tolerance {tolerance_mm:.4f} mm lies inside the 95 % interval"
+        f" [{lo:.4f}, {hi:.4f}] mm: neither conformance nor non-conformance is proven.",
+    )
+
+
+def _schema(name: str) -> schemas.TableSchema | None:
+    for obj in vars(schemas).values():
+        if isinstance(obj, schemas.TableSchema) and obj.name == name:
+            return obj
+    return None
+
+
+def _optional_table(store: Store, ref: StageRef, name: str) -> pd.DataFrame | str:
+    """The stage's table `name`, or a one-line reason it cannot be shown."""
+    schema = _schema(name)
+    if not (Path(ref.dir) / f"{name}.parquet").is_file():
+        return f"the {ref.stage} stage wrote no {name}.parquet"
+    if schema is None:
+        return f"{name}.parquet has no declared schema in tasks/schemas.py"
+    return store.read_table(ref, schema)
+
+
+def _optional_json(ref: StageRef, name: str) -> dict[str, Any] | None:
+    path = Path(ref.dir) / name
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def lineage(store: Store, inputs: dict[str, StageRef]) -> list[dict[str, Any]]:
+    """Every upstream stage (walked through the manifests' input keys), upstream first."""
+    seen: dict[tuple[str, str], dict[str, Any]] = {}
+
+    def visit(stage: str, key: str) -> None:
+        if (stage, key) in seen:
+            return
+        ref = StageRef(stage, key, str(store.stage_dir(stage, key)))
+        manifest = store.read_manifest(ref)
+        for up_stage, up_key in sorted(manifest.get("inputs", {}).items()):
+            visit(up_stage, up_key)
+        code = manifest.get("code_version") or {}
+        seen[(stage, key)] = {
+            "stage": stage,
+            "key": key,
+            "stage_version": manifest.get("stage_version"),
+            "schemas": manifest.get("schemas") or {},
+            "git_sha": code.get("git_sha"),
+            "dirty": code.get("dirty"),
+            "package": code.get("package"),
+            "finished_utc": (manifest.get("timings") or {}).get("finished_utc"),
+            "parameters": manifest.get("parameters") or {},
+        }
+
+    for name, ref in sorted(inputs.items()):
+        visit(name, ref.key)
+    return list(seen.values())
+
+
+def _rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """src (n, 3) moved onto dst by the least-squares rotation + translation (Kabsch)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return (src - cs) @ rot.T + cd
+
+
+def simulation_check(
+    points: pd.DataFrame, truth: pd.DataFrame, summary: dict[str, Any]
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Errors of the measured points against simulated truth, by target ID.
+
+    Coordinates are compared after a best-fit rigid transform (the adjustment's datum is its
+    own); the flatness needs none (it is invariant to the datum). `normalised_rms` is the RMS
+    of error / reported sigma per axis: near 1 when the reported sigmas are honest.
+    """
+    merged = points.merge(truth, on="target_id", suffixes=("", "_true"))
+    meas = merged[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
+    true = merged[["x_mm_true", "y_mm_true", "z_mm_true"]].to_numpy(dtype=float)
+    d = _rigid_fit(meas, true) - true if len(merged) >= 3 else np.full_like(meas, np.nan)
+    errors = pd.DataFrame(
+        {"target_id": merged["target_id"], "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]}
+    )
+    sig = merged[["sx_mm", "sy_mm", "sz_mm"]].to_numpy(dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        norm = np.sqrt(np.nanmean(np.square(d / sig), axis=0)) if np.isfinite(sig).any() else None
+    true_flat = (
+        evaluate_flatness(true, FlatnessParams(method="exact")).flatness_mm
+        if len(merged) >= 4
+        else None
+    )
+    ci = summary.get("flatness_ci95_mm")
+    check = {
+        "n_truth": len(truth),
+        "n_matched": len(merged),
+        "n_unmatched_measured": int(len(points) - len(merged)),
+        "rmse_mm": [float(v) for v in np.sqrt(np.mean(np.square(d), axis=0))],
+        "max_abs_mm": [float(v) for v in np.max(np.abs(d), axis=0)] if len(d) else None,
+        "normalised_rms": None if norm is None else [float(v) for v in norm],
+        "true_flatness_mm": true_flat,
+        "flatness_error_mm": None if true_flat is None else summary["flatness_mm"] - true_flat,
+        "ci95_covers_truth": None
+        if ci is None or true_flat is None
+        else bool(ci[0] <= true_flat <= ci[1]),
+    }
+    return errors, check
+
+
+def collect(
+    store: Store,
+    inputs: dict[str, StageRef],
+    title: str,
+    tolerance_mm: float | None,
+    run_id: str | None,
+) -> ReportContent:
+    flat = inputs["flatness"]
+    points = store.read_table(points_input(inputs), POINTS3D)
+    summary = json.loads((Path(flat.dir) / "summary.json").read_text())
+    content = ReportContent(
+        title=title,
+        run_id=run_id,
+        tolerance_mm=tolerance_mm,
+        summary=summary,
+        points=points,
+        deviations=store.read_table(flat, DEVIATIONS),
+        flatness_table=store.read_table(flat, FLATNESS_SUMMARY),
+        convergence=store.read_table(flat, CONVERGENCE),
+    )
+    if "adjust" in inputs:
+        for name in ADJUST_TABLES:
+            table = _optional_table(store, inputs["adjust"], name)
+            if isinstance(table, str):
+                content.missing[name] = table
+            else:
+                content.adjust[name] = table
+        content.adjust_summary = _optional_json(inputs["adjust"], "adjust_summary.json")
+    else:
+        why = "the points were imported, not adjusted from images (no adjust stage in this run)"
+        content.missing.update(dict.fromkeys(ADJUST_TABLES, why))
+    if "compare" in inputs:
+        ref = inputs["compare"]
+        for path in sorted(Path(ref.dir).glob("*.parquet")):
+            table = _optional_table(store, ref, path.stem)
+            if not isinstance(table, str):
+                content.compare[path.stem] = table
+        content.compare_summary = _optional_json(ref, "summary.json")
+    else:
+        content.missing["compare"] = (
+            "no comparison was run into this report (ivmp compare: repeatability across runs,"
+            " or against a reference instrument)"
+        )
+    acquire = inputs.get("acquire")
+    if acquire is not None and (Path(acquire.dir) / "truth_targets.parquet").is_file():
+        truth = store.read_table(acquire, TRUTH_TARGETS)
+        content.truth_errors, content.truth_check = simulation_check(points, truth, summary)
+    content.lineage = lineage(store, inputs)
+    failed: list[str] = []
+    if "qa" in content.adjust:  # the adjustment's gates include its scale-bar check
+        qa = content.adjust["qa"]
+        failed = [str(g) for g in qa.loc[~qa["passed"].astype(bool), "gate"]]
+    elif "scale_bars" in content.adjust:
+        bars = content.adjust["scale_bars"]
+        failed = [f"scale bar {b}" for b in bars.loc[~bars["passed"].astype(bool), "bar_id"]]
+    ci = summary.get("flatness_ci95_mm")
+    content.verdict = decide(
+        summary["flatness_mm"],
+        tolerance_mm,
+        summary.get("flatness_u_mm"),
+        None if ci is None else (float(ci[0]), float(ci[1])),
+        failed,
+    )
+    return content
