@@ -35,7 +35,7 @@ def nightly_command(args: argparse.Namespace) -> int:
     from flows.nightly_flow import nightly_flow
 
     if args.action == "run-now":
-        state: Any = nightly_flow(**params, return_state=True)  # a State (sync flow)
+        state: Any = nightly_flow(**params, quiet=args.json, return_state=True)  # a State
         rows = state.result(raise_on_failure=False)
         if args.json:
             _print_json({"state": state.name, "runs": rows})

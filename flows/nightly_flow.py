@@ -6,6 +6,7 @@ Imported only after `use_server` has pointed Prefect at the server.
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any
 
 from prefect import flow
@@ -15,6 +16,7 @@ from prefect.states import Completed, Failed
 from flows.commands import rerun_run
 from flows.config import build
 from flows.nightly_config import FLOW_NAME, NightlyConfig, select_runs
+from flows.server import flow_run_link
 
 ARTIFACT_KEY = "ivmp-nightly"
 
@@ -38,8 +40,10 @@ def _markdown(config: NightlyConfig, rows: list[dict[str, Any]]) -> str:
 
 
 @flow(name=FLOW_NAME, log_prints=False)
-def nightly_flow(store_root: str, settings: dict[str, Any]) -> Any:
+def nightly_flow(store_root: str, settings: dict[str, Any], quiet: bool = False) -> Any:
     """Rerun every selected run; returns one row per run (a Failed state if any failed)."""
+    if not quiet:
+        print(f"Prefect flow run nightly: {flow_run_link()['url']}", file=sys.stderr, flush=True)
     os.environ["IVMP_STORE"] = store_root  # rerun_run and the store read it
     config = build(NightlyConfig, settings, "nightly flow parameters")
     rows: list[dict[str, Any]] = []

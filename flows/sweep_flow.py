@@ -11,6 +11,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from flows.pipeline import new_run_record, pipeline_steps
 from flows.run_config import config_model
+from flows.server import flow_run_link
 from tasks import sweep as sweep_stage
 from tasks.stage import StageResult, key_for
 from tasks.store import Store, StoreError
@@ -21,6 +22,9 @@ def _sweep_flow(
     store_root: str, run_id: str, record: dict[str, Any], quiet: bool
 ) -> dict[str, Any]:
     store = Store(store_root)
+    record["prefect_flow_run"] = flow_run_link()
+    if not quiet:
+        print(f"Prefect flow run {run_id}: {record['prefect_flow_run']['url']}", file=sys.stderr)
     steps = pipeline_steps(record["pipeline"])
     sweep_step = steps[-1]
     parent = store.read_run(record["parent_run"])
