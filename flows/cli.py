@@ -116,10 +116,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("images", nargs="+", metavar="IMAGE")
     p.add_argument("--code-bits", type=int, choices=[12, 14], default=14)
     p.add_argument(
-        "--to-grey",
-        action="store_true",
-        help="convert colour images to grey (luma) instead of rejecting them",
+        "--channel",
+        choices=["luma", "green", "red", "blue"],
+        default="luma",
+        help="how a colour image becomes grey: luma = ITU-R BT.601 0.299 R + 0.587 G + "
+        "0.114 B (OpenCV's weights; default), or one colour channel",
     )
+    # Colour is converted by default now; the old opt-in is accepted and changes nothing.
+    p.add_argument("--to-grey", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("calibrate", help="binocular calibration from board images")

@@ -383,19 +383,17 @@ def extract_command(args: argparse.Namespace) -> int:
     import time
 
     from ivmp_core.errors import InputError
-    from ivmp_core.targets.detection import ExtractionParams, detect_targets
-    from tasks.image_files import read_image, to_grey
+    from ivmp_core.targets.detection import Extraction, ExtractionParams, extract_targets
+    from tasks.image_files import read_image
 
-    params = ExtractionParams(code_bits=args.code_bits)
+    params = ExtractionParams(code_bits=args.code_bits, channel=args.channel)
     results, failed = [], 0
     for path in args.images:
         t0 = time.perf_counter()
+        found: Extraction | None = None
         try:
-            image = read_image(path)
-            if args.to_grey and image.ndim == 3:
-                image = to_grey(image)
-            targets = detect_targets(image, params)
-            error = None
+            found = extract_targets(read_image(path), params)
+            targets, error = found.targets, None
         except InputError as exc:
             targets, error = None, str(exc)
             failed += 1
@@ -417,6 +415,9 @@ def extract_command(args: argparse.Namespace) -> int:
                 "targets": rows,
                 "n_targets": len(rows),
                 "n_coded": sum(r["code_id"] is not None for r in rows),
+                "grey_conversion": found.grey_conversion if found else None,
+                "n_too_large": found.n_too_large if found else None,
+                "rejected": found.rejected if found else None,
                 "error": error,
                 "seconds": round(time.perf_counter() - t0, 4),
             }

@@ -286,6 +286,9 @@ def use_server(progress: bool = True) -> ServerInfo:
     Must run before Prefect is imported: Prefect reads its settings from the environment.
     """
     info = start(progress=progress)
+    # Prefect creates its home without parents and only warns when it cannot (a fresh
+    # checkout with an external or already running server has no .ivmp yet).
+    prefect_home().mkdir(parents=True, exist_ok=True)
     os.environ.update(client_env())
     os.environ["PREFECT_API_URL"] = info.api_url
     return info

@@ -32,6 +32,9 @@ class Candidate:
     v_px: float
     area_px: float
     polarity: str
+    min_blob_px: float = 0.0
+    """Smallest bounding-box side of a full-resolution blob measured for this candidate: a
+    coarser pass's blob (a plate, a large dot) holds smaller targets a finer pass measured."""
 
     @property
     def size_px(self) -> int:
@@ -93,7 +96,8 @@ def find_candidates(
     polarities: tuple[str, ...],
     min_area_px: float,
     max_size_px: float,
-) -> list[Candidate]:
+    min_size_px: float = 0.0,
+) -> tuple[list[Candidate], int]:
     """Blobs of ``image`` (H, W) whose mean differs from the local mean by > ``threshold``.
 
     Args:
@@ -102,6 +106,11 @@ def find_candidates(
         threshold: grey levels (full-resolution units).
         polarities: any of ``"light"``, ``"dark"``.
         min_area_px, max_size_px: blob area / bounding-box side limits at full resolution.
+        min_size_px: smallest bounding-box side (a coarser pass skips what a finer one saw).
+
+    Returns:
+        The candidates, and how many blobs were larger than ``max_size_px`` (each searched
+        for targets against its own level, see `_components`, but not a candidate itself).
     """
     h, w = image.shape
     work = image if image.dtype in (np.uint8, np.uint16, np.float32) else image.astype(np.float32)
@@ -117,6 +126,7 @@ def find_candidates(
     h2, w2 = small.shape[0] // pool, small.shape[1] // pool
     levels = cv2.resize(small, (w2, h2), interpolation=cv2.INTER_AREA) if pool > 1 else small
     out: list[Candidate] = []
+    oversize = [0]
     for polarity in polarities:
         # Saturating subtraction in the image's own dtype: a float copy of a 7 Mpx
         # working image costs more than the rest of the candidate search.
@@ -138,11 +148,11 @@ def find_candidates(
             threshold,
             scale * pool,
             polarity,
-            min_area_px,
-            max_size_px,
+            (min_area_px, min_size_px, max_size_px),
             (w, h),
+            oversize,
         )
-    return out
+    return out, oversize[0]
 
 
 def _components(
@@ -152,11 +162,14 @@ def _components(
     threshold: float,
     scale: int,
     polarity: str,
-    min_area_px: float,
-    max_size_px: float,
+    limits: tuple[float, float, float],
     full_size: tuple[int, int],
+    oversize: list[int],
     depth: int = 0,
 ) -> list[Candidate]:
+    """Candidates of one mask; ``limits`` = (min area px, min size px, max size px);
+    ``oversize[0]`` counts the blobs above the max size."""
+    min_area_px, min_size_px, max_size_px = limits
     w, h = full_size
     n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
     out: list[Candidate] = []
@@ -164,10 +177,11 @@ def _components(
         x, y, bw, bh, area_blocks = (int(v) for v in stats[i])
         area = area_blocks * float(scale * scale)
         size = max(bw, bh) * scale
-        if area < min_area_px:
+        if area < min_area_px or size < min_size_px:
             continue
         if size > max_size_px:
             if depth == 0:
+                oversize[0] += 1
                 # A whole region off the background level (a grey card on white paper, the
                 # dark half of a sheet): look for targets against the region's own level.
                 region = labels[y : y + bh, x : x + bw] == i
@@ -181,9 +195,9 @@ def _components(
                     threshold,
                     scale,
                     polarity,
-                    min_area_px,
-                    max_size_px,
+                    limits,
                     full_size,
+                    oversize,
                     depth + 1,
                 ):
                     out.append(

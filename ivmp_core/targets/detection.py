@@ -27,17 +27,19 @@ difference to the projected circle centre.
 from __future__ import annotations
 
 import math
+from collections import Counter
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from ivmp_core.targets.candidates import estimate_noise_sigma, find_candidates
+from ivmp_core.targets.candidates import Candidate, estimate_noise_sigma, find_candidates
 from ivmp_core.targets.codes import CodeRingGeometry
 from ivmp_core.targets.ellipse_fit import Ellipse
 from ivmp_core.targets.extraction_params import ExtractionParams
-from ivmp_core.targets.grey_image import validate_grey_image
+from ivmp_core.targets.grey_image import grey_for_extraction
 from ivmp_core.targets.measurement import (
     MeasureContext,
     MeasuredTarget,
@@ -45,7 +47,14 @@ from ivmp_core.targets.measurement import (
     measure_candidate,
 )
 
-__all__ = ["COLUMNS", "ExtractionParams", "detect_targets", "empty_targets_table"]
+__all__ = [
+    "COLUMNS",
+    "Extraction",
+    "ExtractionParams",
+    "detect_targets",
+    "empty_targets_table",
+    "extract_targets",
+]
 
 COLUMNS: dict[str, str] = {
     "u_px": "float64",
@@ -154,13 +163,33 @@ def _table(targets: list[MeasuredTarget]) -> pd.DataFrame:
     return df.sort_values(["v_px", "u_px"], ignore_index=True)
 
 
-def detect_targets(image: np.ndarray, params: ExtractionParams | None = None) -> pd.DataFrame:
-    """Find circular targets in a grey image and measure their centres.
+@dataclass(frozen=True)
+class Extraction:
+    """What `extract_targets` did with one image."""
 
-    Args:
-        image: (H, W) grey image, uint8 / uint16 / float32 / float64 (see
-            `ivmp_core.targets.grey_image.validate_grey_image`; colour raises InputError).
-        params: settings; defaults when None.
+    targets: pd.DataFrame
+    """One row per target, columns `COLUMNS` (see `detect_targets`)."""
+    grey_conversion: str
+    """How the image became grey (`ivmp_core.targets.grey_image.grey_for_extraction`)."""
+    n_too_large: int
+    """Blobs and fitted dots rejected by `ExtractionParams.max_diameter_px` (0 without a cap)."""
+    rejected: dict[str, int]
+    """Measured blobs rejected, by reason (``"too large"``, ``"incomplete edge"``, ...)."""
+
+
+def _search_passes(params: ExtractionParams, shape: tuple[int, ...]) -> list[float]:
+    """Largest dot diameter (px) of each candidate pass: the first at search_diameter_px
+    (or the cap), each next one twice the last, up to the cap or the frame's shorter side."""
+    limit = min(params.max_diameter_px or math.inf, float(min(shape)))
+    sizes = [min(params.search_diameter_px, limit)]
+    while sizes[-1] < limit:
+        sizes.append(min(2 * sizes[-1], limit))
+    return sizes
+
+
+def detect_targets(image: np.ndarray, params: ExtractionParams | None = None) -> pd.DataFrame:
+    """Find circular targets in a grey (or colour, see ``params.channel``) image and measure
+    their centres: the ``targets`` of `extract_targets`.
 
     Returns:
         One row per target, columns `COLUMNS` (u_px, v_px = ellipse centre, px, centre of the
@@ -170,8 +199,20 @@ def detect_targets(image: np.ndarray, params: ExtractionParams | None = None) ->
         inlier fraction; ...; marginal = accepted on the clean-background test only, see
         `ExtractionParams.min_contrast_local_snr`). Zero rows when there is no target.
     """
+    return extract_targets(image, params).targets
+
+
+def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -> Extraction:
+    """Find circular targets in an image and measure their centres; say what was rejected.
+
+    Args:
+        image: (H, W) grey image, uint8 / uint16 / float32 / float64, or (H, W, 3|4) colour in
+            RGB(A) order, converted as ``params.channel`` says (see
+            `ivmp_core.targets.grey_image.grey_for_extraction`; bad input raises InputError).
+        params: settings; defaults when None.
+    """
     params = params or ExtractionParams()
-    img = validate_grey_image(image)
+    img, conversion = grey_for_extraction(image, params.channel)
     if img.dtype == np.float64:
         img = img.astype(np.float32)
     noise = estimate_noise_sigma(img)
@@ -183,25 +224,38 @@ def detect_targets(image: np.ndarray, params: ExtractionParams | None = None) ->
     min_clean = min(min_clean, min_contrast)
     scale = params.candidate_scale or int(min(4, max(1, params.min_diameter_px // 2)))
     polarities = ("light", "dark") if params.polarity == "both" else (params.polarity,)
-    window = int(max(1.5 * params.max_diameter_px, 31))
     min_area = math.pi / 4 * (0.7 * params.min_diameter_px) ** 2
-    candidates = find_candidates(
-        img,
-        scale=scale,
-        window_px=window,
-        # At the lowest accepted contrast: dim dots keep enough block-mean contrast, and a
-        # lower threshold only adds candidates (cost) on code-ring segments and texture.
-        threshold=min_clean,
-        polarities=polarities,
-        min_area_px=min_area,
-        max_size_px=params.max_diameter_px * 1.5 + 2 * scale,
-    )
+    candidates: list[Candidate] = []
+    n_oversize, min_size = 0, 0.0
+    for k, diameter in enumerate(_search_passes(params, img.shape)):
+        # Each further pass looks for the blobs the last one found too large, on blocks
+        # twice as coarse (the smallest of them still spans >= 8 blocks) and against a
+        # background window 1.5 x its largest dot, which the dots cannot dominate.
+        pass_scale = scale if k == 0 else max(scale, min(scale << k, int(min_size / 8)))
+        max_size = diameter * 1.5 + 2 * pass_scale
+        found, n_oversize = find_candidates(
+            img,
+            scale=pass_scale,
+            window_px=int(max(1.5 * diameter, 31)),
+            # At the lowest accepted contrast: dim dots keep enough block-mean contrast, and
+            # a lower threshold only adds candidates (cost) on code-ring segments and texture.
+            threshold=min_clean,
+            polarities=polarities,
+            min_area_px=min_area,
+            max_size_px=max_size,
+            min_size_px=min_size,
+        )
+        # Blobs of the full-resolution split below this pass's range are a finer pass's.
+        candidates += found if k == 0 else [replace(c, min_blob_px=min_size) for c in found]
+        min_size = 0.75 * max_size
+    capped = params.max_diameter_px is not None and params.max_diameter_px < min(img.shape)
     ctx = MeasureContext(img, params, noise, min_contrast, min_clean, full_scale, min_area)
     # Compact blobs (dots) first: once a coded target is decoded, candidates on its ring are
     # skipped unmeasured, which saves most of the work on code-ring segments.
     candidates.sort(key=lambda c: -c.area_px / max((c.u1 - c.u0) * (c.v1 - c.v0), 1))
     skip = np.zeros((img.shape[0] // _SKIP_CELL + 1, img.shape[1] // _SKIP_CELL + 1), np.uint8)
     targets: list[MeasuredTarget] = []
+    rejected: Counter[str] = Counter()
     seen: dict[str, list[tuple[float, ...]]] = {pol: [] for pol in polarities}
     for cand in candidates:
         if skip[int(cand.v_px) // _SKIP_CELL, int(cand.u_px) // _SKIP_CELL]:
@@ -211,6 +265,8 @@ def detect_targets(image: np.ndarray, params: ExtractionParams | None = None) ->
                 targets.append(t)
                 if t.ring.code_id is not None:
                     _mark_ring(skip, t.ellipse, params.ring.outer_radius_ratio + 0.5)
+            else:
+                rejected[t] += 1
     targets = _suppress(targets, params.ring)
     reach = params.ring.outer_radius_ratio + 0.5
     for pol, rows in seen.items():
@@ -220,7 +276,8 @@ def detect_targets(image: np.ndarray, params: ExtractionParams | None = None) ->
             tree = cKDTree(blobs[:, :2])
             drop = {id(t) for t in weak if marginal_near_blob(t, blobs, tree, reach)}
             targets = [t for t in targets if id(t) not in drop]
-    return _table(targets)
+    n_too_large = rejected["too large"] + (n_oversize if capped else 0)
+    return Extraction(_table(targets), conversion, n_too_large, dict(sorted(rejected.items())))
 
 
 _SKIP_CELL = 2

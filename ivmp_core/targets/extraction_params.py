@@ -9,6 +9,7 @@ from pydantic import Field
 from ivmp_core.params import Params
 from ivmp_core.targets.codes import CodeRingGeometry
 from ivmp_core.targets.ellipse_fit import EllipseFitParams
+from ivmp_core.targets.grey_image import Channel
 
 
 class ExtractionParams(Params):
@@ -18,11 +19,19 @@ class ExtractionParams(Params):
     polarity: Literal["light", "dark", "both"] = "both"
     code_bits: Literal[0, 12, 14] = 14
     """Ring code length to decode; 0 = do not read rings."""
+    channel: Channel = "luma"
+    """How a colour image becomes grey (`ivmp_core.targets.grey_image.Channel`); grey images
+    are used as they are."""
     min_diameter_px: float = Field(default=4.0, gt=2.0)
     """Smallest minor-axis diameter of a centre dot (fitted 0.8-1 x this: marginal)."""
-    max_diameter_px: float = Field(default=100.0, gt=4.0)
-    """Largest major-axis diameter of a centre dot; also sets the background window (1.5 x),
-    so keep it near the real size on sheets with regions of different grey levels."""
+    max_diameter_px: float | None = Field(default=None, gt=4.0, le=1e6)
+    """Size cap: largest major-axis diameter of a centre dot. None = any target that fits the
+    frame. Blobs and fitted dots above the cap are rejected and counted (``n_too_large``)."""
+    search_diameter_px: float = Field(default=100.0, gt=4.0, le=1e6)
+    """Largest dot of the first (finest) candidate search, whose background window is 1.5 x
+    this: small enough to follow regions of different grey levels on a sheet. Larger dots are
+    searched in further passes, each for dots twice as large on blocks twice as coarse, up to
+    the cap or the frame's shorter side."""
     max_axis_ratio: float = Field(default=3.0, ge=1.0)
     """Elongation limit: 3 allows 70 deg incidence; merged blobs and streaks exceed it."""
     min_contrast_snr: float = Field(default=6.0, gt=0)

@@ -1,16 +1,61 @@
-"""Validation of an already-decoded grey image before target extraction.
+"""The grey image target extraction works on: colour conversion and validation.
 
 Reading files is the caller's job (the extract task and CLI decode PNG/TIFF/JPEG); this module
-only checks the array it is given and says in one line what is wrong with it.
+converts a colour array (channel order RGB(A), as `tasks.image_files.read_image` returns it) to
+grey, checks the array it is given and says in one line what is wrong with it.
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
+import cv2
 import numpy as np
 
 from ivmp_core.errors import InputError
 
 SUPPORTED_DTYPES = (np.uint8, np.uint16, np.float32, np.float64)
+
+Channel = Literal["luma", "green", "red", "blue"]
+"""How a colour image becomes grey: luma = ITU-R BT.601 weights 0.299 R + 0.587 G + 0.114 B
+(OpenCV's ``cvtColor`` RGB2GRAY, rounded to the input dtype), or one colour channel as it is
+(retro-reflective targets under a ring flash are often sharpest in one channel)."""
+
+LUMA_WEIGHTS = (0.299, 0.587, 0.114)
+_CHANNEL_INDEX = {"red": 0, "green": 1, "blue": 2}
+
+
+def grey_for_extraction(image: object, channel: Channel = "luma") -> tuple[np.ndarray, str]:
+    """(2-D grey array, conversion applied) of a decoded image, validated as in
+    `validate_grey_image`.
+
+    The conversion is ``"none"`` for a grey image, ``"none (identical colour channels)"`` for
+    grey stored as RGB, ``"luma BT.601 (0.299 R + 0.587 G + 0.114 B)"`` or ``"<name> channel"``
+    for a colour image (RGB or RGBA; alpha is ignored).
+    """
+    if isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[2] in (3, 4):
+        if image.dtype.type not in SUPPORTED_DTYPES:
+            raise InputError(
+                f"unsupported image dtype {image.dtype}: expected uint8, uint16, float32 or float64"
+            )
+        colour = image[:, :, :3]
+        if image.size and not _identical_channels(colour):
+            if channel == "luma":
+                work = colour.astype(np.float32) if colour.dtype == np.float64 else colour
+                grey = cv2.cvtColor(np.ascontiguousarray(work), cv2.COLOR_RGB2GRAY)
+                r, g, b = LUMA_WEIGHTS
+                return validate_grey_image(grey), f"luma BT.601 ({r} R + {g} G + {b} B)"
+            plane = np.ascontiguousarray(colour[:, :, _CHANNEL_INDEX[channel]])
+            return validate_grey_image(plane), f"{channel} channel"
+        return validate_grey_image(image), "none (identical colour channels)"
+    return validate_grey_image(image), "none"
+
+
+def _identical_channels(colour: np.ndarray) -> bool:
+    return bool(
+        np.array_equal(colour[:, :, 0], colour[:, :, 1])
+        and np.array_equal(colour[:, :, 0], colour[:, :, 2])
+    )
 
 
 def validate_grey_image(image: object) -> np.ndarray:
@@ -38,13 +83,11 @@ def validate_grey_image(image: object) -> np.ndarray:
         image = image[:, :, 0]
     elif image.ndim == 3 and image.shape[2] in (3, 4):
         colour = image[:, :, :3]
-        if not (
-            np.array_equal(colour[:, :, 0], colour[:, :, 1])
-            and np.array_equal(colour[:, :, 0], colour[:, :, 2])
-        ):
+        if not _identical_channels(colour):
             raise InputError(
-                f"colour image ({image.shape[0]} x {image.shape[1]} x {image.shape[2]}): "
-                "target extraction needs a grey image; convert it (e.g. read it as greyscale)"
+                f"colour image ({image.shape[1]} x {image.shape[0]} px, {image.shape[2]} "
+                "channels): "
+                "expected grey here; use grey_for_extraction to convert it"
             )
         image = colour[:, :, 0]
     if image.ndim != 2:

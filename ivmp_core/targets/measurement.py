@@ -103,7 +103,12 @@ class _Blob:
 
 
 def _blobs(
-    patch: np.ndarray, polarity: str, min_area: float, faint: float, texture_ratio: float
+    patch: np.ndarray,
+    polarity: str,
+    min_area: float,
+    faint: float,
+    texture_ratio: float,
+    min_size: float = 0.0,
 ) -> list[_Blob] | None:
     """Blobs of the patch thresholded half-way between its background and its extreme.
 
@@ -141,6 +146,8 @@ def _blobs(
         x, y, bw, bh, area = (int(v) for v in stats[i])
         if area < min_area or x == 0 or y == 0 or x + bw == pw or y + bh == ph:
             continue
+        if max(bw, bh) < min_size:
+            continue
         blobs.append(
             _Blob(labels == i, float(centroids[i, 0]), float(centroids[i, 1]), (x, y, bw, bh))
         )
@@ -175,7 +182,12 @@ def measure_candidate(
     # clean-background test later asks (that test's spread, nearer the dot and with the dot's
     # blur modelled out, comes out lower).
     all_blobs = _blobs(
-        patch, cand.polarity, ctx.min_area, ctx.min_contrast, 0.6 * p.min_contrast_local_snr
+        patch,
+        cand.polarity,
+        ctx.min_area,
+        ctx.min_contrast,
+        0.6 * p.min_contrast_local_snr,
+        cand.min_blob_px,
     )
     if all_blobs is None:
         return ["weak on a textured background"]
@@ -222,8 +234,9 @@ def _measure_blob(
         return "fit failed"
     e = fit.ellipse
     a, b = e.semi_major_px, e.semi_minor_px
-    too_small = 2 * b < _FIT_MINOR_SHRINK * p.min_diameter_px
-    if too_small or 2 * a > p.max_diameter_px or a > p.max_axis_ratio * b:
+    if p.max_diameter_px is not None and 2 * a > p.max_diameter_px:
+        return "too large"
+    if 2 * b < _FIT_MINOR_SHRINK * p.min_diameter_px or a > p.max_axis_ratio * b:
         return "size or elongation"
     if fit.coverage < p.min_coverage or fit.inlier_fraction < p.min_inlier_fraction:
         return "incomplete edge"

@@ -125,5 +125,4 @@ def test_extract_cli_real_coded_sheet(tmp_path: Path) -> None:
     )
     assert all({"u_px", "v_px", "code_id", "sigma_px"} <= set(t) for t in res[0]["targets"])
     assert res[1]["error"] and res[1]["targets"] == [] and "not a readable image" in out.stderr
-    colour = ivmp("extract", str(sheet), "--json")
-    assert colour.returncode == 2 and "colour image" in colour.stderr
+    # Colour is converted (luma) by default now: tests/flows/test_extract_cli.py.

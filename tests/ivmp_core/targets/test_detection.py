@@ -17,8 +17,14 @@ from scipy.spatial import cKDTree
 from target_scenes import SceneTarget, panel_targets, paper_texture, render_scene
 
 from ivmp_core.errors import InputError
-from ivmp_core.targets.detection import COLUMNS, ExtractionParams, detect_targets
-from ivmp_core.targets.grey_image import validate_grey_image
+from ivmp_core.targets.detection import (
+    COLUMNS,
+    ExtractionParams,
+    detect_targets,
+    extract_targets,
+)
+from ivmp_core.targets.grey_image import grey_for_extraction, validate_grey_image
+from tasks.image_files import read_image
 
 DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"real data not found at {DATA}")
@@ -173,13 +179,11 @@ def test_no_targets_gives_an_empty_table():
 
 
 def test_bad_input_raises_input_error():
-    colour = np.zeros((50, 60, 3), np.uint8)
-    colour[..., 2] = 255
     for bad in (
         None,
         [[1, 2]],
         np.zeros((0, 10), np.uint8),
-        colour,
+        np.zeros((50, 60, 3), np.int32),
         np.zeros((50, 50), np.int32),
         np.zeros((5, 5), np.uint8),
         np.full((20, 20), np.nan, np.float32),
@@ -188,12 +192,46 @@ def test_bad_input_raises_input_error():
             detect_targets(bad)  # type: ignore[arg-type]
     grey_as_rgb = np.repeat(np.arange(400, dtype=np.uint8).reshape(20, 20)[..., None], 3, axis=2)
     assert validate_grey_image(grey_as_rgb).shape == (20, 20)
+    assert grey_for_extraction(grey_as_rgb)[1] == "none (identical colour channels)"
+
+
+def test_colour_images_become_grey_by_luma_or_one_channel():
+    rgb = np.zeros((10, 12, 3), np.uint8)
+    rgb[..., 0], rgb[..., 1], rgb[..., 2] = 200, 100, 50
+    grey, how = grey_for_extraction(rgb)
+    assert how == "luma BT.601 (0.299 R + 0.587 G + 0.114 B)"
+    assert grey.shape == (10, 12) and (grey == round(0.299 * 200 + 0.587 * 100 + 0.114 * 50)).all()
+    rgba16 = np.concatenate([rgb.astype(np.uint16) * 257, np.zeros((10, 12, 1), np.uint16)], 2)
+    grey16, _ = grey_for_extraction(rgba16)
+    assert (
+        grey16.dtype == np.uint16
+        and abs(int(grey16[0, 0]) - 0.299 * 51400 - 0.587 * 25700 - 0.114 * 12850) <= 1
+    )
+    for channel, value in (("red", 200), ("green", 100), ("blue", 50)):
+        plane, how = grey_for_extraction(rgb, channel)
+        assert how == f"{channel} channel" and (plane == value).all()
+
+    # Targets only in the green channel: that channel gives exactly the grey result, luma the
+    # same targets at 0.587 x the contrast, the flat red channel none.
+    img, truth = render_scene(400, 300, [_facing(0.0, 0.0, 6.0)])
+    scene = np.stack([np.full_like(img, 90), img, np.full_like(img, 30)], axis=2)
+    grey_result = detect_targets(img)
+    green = extract_targets(scene, ExtractionParams(channel="green"))
+    pd.testing.assert_frame_equal(green.targets, grey_result)
+    assert green.grey_conversion == "green channel" and len(grey_result) == 1
+    luma = extract_targets(scene)
+    assert luma.grey_conversion.startswith("luma") and len(luma.targets) == 1
+    assert abs(luma.targets.u_px[0] - grey_result.u_px[0]) < 0.02
+    assert abs(luma.targets.contrast[0] / grey_result.contrast[0] - 0.587) < 0.02
+    assert len(detect_targets(scene, ExtractionParams(channel="red"))) == 0
 
 
 @needs_data
 def test_tu_dresden_sheet_decodes_every_id():
-    img = cv2.imread(str(DATA / "coded_targets_tu_dresden" / "in.jpg"), cv2.IMREAD_GRAYSCALE)
-    df = detect_targets(img, ExtractionParams(code_bits=14))
+    # The colour JPEG as it is, default settings (luma, 14-bit codes).
+    found = extract_targets(read_image(DATA / "coded_targets_tu_dresden" / "in.jpg"))
+    assert found.grey_conversion.startswith("luma") and found.n_too_large == 0
+    df = found.targets
     ids = set(df.code_id.dropna().astype(int))
     expected = {1, 3, 24, 43, 44, 49, 50, 70, 71, 91, 106, 107}
     assert expected <= ids
@@ -216,9 +254,14 @@ def test_tu_dresden_sheet_decodes_every_id():
     ],
 )
 def test_dot_plate_counts_and_donuts(pair, cam, count):
+    # Default settings: ~96-106 px dots, larger than the first search pass (100 px), and
+    # 14-bit code reading on; neither may cost a dot.
     path = DATA / "stereo_dots_dice" / f"CalB-sys2-{pair}_{cam}.jpeg"
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    df = detect_targets(img, ExtractionParams(max_diameter_px=150, code_bits=0))
+    img = read_image(path)
+    found = extract_targets(img)
+    df = found.targets
+    assert found.grey_conversion == "none" and found.n_too_large == 0
+    assert df.code_id.isna().all()
     assert len(df) == count
     assert int(df.is_donut.sum()) == 3
     h, w = img.shape
@@ -228,9 +271,21 @@ def test_dot_plate_counts_and_donuts(pair, cam, count):
 
 
 @needs_data
+def test_size_cap_rejects_with_a_count_and_code_reading_costs_no_dot():
+    img = read_image(DATA / "stereo_dots_dice" / "CalB-sys2-0001_0.jpeg")
+    full = detect_targets(img)
+    plain = detect_targets(img, ExtractionParams(code_bits=0))
+    pd.testing.assert_frame_equal(full, plain)
+    capped = extract_targets(img, ExtractionParams(max_diameter_px=100))
+    big = int((2 * full.semi_major_px > 100).sum())
+    assert big > 0 and len(capped.targets) == len(full) - big
+    assert capped.n_too_large >= big and capped.rejected["too large"] >= 1
+
+
+@needs_data
 def test_wall_and_floor_example_regression():
     path = DATA / "coded_targets_tu_dresden" / "test_data_example.jpg"
-    df = detect_targets(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), ExtractionParams(code_bits=14))
+    df = detect_targets(read_image(path))  # colour JPEG, default settings
     # Checked by eye on an annotated render: 61 coded IDs in sheet runs (1-10, 15-23, 41-55,
     # 75-81 odd, 379-388, 398-410); 2 false uncoded detections (a light fleck on the floor,
     # a ring segment of a coded target cut by the right border).
