@@ -25,6 +25,19 @@ def _store_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _runner_args(p: argparse.ArgumentParser) -> None:
+    """`--runner/--address` of the verbs that run the inspection pipeline (`flows/task_runners.py`)."""
+    p.add_argument(
+        "--runner",
+        choices=["threads", "processes", "dask"],
+        default="threads",
+        help="where per-image work runs (processes: every core; dask: a cluster)",
+    )
+    p.add_argument(
+        "--address", metavar="tcp://host:port", help="Dask scheduler (with --runner dask)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ivmp",
@@ -75,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--refresh", action="store_true", help="recompute every stage (no cache)")
+    _runner_args(p)
     _store_arg(p)
 
     p = sub.add_parser("reprocess", help="run the pipeline on stored images (replay acquisition)")
@@ -88,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--assistant", default="*assistant*.png", metavar="GLOB")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", action="store_true")
+    _runner_args(p)
     _store_arg(p)
 
     p = sub.add_parser("rerun", help="new run reusing every stage upstream of STAGE")
@@ -95,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="from_stage", required=True, metavar="STAGE")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", action="store_true")
+    _runner_args(p)
     _store_arg(p)
 
     p = sub.add_parser("audit", help="verify every file and the lineage of a stored run")

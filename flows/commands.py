@@ -161,13 +161,13 @@ def rerun_config(parent_id: str, sets: list[str]) -> tuple[dict[str, Any], Any, 
 
 
 def rerun_run(
-    parent_id: str, from_stage: str, sets: list[str], quiet: bool = False
+    parent_id: str, from_stage: str, sets: list[str], quiet: bool = False, flow: Any = None
 ) -> dict[str, Any]:
     """A new run of stored run `parent_id` reusing every stage upstream of `from_stage`.
 
     What `ivmp rerun` and the nightly flow both do. The caller has called `use_server` first.
     Returns the run id, its directory, the parent, its stages and (if computed) the flatness
-    summary.
+    summary. `flow`: `run_flow` with a task runner (`--runner`), default the thread pool.
     """
     from tasks.store import Store
 
@@ -184,7 +184,7 @@ def rerun_run(
         run_id, parent["pipeline"], config, source, parent=parent_id, from_stage=from_stage
     )
     record["overrides"] = list(sets)
-    record = run_flow(
+    record = (flow or run_flow)(
         str(store.root),
         run_id,
         parent["pipeline"],
@@ -206,11 +206,16 @@ def rerun_run(
 
 
 def rerun_command(args: argparse.Namespace) -> int:
+    from flows.task_runners import check_runner
+
+    check_runner(args.runner, args.address)
     rerun_config(args.run_id, list(args.set))  # bad input fails before a server is started
     from flows.server import use_server
 
     use_server(progress=not args.json)
-    out = rerun_run(args.run_id, args.from_stage, list(args.set), quiet=args.json)
+    out = rerun_run(
+        args.run_id, args.from_stage, list(args.set), quiet=args.json, flow=_flow_with_runner(args)
+    )
     if args.json:
         _print_json(out)
     else:
@@ -293,6 +298,9 @@ def demo_config(args: argparse.Namespace) -> Any:
         targets = SceneParams.model_validate(data["scene"]).targets
         data["scene"].setdefault("targets", {})["diameter_mm"] = targets.diameter_mm * binning
         data["camera_profile"] = "quick"
+        # Fewer plate views keep the quick run's calibration short (10 still calibrate the
+        # binned cameras to ~0.05 px; the full campaign has 16).
+        data["calibrate"] = {"views": {"n_views": 10}}
     from devices.config import load_devices_config
     from devices.sim.cli import DEFAULT_CONFIG_DIR
 
@@ -309,21 +317,30 @@ def demo_config(args: argparse.Namespace) -> Any:
     return config.resolved()
 
 
+def _flow_with_runner(args: argparse.Namespace) -> Any:
+    """`run_flow` on the task runner of `--runner/--address` (per-image work: extract, calibrate)."""
+    from flows.pipeline import run_flow
+    from flows.task_runners import make_task_runner
+
+    runner = make_task_runner(getattr(args, "runner", "threads"), getattr(args, "address", None))
+    return run_flow.with_options(task_runner=runner)
+
+
 def demo_command(args: argparse.Namespace) -> int:
+    from flows.task_runners import check_runner
+
+    check_runner(args.runner, args.address)  # bad input fails before a server is started
     config = demo_config(args)
     from flows.server import use_server
 
     use_server(progress=not args.json)
-    from flows.inspection_pipeline import NOT_BUILT
-    from flows.pipeline import run_flow
+    from flows.pipeline import stage_names
     from tasks.store import Store
 
     store = Store()
     run_id = store.new_run_id()
-    from flows.pipeline import stage_names
-
     redo = tuple(stage_names("inspection")) if args.refresh else ()
-    record = run_flow(
+    record = _flow_with_runner(args)(
         str(store.root),
         run_id,
         "inspection",
@@ -332,11 +349,6 @@ def demo_command(args: argparse.Namespace) -> int:
         refresh=redo,
         quiet=args.json,
     )
-    if NOT_BUILT:
-        raise NotBuiltError(
-            f"run {run_id} holds stages {', '.join(record['stages'])} ({store.run_dir(run_id)}); "
-            f"the {', '.join(NOT_BUILT)} stages that turn observations into 3D points are not built yet"
-        )
     summary = stage_summary(record, "flatness")
     (_print_json if args.json else _print_flatness)(summary)
     return 0
@@ -351,15 +363,23 @@ def reprocess_command(args: argparse.Namespace) -> int:
     replay = replay_source(args.folder, args.main, args.assistant)
     data = apply_overrides({"acquire": {"replay": replay.model_dump(mode="json")}}, args.set)
     config = build(InspectionConfig, data, f"reprocess {args.folder}").resolved()
+    from flows.task_runners import check_runner
+    from ivmp_core.errors import InputError
+
+    check_runner(args.runner, args.address)
+    if config.calibrate.rig_file is None:  # fail before anything is started or stored
+        raise InputError(
+            "reprocess needs the rig calibration: --set calibrate.rig_file=FILE (the JSON of "
+            "`ivmp calibrate --json`)"
+        )
     from flows.server import use_server
 
     use_server(progress=not args.json)
-    from flows.pipeline import run_flow
     from tasks.store import Store
 
     store = Store()
     run_id = store.new_run_id()
-    record = run_flow(
+    record = _flow_with_runner(args)(
         str(store.root), run_id, "replay", config, {"folder": str(args.folder)}, quiet=args.json
     )
     out = {

@@ -1,34 +1,71 @@
-"""The inspection pipeline, one line per stage (imported on demand: it pulls in devices, OpenCV).
-
-Built so far: plan -> acquire -> extract. reconstruct -> adjust -> flatness -> report follow
-as their stages land (flatness and report already exist and take `adjust`'s points3d).
+"""The inspection pipeline, one line per stage (imported on demand: it pulls in devices, OpenCV,
+pycolmap): plan -> acquire -> calibrate -> extract -> reconstruct -> adjust -> flatness -> report.
 """
 
 from __future__ import annotations
 
-from flows.step import Step
-from tasks import acquire, extract, plan
+from typing import Any
 
-INSPECTION_PIPELINE: tuple[Step, ...] = (
-    Step(
-        plan.SPEC,
-        plan.plan_task,
-        lambda cfg, src: plan.PlanStageParams(scene=cfg.scene, rig=cfg.rig, plan=cfg.plan),
-    ),
-    Step(
-        acquire.SPEC,
-        acquire.acquire_task,
-        lambda cfg, src: cfg.acquire,
-        inputs=("plan",),
-        runtime=lambda src: {"quiet": bool(src.get("quiet", False))},
-    ),
+from flows.step import Step
+from tasks import acquire, adjust, calibrate, extract, plan, reconstruct
+from tasks import flatness as flatness_stage
+from tasks import report as report_stage
+
+
+def _calibrate_params(cfg: Any, src: Any) -> calibrate.CalibrateStageParams:
+    assert cfg.rig is not None, "the config is resolved before a run starts"
+    return calibrate.stage_params(
+        cfg.calibrate, cfg.rig, cfg.acquire.render, cfg.acquire.seed, cfg.simulated
+    )
+
+
+def _adjust_params(cfg: Any, src: Any) -> adjust.AdjustStageParams:
+    return adjust.AdjustStageParams(adjust=cfg.adjust.params(), scale_bars=cfg.scale_bars())
+
+
+PHOTOGRAMMETRY = ("acquire", "calibrate", "extract")
+
+_PLAN = Step(
+    plan.SPEC,
+    plan.plan_task,
+    lambda cfg, src: plan.PlanStageParams(scene=cfg.scene, rig=cfg.rig, plan=cfg.plan),
+)
+_ACQUIRE = Step(
+    acquire.SPEC,
+    acquire.acquire_task,
+    lambda cfg, src: cfg.acquire,
+    inputs=("plan",),
+    runtime=lambda src: {"quiet": bool(src.get("quiet", False))},
+)
+_DOWNSTREAM: tuple[Step, ...] = (
+    Step(calibrate.SPEC, calibrate.calibrate_task, _calibrate_params),
     Step(extract.SPEC, extract.extract_task, lambda cfg, src: cfg.extract, inputs=("acquire",)),
+    Step(
+        reconstruct.SPEC,
+        reconstruct.reconstruct_task,
+        lambda cfg, src: cfg.reconstruct,
+        inputs=PHOTOGRAMMETRY,
+    ),
+    Step(adjust.SPEC, adjust.adjust_task, _adjust_params, inputs=(*PHOTOGRAMMETRY, "reconstruct")),
+    Step(
+        flatness_stage.SPEC,
+        flatness_stage.flatness_task,
+        lambda cfg, src: cfg.flatness,
+        inputs=("adjust",),
+    ),
+    Step(
+        report_stage.SPEC,
+        report_stage.report_task,
+        lambda cfg, src: report_stage.stage_params(cfg, dict(src)),
+        inputs=("acquire", "calibrate", "reconstruct", "adjust", "flatness"),
+    ),
 )
 
-# Reprocessing stored images: the acquisition replays them (no plan, no devices).
+INSPECTION_PIPELINE: tuple[Step, ...] = (_PLAN, _ACQUIRE, *_DOWNSTREAM)
+
+# Reprocessing stored images: the acquisition replays them (no plan, no devices); the rig comes
+# from `calibrate.rig_file`.
 REPLAY_PIPELINE: tuple[Step, ...] = (
     Step(acquire.SPEC, acquire.acquire_task, lambda cfg, src: cfg.acquire),
-    INSPECTION_PIPELINE[2],
+    *_DOWNSTREAM,
 )
-
-NOT_BUILT: tuple[str, ...] = ("reconstruct", "adjust")

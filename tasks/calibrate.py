@@ -29,57 +29,25 @@ from prefect import task
 
 from ivmp_core.calibration.binocular import (
     INTRINSIC_NAMES,
-    CalibrationParams,
     RigCalibration,
     calibrate_rig_from_views,
 )
 from ivmp_core.calibration.board import BoardNotFound, BoardView, detect_board
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
-from ivmp_core.params import Params
 from ivmp_core.simulation.calibration_views import (
     CalibrationView,
-    PlateParams,
-    ViewParams,
     plate_views,
     render_plate_view,
 )
 from ivmp_core.simulation.imaging import RenderParams
+from tasks.calibrate_params import CalibrateParams, CalibrateStageParams, SimulatedCampaign
 from tasks.fan_out import map_items
 from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import OutsideInput, StageRef, StageWriter, Store, sha256_file
 
 RIG_FILE = "rig.json"
-
-
-class CalibrateParams(Params):
-    """`[calibrate]`: a calibration file (real runs), or the simulated plate campaign."""
-
-    rig_file: str | None = None
-    """`ivmp calibrate --json` output; required when the images are not simulated."""
-    plate: PlateParams = PlateParams()
-    views: ViewParams = ViewParams()
-    calibration: CalibrationParams = CalibrationParams()
-
-
-class SimulatedCampaign(Params):
-    """What the simulated campaign depends on: the simulator's cameras, plate, poses, sensor."""
-
-    cameras: Rig  # the simulation's true cameras: they take the pictures, nothing reads them
-    plate: PlateParams
-    views: ViewParams
-    render: RenderParams
-    seed: int
-
-
-class CalibrateStageParams(Params):
-    """The stage key's parameters: exactly one of a file (path + sha256) or a campaign."""
-
-    rig_file: str | None = None
-    rig_file_sha256: str | None = None
-    campaign: SimulatedCampaign | None = None
-    calibration: CalibrationParams = CalibrationParams()
 
 
 def stage_params(
