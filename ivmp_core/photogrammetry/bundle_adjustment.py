@@ -177,6 +177,31 @@ def _solve(model: ColmapModel, params: AdjustParams, fixed_frame: int, loss_px: 
         raise InputError(f"bundle adjustment failed: {summary.termination_type}")
 
 
+def _model_rig(model: ColmapModel, rig: Rig, params: AdjustParams) -> Rig:
+    """The rig as the model now has it; the calibration itself (bit for bit) when nothing of
+    it was refined."""
+    if not (_free_intrinsics(params) or params.refine_sensor_from_rig):
+        return rig
+    rec = model.reconstruction
+    return rig_from_colmap({c: rec.camera(i) for c, i in CAMERA_IDS.items()}, rec.rig(1), rig)
+
+
+def _images_seeing(
+    tracks: pd.DataFrame,
+    observations: pd.DataFrame,
+    excluded: dict[int, dict[str, Any]],
+    img_station: dict[str, int],
+    stations: set[int],
+) -> dict[str, int]:
+    """Registered images in which each target was matched and not rejected for its residual
+    (a lone observation that could not be triangulated still counts: "seen in 1 image")."""
+    bad = [i for i, e in excluded.items() if not str(e["reason"]).startswith("target seen in")]
+    t = tracks[~tracks["obs_index"].isin(bad)]
+    st = observations["image_id"].iloc[t["obs_index"].to_numpy()].map(img_station).to_numpy()
+    t = t[np.isin(st, list(stations))]
+    return {str(k): int(v) for k, v in t["target_id"].astype(str).value_counts().items()}
+
+
 def _fixed_frame(model: ColmapModel, params: AdjustParams) -> tuple[int, int]:
     counts = model.obs["station_id"].value_counts(sort=False).sort_index()
     station = params.fixed_station
@@ -272,11 +297,7 @@ def adjust(
             _use_opencv_model(model, cur_rig)
         fixed_station, fixed_frame = _fixed_frame(model, params)
         _solve(model, params, fixed_frame, loss_px)
-        cur_rig = rig_from_colmap(
-            {c: model.reconstruction.camera(i) for c, i in CAMERA_IDS.items()},
-            model.reconstruction.rig(1),
-            rig,
-        )
+        cur_rig = _model_rig(model, rig, params)
         net, _, _ = to_network(model, cur_rig, (free, free), params.refine_sensor_from_rig)
         if round_no > params.max_rejection_rounds:
             break
@@ -337,11 +358,7 @@ def adjust(
             cov_panel = add_bar_scale_uncertainty(cov.points_mm2, net.X, panel, bar_rows)
         else:
             cov_panel = cov.points_mm2[np.ix_(rows, rows)]
-    final_rig = rig_from_colmap(
-        {c: model.reconstruction.camera(i) for c, i in CAMERA_IDS.items()},
-        model.reconstruction.rig(1),
-        rig,
-    )
+    final_rig = _model_rig(model, rig, params)
     sig = axis_sigmas(cov_panel)
     coded_of = (
         dict(zip(points["target_id"].astype(str), points["coded"].astype(bool), strict=True))
@@ -371,7 +388,8 @@ def adjust(
         }
     )
     ends_mm = {t: net.X[point_of[t]] for t in bar_ids if t in point_of}
-    bars_df = evaluate_bars(bars, ends_mm, params.bar_gate, n_img)
+    seen = _images_seeing(tracks, observations, excluded, img_station, set(stations))
+    bars_df = evaluate_bars(bars, ends_mm, params.bar_gate, seen)
     residuals = residual_table(
         net, model.obs, observations, tracks, excluded, targets, stations, images
     )
@@ -390,6 +408,7 @@ def adjust(
         "scale_factor": scale,
         "scale_factor_u": scale_u,
         "datum": DATUM_DESCRIPTION,
+        "antenna_from_adjustment": a_from_w.tolist(),
         "rig_used": "self-calibrated" if free else "calibrated",
         "refine_sensor_from_rig": params.refine_sensor_from_rig,
         "seconds": seconds,

@@ -90,7 +90,7 @@ def network_covariance(
     rows = net.point_col0 + (3 * np.asarray(datum_points)[:, None] + np.arange(3)).reshape(-1)
     basis, _ = np.linalg.qr(datum_basis(net.X[datum_points], scale_free))
     c[rows] = basis
-    cs = c / d[:, None]  # constraint C^T dx = 0 with dx = D dy
+    cs = c * d[:, None]  # constraint C^T dx = 0 with dx = D dy: (D C)^T dy = 0
     cs /= np.linalg.norm(cs, axis=0)
     bordered = np.block([[n_mat * d[:, None] * d[None, :], cs], [cs.T, np.zeros((defect,) * 2)]])
     try:
