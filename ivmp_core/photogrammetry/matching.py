@@ -128,7 +128,14 @@ def match_uncoded(views: Views, rig: Rig, reg: Registration, params: Reconstruct
             "ambiguous: two coded targets project within tolerance",
             candidate_codes=tuple(int(c) for c in codes[cand]),
         )
+    for r, c in zip(hit.crowded_rows.tolist(), hit.crowded_point.tolist(), strict=True):
+        reason[r] = LogEntry(
+            r,
+            "ambiguous: two observations within tolerance of a coded target's projection",
+            candidate_codes=(int(codes[c]),),
+        )
     pool[hit.ambiguous_rows] = False
+    pool[hit.crowded_rows] = False
 
     # 2. Epipolar hypotheses per station.
     hyp_i, hyp_j, hyp_s = [], [], []
@@ -195,13 +202,20 @@ def match_uncoded(views: Views, rig: Rig, reg: Registration, params: Reconstruct
     late = match_projections(views, rig, cfw, free, points, tol_p)
     track[late.rows] = late.point_ids
     how[late.rows] = "projection"
-    for r, cand in zip(late.ambiguous_rows.tolist(), late.ambiguous_candidates, strict=True):
-        reason[r] = LogEntry(
-            r,
-            "ambiguous: two uncoded targets project within tolerance",
-            candidate_tracks=tuple(int(c) for c in cand),
-        )
+    # Ambiguous rows name their candidate tracks by the numbering after the last pass.
+    late_log = [
+        (r, "ambiguous: two uncoded targets project within tolerance", tuple(cand.tolist()))
+        for r, cand in zip(late.ambiguous_rows.tolist(), late.ambiguous_candidates, strict=True)
+    ] + [
+        (r, "ambiguous: two observations within tolerance of a target's projection", (c,))
+        for r, c in zip(late.crowded_rows.tolist(), late.crowded_point.tolist(), strict=True)
+    ]
+    before = track.copy()
     points, track = _triangulate_tracks(views, rig, cfw, track, tol_p, params, reason)
+    renumber = {int(a): int(b) for a, b in zip(before, track, strict=True) if a >= 0 and b >= 0}
+    for r, why, cand in late_log:
+        kept = tuple(renumber[c] for c in cand if c in renumber)
+        reason[r] = LogEntry(r, why, candidate_tracks=kept)
     how[track < 0] = ""
     for r in np.flatnonzero(pool & (track < 0)).tolist():
         if r not in reason:

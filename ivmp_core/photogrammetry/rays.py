@@ -258,12 +258,16 @@ def epipolar_distance_px(xy_main: np.ndarray, xy_assistant: np.ndarray, rig: Rig
 class ProjectionMatches:
     """Observation rows matched to points by projection: ``rows`` (K,) int64 with their
     ``point_ids`` (K,) int64; ``ambiguous_rows`` (A,) rows within the tolerance of two or more
-    points, with the two nearest in ``ambiguous_candidates`` (A, 2) int64."""
+    points, with the two nearest in ``ambiguous_candidates`` (A, 2) int64; ``crowded_rows``
+    (B,) rows that share the tolerance of one point's projection (``crowded_point`` (B,))
+    with another row (both are left unmatched)."""
 
     rows: np.ndarray
     point_ids: np.ndarray
     ambiguous_rows: np.ndarray
     ambiguous_candidates: np.ndarray
+    crowded_rows: np.ndarray
+    crowded_point: np.ndarray
 
 
 def match_projections(
@@ -282,7 +286,7 @@ def match_projections(
     second one is within it; with ``mutual`` the observation must also have no second point
     within it (else it is reported ambiguous). ``skip_station`` (P,) int64: a point is not
     looked for in the images of that station (where it was made)."""
-    rows_out, pids_out, amb_rows, amb_cand = [], [], [], []
+    rows_out, pids_out, amb_rows, amb_cand, crowd_rows, crowd_pts = [], [], [], [], [], []
     for k in sorted(cam_from_world):
         rows = np.flatnonzero(allowed & (views.image == k))
         if len(rows) == 0 or len(points) == 0:
@@ -309,6 +313,9 @@ def match_projections(
             p_hit, o_hit = p_hit[keep], o_hit[keep]
             amb_rows.append(rows[crowded])
             amb_cand.append(pid[i_o[crowded]])
+            two = dist[:, 1] <= tolerance_px
+            crowd_rows.append(rows[idx[two].ravel()])
+            crowd_pts.append(np.repeat(pid[two], 2))
         rows_out.append(rows[o_hit])
         pids_out.append(p_hit)
     cat = np.concatenate
@@ -317,4 +324,6 @@ def match_projections(
         point_ids=cat(pids_out) if pids_out else np.zeros(0, np.int64),
         ambiguous_rows=cat(amb_rows) if amb_rows else np.zeros(0, np.int64),
         ambiguous_candidates=cat(amb_cand) if amb_cand else np.zeros((0, 2), np.int64),
+        crowded_rows=cat(crowd_rows) if crowd_rows else np.zeros(0, np.int64),
+        crowded_point=cat(crowd_pts) if crowd_pts else np.zeros(0, np.int64),
     )
