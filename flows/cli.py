@@ -156,6 +156,20 @@ def build_parser() -> argparse.ArgumentParser:
     _store_arg(p)
 
     p = sub.add_parser(
+        "compare",
+        help="repeatability of runs of one panel, or a run against a reference instrument CSV",
+    )
+    p.add_argument("runs", nargs="+", metavar="RUN_ID")
+    p.add_argument(
+        "--reference", metavar="FILE", help="CSV target_id,x_mm,y_mm,z_mm[,sx_mm,sy_mm,sz_mm]"
+    )
+    p.add_argument(
+        "--draws", type=int, default=200, help="Monte Carlo draws for the flatness uncertainty"
+    )
+    p.add_argument("--json", action="store_true")
+    _store_arg(p)
+
+    p = sub.add_parser(
         "nightly", help="nightly reprocessing deployment: serve (on its cron) | run-now"
     )
     p.add_argument("action", choices=["serve", "run-now"])
@@ -204,6 +218,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "calibrate": ("flows.calibrate", "calibrate_command"),
     "sim": ("flows.commands", "sim_command"),
     "audit": ("flows.audit", "audit_command"),
+    "compare": ("flows.compare", "compare_command"),
     "sweep": ("flows.sweep", "sweep_command"),
     "server": ("flows.server", "server_command"),
     "nightly": ("flows.nightly", "nightly_command"),

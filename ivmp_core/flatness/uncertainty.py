@@ -7,20 +7,25 @@ x + L z (L L^T = covariance, z standard normal) is evaluated exactly like the me
 Correlations are kept: a common-mode (datum) error moves every point together and leaves the
 flatness unchanged, so it must not inflate the uncertainty.
 
-Why the interval is bias-corrected: the minimum zone is the width of the extreme points, so
-noise makes it larger on average (a max of noisy values is biased upwards). The measured figure
-F is therefore biased by b = E[F] - F_true, and the Monte Carlo draws, which add a second dose
-of the same noise on top of the measured points, show the same effect: their mean exceeds F by
-b_mc = mean(F_draw) - F. Using b_mc as the estimate of b (the bootstrap principle), the
-estimate of the true flatness is F - b_mc and the 95 % interval for it is the reflected
-(basic bootstrap) interval [2F - q97.5, 2F - q2.5], whose centre is F - b_mc. GUM S1's plain
-probabilistically symmetric interval [q2.5, q97.5] of the draws is reported beside it
-(`mc_interval_mm`); it is centred on F + b_mc, i.e. twice the bias away from where the truth
-is expected, which is why it under-covers when the bias is not negligible against u. The
-coverage of both is measured in bench/coverage.py. When noise dominates the shape (a nearly
-flat surface, flatness within a few sigma), b_mc underestimates b (the bias grows like
-sqrt(noise variance), and the draws see variance 2 sigma^2 instead of sigma^2), so the corrected
-interval still sits somewhat high; the bench prints that regime too.
+Why the estimate and the interval are bias-corrected: the minimum zone is the width of the
+extreme points, so noise makes it larger on average (a max of noisy values is biased upwards),
+most when many points compete for the extremes (a cylindrical bow: whole rows of targets share
+the extreme height). The draws, which add a second dose of the same noise on top of the
+measured points, show the effect: their mean exceeds the measured figure F by b_mc. The bias
+of F itself is estimated as bias = b_mc / (sqrt(2) - 1): where the bias matters it grows like
+the noise's standard deviation (the width of a max of competing noisy values), and the draws
+see noise variance 2 sigma^2 against the measurement's sigma^2, so b_mc = (sqrt(2) - 1) bias;
+where the extremes are well separated b_mc and bias are both ~0. (Using b_mc itself, the
+plain bootstrap correction, leaves ~60 % of the bias in: bench/coverage.py.) The corrected
+estimate is F - bias. The bias estimate varies from one measurement to the next by about 40 %
+of itself (it depends on which points happen to compete), so the correction carries a standard
+uncertainty u_bias = bias / sqrt(3) (rectangular over [0, 2 bias]). The standard uncertainty
+`u_mm` combines the spread of the draws `u_mc_mm` with u_bias; the 95 % interval is the
+reflected (basic bootstrap) interval about the corrected estimate, each side widened in
+quadrature by 1.96 u_bias. GUM S1's plain probabilistically symmetric interval [q2.5, q97.5]
+of the draws is reported beside it (`mc_interval_mm`): it is centred on F + b_mc, above F,
+while the truth lies below F, so it under-covers whenever the bias is not negligible against u.
+Coverage of both is measured in bench/coverage.py.
 
 Positive semi-definiteness: a covariance from an adjustment is PSD up to round-off, and a
 free-network one is singular (7 datum directions), so eigenvalues slightly below zero are
@@ -49,6 +54,8 @@ Source = Literal["covariance", "sigmas"]
 # Draws are generated and evaluated in blocks of this many, to bound memory at large n.
 _BLOCK = 256
 _METHODS: tuple[Method, Method] = ("exact", "lsq")
+# bias / b_mc when the bias grows like the noise's standard deviation (module docstring).
+BIAS_SCALE = 1.0 / (np.sqrt(2.0) - 1.0)
 
 
 class UncertaintyParams(Params):
@@ -76,10 +83,12 @@ class FigureUncertainty:
     Attributes:
         scope, method: 'all' or the panel label; 'exact' (minimum zone) or 'lsq' (P-V).
         value_mm: the figure of the measured points, mm.
-        u_mm: standard uncertainty: standard deviation of the draws, mm.
+        u_mm: standard uncertainty of the corrected estimate: u_mc_mm and u_bias_mm combined, mm.
+        u_mc_mm: standard deviation of the draws (GUM S1's standard uncertainty), mm.
+        u_bias_mm: standard uncertainty of the bias correction, bias_mm / sqrt(3), mm.
         mc_mean_mm: mean of the draws, mm.
-        bias_mm: estimated noise bias of value_mm: mc_mean_mm - value_mm (>= 0 for the minimum
-            zone up to Monte Carlo noise), mm.
+        mc_bias_mm: mc_mean_mm - value_mm, mm.
+        bias_mm: estimated noise bias of value_mm: max(0, mc_bias_mm) / (sqrt(2) - 1), mm.
         corrected_mm: value_mm - bias_mm, clamped at 0: the estimate of the true figure, mm.
         ci95_mm: (low, high) bias-corrected 95 % coverage interval for the true figure, mm.
         mc_interval_mm: (low, high) GUM S1 probabilistically symmetric 95 % interval of the
@@ -91,7 +100,10 @@ class FigureUncertainty:
     method: Method
     value_mm: float
     u_mm: float
+    u_mc_mm: float
+    u_bias_mm: float
     mc_mean_mm: float
+    mc_bias_mm: float
     bias_mm: float
     corrected_mm: float
     ci95_mm: tuple[float, float]
@@ -122,6 +134,7 @@ class FlatnessUncertainty:
         for method, prefix in (("exact", "flatness"), ("lsq", "lsq_flatness")):
             f = self.get(scope, method)  # type: ignore[arg-type]
             out[f"{prefix}_u_mm"] = f.u_mm
+            out[f"{prefix}_u_mc_mm"] = f.u_mc_mm
             out[f"{prefix}_ci95_mm"] = list(f.ci95_mm)
             out[f"{prefix}_bias_mm"] = f.bias_mm
             out[f"{prefix}_corrected_mm"] = f.corrected_mm
@@ -130,7 +143,7 @@ class FlatnessUncertainty:
 
     def describe(self) -> dict[str, Any]:
         return {
-            "method": "Monte Carlo, GUM Supplement 1; interval bias-corrected (basic bootstrap)",
+            "method": "Monte Carlo (GUM Supplement 1), noise bias corrected (see flatness.uncertainty)",
             "source": self.source,
             "draws": self.draws,
             "seed": self.seed,
@@ -188,16 +201,25 @@ def _figures(points: FloatArray) -> tuple[float, float]:
 def _summarise(scope: str, method: Method, value: float, draws: FloatArray) -> FigureUncertainty:
     lo, hi = (float(q) for q in np.quantile(draws, [0.025, 0.975]))
     mean = float(draws.mean())
-    bias = mean - value
+    mc_bias = mean - value
+    bias = max(0.0, mc_bias) * BIAS_SCALE
+    u_bias = bias / np.sqrt(3.0)
+    u_mc = float(draws.std(ddof=1))
+    corrected = value - bias
+    below = float(np.hypot(hi - mean, 1.96 * u_bias))
+    above = float(np.hypot(mean - lo, 1.96 * u_bias))
     return FigureUncertainty(
         scope=scope,
         method=method,
         value_mm=value,
-        u_mm=float(draws.std(ddof=1)),
+        u_mm=float(np.hypot(u_mc, u_bias)),
+        u_mc_mm=u_mc,
+        u_bias_mm=float(u_bias),
         mc_mean_mm=mean,
+        mc_bias_mm=mc_bias,
         bias_mm=bias,
-        corrected_mm=max(0.0, value - bias),
-        ci95_mm=(max(0.0, 2.0 * value - hi), max(0.0, 2.0 * value - lo)),
+        corrected_mm=max(0.0, corrected),
+        ci95_mm=(max(0.0, corrected - below), max(0.0, corrected + above)),
         mc_interval_mm=(lo, hi),
         draws=len(draws),
     )

@@ -42,7 +42,8 @@ def test_flatness_json_reports_monte_carlo_uncertainty(tmp_path: Path) -> None:
     summary = json.loads(out.stdout)
     expected = _linear_u(points, 0.002)
     # 200 draws: the standard deviation is known to 5 %; 20 % is four times that.
-    assert summary["flatness_u_mm"] == pytest.approx(expected, rel=0.2)
+    assert summary["flatness_u_mc_mm"] == pytest.approx(expected, rel=0.2)
+    assert summary["flatness_u_mc_mm"] <= summary["flatness_u_mm"] < 1.2 * expected
     lo, hi = summary["flatness_ci95_mm"]
     assert lo < summary["flatness_mm"] < hi
     assert hi - lo == pytest.approx(2 * 1.96 * expected, rel=0.3)

@@ -74,8 +74,9 @@ def test_standard_uncertainty_matches_linear_propagation_when_contacts_are_separ
         fig = res.get(method=method)  # type: ignore[arg-type]
         expected = _linear_u(points, sig[:, 2], lsq=method == "lsq")
         # 700 draws: the standard deviation is known to 2.7 %; 8 % is three times that.
-        assert fig.u_mm == pytest.approx(expected, rel=0.08), method
-        assert abs(fig.bias_mm) < 0.2 * expected
+        assert fig.u_mc_mm == pytest.approx(expected, rel=0.08), method
+        assert fig.bias_mm < 0.3 * expected
+        assert fig.u_mc_mm <= fig.u_mm < 1.1 * fig.u_mc_mm
         assert fig.ci95_mm[0] < fig.value_mm < fig.ci95_mm[1]
         assert fig.ci95_mm[1] - fig.ci95_mm[0] == pytest.approx(2 * 1.96 * expected, rel=0.15)
 

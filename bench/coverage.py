@@ -1,0 +1,180 @@
+"""Coverage of the flatness uncertainty: does the 95 % interval contain the true flatness 95 %
+of the time?
+
+Each repetition simulates one measurement of a known panel (the simulator's truth targets),
+runs the Monte Carlo uncertainty on the measured points exactly as the flatness stage does,
+and checks whether the interval contains the true minimum zone. Two intervals are scored:
+
+* ours: the bias-corrected interval, `flatness_ci95_mm` (see ivmp_core/flatness/uncertainty.py);
+* baseline: GUM S1's plain probabilistically symmetric interval of the draws
+  (`flatness_mc_interval_mm`), which ignores the minimum zone's noise bias.
+
+Modes:
+
+* `--mode covariance` (default): the measured points are the truth plus a draw from a known
+  covariance with the structure a bundle adjustment produces: independent per-point errors
+  (sigma_x, sigma_depth, sigma_z), a common rigid-body motion (datum; must not matter) and a
+  correlated low-order bending of the depth coordinate (must matter).
+* `--mode adjust`: observation-level simulation (`simulate_observations`: truth projected into
+  the planned images + 0.014 px of centre noise, the size extraction achieves), reconstruction
+  and bundle adjustment, whose covariance is then used. Needs the photogrammetry core.
+
+Regimes (scene deformation): signal-dominated shapes (bow, waves: the extremes are a few points
+well apart from the rest) and a nearly flat panel where noise dominates the shape (many points
+compete for the extremes: the noise bias is largest and hardest to correct).
+
+Usage: .venv/bin/python bench/coverage.py [--reps 100] [--draws 200] [--mode covariance|adjust]
+With 100 repetitions a true 95 % coverage shows as 90-99 % (binomial 2-sigma band).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ivmp_core.flatness.minimum_zone import minimum_zone  # noqa: E402
+from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty  # noqa: E402
+from ivmp_core.simulation.deformation import DeformationParams  # noqa: E402
+from ivmp_core.simulation.scene import SceneParams, build_scene  # noqa: E402
+
+# Per-point 1-sigma (mm): x along the panel, y = depth (the camera's viewing axis), z across.
+SIGMA_MM = (0.008, 0.020, 0.008)
+DATUM_SHIFT_MM = 0.05
+DATUM_ROT_RAD = 1e-5
+BENDING_MM = 0.005  # 1-sigma of a quadratic depth bending over the panel length
+
+REGIMES = (
+    ("bow 0.5 mm", DeformationParams(kind="bow", amplitude_mm=0.5)),
+    ("waves 0.2 mm", DeformationParams(kind="waves", amplitude_mm=0.2)),
+    ("flat 0.02 mm (noise-dominated)", DeformationParams(kind="bow", amplitude_mm=0.02)),
+)
+
+
+def structured_covariance(points: np.ndarray) -> np.ndarray:
+    """(3n, 3n) covariance: independent + rigid datum motion + quadratic depth bending."""
+    n = len(points)
+    c = points - points.mean(axis=0)
+    cov = np.diag(np.tile(np.square(SIGMA_MM), n))
+    rigid = np.zeros((3 * n, 6))
+    for i, p in enumerate(c):
+        rigid[3 * i : 3 * i + 3, :3] = np.eye(3)
+        rigid[3 * i : 3 * i + 3, 3:] = -np.array(
+            [[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]]
+        )
+    sd = np.array([DATUM_SHIFT_MM] * 3 + [DATUM_ROT_RAD] * 3)
+    cov += rigid @ np.diag(sd**2) @ rigid.T
+    u = c[:, 0] / np.abs(c[:, 0]).max()
+    bend = np.zeros(3 * n)
+    bend[1::3] = u**2 - np.mean(u**2)
+    cov += BENDING_MM**2 * np.outer(bend, bend)
+    return cov
+
+
+@dataclass
+class Row:
+    regime: str
+    true_mm: float
+    actual_bias_mm: float
+    estimated_bias_mm: float
+    actual_sd_mm: float
+    mean_u_mm: float
+    ours_pct: float
+    baseline_pct: float
+    ours_width_mm: float
+    seconds: float
+
+
+def run_regime(
+    name: str, defo: DeformationParams, reps: int, draws: int, mode: str, seed: int
+) -> Row:
+    scene = build_scene(SceneParams(deformation=defo))
+    truth = scene.truth_targets()[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    f_true = minimum_zone(truth).flatness_mm
+    cov = structured_covariance(truth)
+    factor = np.linalg.cholesky(cov + 1e-15 * np.eye(len(cov)))
+    rng = np.random.default_rng(seed)
+    est, bias, u, ours, base, width = [], [], [], [], [], []
+    t0 = time.perf_counter()
+    for r in range(reps):
+        if mode == "covariance":
+            measured = truth + (factor @ rng.standard_normal(len(cov))).reshape(-1, 3)
+            used_cov = cov
+        else:
+            measured, used_cov = adjusted_measurement(scene, seed=seed + r)
+        unc = flatness_uncertainty(
+            measured, UncertaintyParams(draws=draws, seed=r), covariance_mm2=used_cov
+        ).get()
+        est.append(unc.value_mm)
+        bias.append(unc.bias_mm)
+        u.append(unc.u_mm)
+        ours.append(unc.ci95_mm[0] <= f_true <= unc.ci95_mm[1])
+        base.append(unc.mc_interval_mm[0] <= f_true <= unc.mc_interval_mm[1])
+        width.append(unc.ci95_mm[1] - unc.ci95_mm[0])
+        if (r + 1) % 10 == 0:
+            print(f"  {name}: {r + 1}/{reps}", file=sys.stderr, flush=True)
+    return Row(
+        regime=name,
+        true_mm=f_true,
+        actual_bias_mm=float(np.mean(est)) - f_true,
+        estimated_bias_mm=float(np.mean(bias)),
+        actual_sd_mm=float(np.std(est, ddof=1)),
+        mean_u_mm=float(np.mean(u)),
+        ours_pct=100.0 * float(np.mean(ours)),
+        baseline_pct=100.0 * float(np.mean(base)),
+        ours_width_mm=float(np.mean(width)),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def adjusted_measurement(scene: object, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points and covariance from observation-level simulation + bundle adjustment."""
+    raise SystemExit(
+        "--mode adjust needs the photogrammetry core's adjust(); not wired in this version"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=100)
+    ap.add_argument("--draws", type=int, default=200)
+    ap.add_argument("--mode", choices=("covariance", "adjust"), default="covariance")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    print(
+        f"coverage of the 95 % flatness interval: {args.reps} repetitions x {args.draws} draws,"
+        f" mode {args.mode}; sigmas x/depth/z {SIGMA_MM} mm + datum motion + bending"
+        f" {BENDING_MM} mm; 191 targets, 10 m x 2.5 m panel"
+    )
+    rows = [
+        run_regime(name, defo, args.reps, args.draws, args.mode, args.seed)
+        for name, defo in REGIMES
+    ]
+    head = (
+        f"{'regime':<32} {'F_true':>8} {'bias':>8} {'bias_est':>8} {'sd':>8} {'u':>8}"
+        f" {'ours %':>7} {'GUM-S1 %':>8} {'ours/base':>9} {'width':>8} {'s':>6}"
+    )
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        ratio = r.ours_pct / r.baseline_pct if r.baseline_pct else float("inf")
+        print(
+            f"{r.regime:<32} {r.true_mm:8.4f} {r.actual_bias_mm:+8.4f} {r.estimated_bias_mm:+8.4f}"
+            f" {r.actual_sd_mm:8.4f} {r.mean_u_mm:8.4f} {r.ours_pct:7.1f} {r.baseline_pct:8.1f}"
+            f" {ratio:9.2f} {r.ours_width_mm:8.4f} {r.seconds:6.0f}"
+        )
+    print(
+        "bias = mean(F_measured) - F_true (actual); bias_est = mean of the Monte Carlo estimate;"
+        " sd = spread of F_measured; u = mean reported standard uncertainty; ours = bias-"
+        "corrected interval, GUM-S1 = plain interval of the draws (baseline); mm"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+"""`ivmp audit RUN --recompute` (contract 12): the stored flatness must follow from the stored points.
+
+Hashes and lineage catch a file changed behind its manifest's back; they cannot catch a file
+altered together with its manifest (new sha256 written in). Recomputing closes that gap: the
+exact minimum zone and the LSQ figures (whole set and per panel), the per-point deviations and
+the summary are recomputed from the stored `points3d.parquet` with the parameters the flatness
+stage's manifest records, and must equal the stored values bit for bit (the computation is
+deterministic; any difference means the points, the figures or the code changed). DE-PSO and the
+Monte Carlo uncertainty are not recomputed (seconds each; seeded, they would reproduce too).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ivmp_core.flatness.evaluation import FlatnessParams
+from tasks.flatness import evaluate_points_table, flatness_tables, points_input
+from tasks.schemas import DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
+from tasks.store import StageRef, Store
+
+# Figures compared per summary row (scope, method); 'seconds' is a timing, not a result.
+_ROW_FIGURES = ("flatness_mm", "gap_to_exact_mm", "n_points", "nx", "ny", "nz")
+_SUMMARY_KEYS = ("n_points", "flatness_mm", "lsq_flatness_mm", "max_dev_mm", "min_dev_mm", "rms_mm")
+_RECOMPUTED_METHODS = ("exact", "lsq")
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Bit-for-bit equality of two stored numbers (NaN equals NaN)."""
+    if isinstance(a, float) or isinstance(b, float):
+        fa, fb = float(a), float(b)
+        return (np.isnan(fa) and np.isnan(fb)) or fa == fb
+    return bool(a == b)
+
+
+def _flatness_problems(store: Store, run: dict[str, Any]) -> list[str]:
+    ref = store.ref_from_run(run, "flatness")
+    manifest = store.read_manifest(ref)
+    params = FlatnessParams.model_validate(manifest.get("parameters", {}))
+    inputs = {n: store.ref_from_run(run, n) for n in manifest.get("inputs", {})}
+    source: StageRef = points_input(inputs)
+    points_file = Path(source.dir) / f"{POINTS3D.name}.parquet"
+    points = store.read_table(source, POINTS3D)
+    result = evaluate_points_table(points, params)
+    fresh = flatness_tables(points, result)
+    where = f"from {points_file}"
+    problems = []
+
+    stored_rows = store.read_table(ref, FLATNESS_SUMMARY)
+    new_rows = fresh["flatness_summary"]
+    for _, new in new_rows[new_rows.method.isin(_RECOMPUTED_METHODS)].iterrows():
+        old = stored_rows[(stored_rows.scope == new.scope) & (stored_rows.method == new.method)]
+        label = f"{new.method} flatness of scope {new.scope!r}"
+        if len(old) != 1:
+            problems.append(f"{ref.dir}/flatness_summary.parquet: {label} missing")
+            continue
+        for col in _ROW_FIGURES:
+            if not _same(old[col].iloc[0], new[col]):
+                problems.append(
+                    f"{ref.dir}/flatness_summary.parquet: {label} {col} stored "
+                    f"{old[col].iloc[0]!r}, recomputes to {new[col]!r} {where}"
+                )
+
+    stored_dev = store.read_table(ref, DEVIATIONS)
+    new_dev = fresh["deviations"]
+    if len(stored_dev) != len(new_dev) or list(stored_dev.target_id) != list(new_dev.target_id):
+        problems.append(f"{ref.dir}/deviations.parquet: targets differ from {points_file}")
+    else:
+        for col in ("dev_mm", "lsq_dev_mm", "panel_dev_mm", "is_contact"):
+            a, b = stored_dev[col].to_numpy(), new_dev[col].to_numpy()
+            same = (a == b) | (pd.isna(a) & pd.isna(b))
+            if not same.all():
+                k = int(np.flatnonzero(~same)[0])
+                problems.append(
+                    f"{ref.dir}/deviations.parquet: {col} of {int((~same).sum())} target(s) "
+                    f"does not reproduce (first {stored_dev.target_id.iloc[k]!r}: stored "
+                    f"{a[k]!r}, recomputed {b[k]!r}) {where}"
+                )
+
+    summary = json.loads((Path(ref.dir) / "summary.json").read_text())
+    new_summary = result.to_summary()
+    for scope, old_s, new_s in _summary_scopes(summary, new_summary):
+        for key in _SUMMARY_KEYS:
+            if key in old_s and not _same(old_s[key], new_s[key]):
+                problems.append(
+                    f"{ref.dir}/summary.json: {key} of scope {scope!r} stored {old_s[key]!r}, "
+                    f"recomputes to {new_s[key]!r} {where}"
+                )
+    return problems
+
+
+def _summary_scopes(
+    old: dict[str, Any], new: dict[str, Any]
+) -> list[tuple[str, dict[str, Any], dict[str, Any]]]:
+    out = [("all", old, new)]
+    for label, sub in (new.get("per_panel") or {}).items():
+        out.append((label, (old.get("per_panel") or {}).get(label, {}), sub))
+    return out
+
+
+def recompute_problems(store: Store, run: dict[str, Any]) -> list[str]:
+    """Audit check (flows.audit.AuditCheck): figures that do not reproduce, one line each."""
+    if "flatness" not in run.get("stages", {}):
+        return [f"run {run.get('run_id')}: no flatness stage to recompute"]
+    try:
+        return _flatness_problems(store, run)
+    except Exception as exc:  # a damaged table is reported, the audit goes on
+        return [f"run {run.get('run_id')}: flatness could not be recomputed ({exc})"]

@@ -1,0 +1,280 @@
+"""`ivmp compare`: the paper's experiments as commands (section 4-5, Tables 2-4; contract 11).
+
+    ivmp compare RUN RUN [RUN...] [--json]        repeatability of inspections of one panel
+    ivmp compare RUN --reference FILE [--json]    against a reference instrument's CSV
+
+Any run with a points3d stage (`adjust` of an inspection, `points` of `ivmp flatness --store`)
+can be compared. Targets are matched by ID, uncoded ('u...') ones by position after a rigid fit
+on the coded ones (`ivmp_core.flatness.comparison`). Runs must be of one panel (same simulated
+scene when both record one; in any case >= 4 coded targets in common) and of one points3d schema
+version; a reference file must have unique IDs, none unknown to the run, and >= 4 in common.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from flows.cli import _print_json
+from ivmp_core.errors import InputError
+from ivmp_core.flatness.comparison import match_targets, repeatability
+from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
+from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
+from tasks.covariance_table import covariance_from_table
+from tasks.schemas import POINTS3D, POINTS3D_COVARIANCE
+from tasks.store import StageRef, Store, validate_run_id
+
+POINT_STAGES = ("adjust", "points")
+_XYZ = ["x_mm", "y_mm", "z_mm"]
+_SIG = ["sx_mm", "sy_mm", "sz_mm"]
+
+
+@dataclass(frozen=True)
+class RunPoints:
+    run_id: str
+    ref: StageRef
+    points: pd.DataFrame
+    schema_version: int
+    scene: Any
+    flatness: dict[str, Any]
+
+
+def load_run(store: Store, run_id: str) -> RunPoints:
+    """A stored run's points3d, its schema version, its scene (if simulated) and flatness."""
+    record = store.read_run(validate_run_id(run_id))
+    stage = next((s for s in POINT_STAGES if s in record.get("stages", {})), None)
+    if stage is None:
+        raise InputError(f"run {run_id} has no points3d stage (adjust or points)")
+    ref = store.ref_from_run(record, stage)
+    version = store.read_manifest(ref).get("schemas", {}).get(POINTS3D.name)
+    if version != POINTS3D.version:
+        raise InputError(
+            f"run {run_id}: points3d schema version {version}, this software reads "
+            f"{POINTS3D.version}"
+        )
+    points = store.read_table(ref, POINTS3D)
+    flat: dict[str, Any] = {}
+    if "flatness" in record["stages"]:
+        path = Path(store.ref_from_run(record, "flatness").dir) / "summary.json"
+        flat = json.loads(path.read_text())
+    if not flat:
+        flat = evaluate_flatness(points[_XYZ].to_numpy(), FlatnessParams(method="lsq")).to_summary()
+    return RunPoints(run_id, ref, points, int(version), record.get("config", {}).get("scene"), flat)
+
+
+def _check_same_panel(runs: list[RunPoints]) -> None:
+    first = runs[0]
+    for r in runs[1:]:
+        if first.scene is not None and r.scene is not None and first.scene != r.scene:
+            keys = sorted(k for k in first.scene if first.scene.get(k) != r.scene.get(k))
+            raise InputError(
+                f"runs {first.run_id} and {r.run_id} are of different panels "
+                f"(scene {', '.join(keys)} differ)"
+            )
+
+
+def _ids(df: pd.DataFrame) -> list[str]:
+    return df["target_id"].astype(str).tolist()
+
+
+def compare_runs(store: Store, run_ids: list[str]) -> dict[str, Any]:
+    """Contract 11, repeatability form, plus the per-run rows of Table 2 and per-target spread."""
+    if len(set(run_ids)) != len(run_ids):
+        raise InputError("compare: a run is given twice")
+    runs = [load_run(store, r) for r in run_ids]
+    _check_same_panel(runs)
+    rep = repeatability([(_ids(r.points), r.points[_XYZ].to_numpy()) for r in runs])
+    flat = np.array([r.flatness["flatness_mm"] for r in runs])
+    rows = [
+        {
+            "run_id": r.run_id,
+            "flatness_mm": float(r.flatness["flatness_mm"]),
+            "max_dev_mm": r.flatness.get("max_dev_mm"),
+            "min_dev_mm": r.flatness.get("min_dev_mm"),
+            "lsq_flatness_mm": r.flatness.get("lsq_flatness_mm"),
+            "flatness_u_mm": r.flatness.get("flatness_u_mm"),
+            "n_points": len(r.points),
+        }
+        for r in runs
+    ]
+    per_target = [
+        {"target_id": t, "sx_mm": float(s[0]), "sy_mm": float(s[1]), "sz_mm": float(s[2])}
+        for t, s in zip(rep.target_ids, rep.per_target_std_mm, strict=True)
+    ]
+    return {
+        "runs": rows,
+        "flatness_std_mm": float(flat.std(ddof=1)),
+        "flatness_range_mm": float(flat.max() - flat.min()),
+        "n_common_targets": len(rep.target_ids),
+        "coord_std_mm": [float(v) for v in rep.coord_std_mm],
+        "coord_std_max_mm": [float(v) for v in rep.per_target_std_mm.max(axis=0)],
+        "matching": "coded targets by ID; uncoded ('u...') by position after a rigid fit",
+        "per_target_std": per_target,
+    }
+
+
+def read_reference(path: Path) -> pd.DataFrame:
+    """Reference CSV `target_id,x_mm,y_mm,z_mm[,sx_mm,sy_mm,sz_mm]`, or InputError."""
+    if not path.is_file():
+        raise InputError(f"{path}: reference file not found")
+    try:
+        ref = pd.read_csv(path, skipinitialspace=True, dtype={"target_id": str})
+    except Exception as exc:  # pandas raises many types for a corrupt file
+        raise InputError(f"{path}: cannot read ({type(exc).__name__})") from None
+    missing = [c for c in ["target_id", *_XYZ] if c not in ref.columns]
+    if missing:
+        raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
+    for c in [*_XYZ, *[s for s in _SIG if s in ref.columns]]:
+        values = pd.to_numeric(ref[c], errors="coerce")
+        if not np.isfinite(values.to_numpy(dtype=float)).all():
+            row = int(np.flatnonzero(~np.isfinite(values.to_numpy(dtype=float)))[0])
+            raise InputError(f"{path}: column {c} row {row + 1} is not a finite number")
+        ref[c] = values.astype(float)
+    ref["target_id"] = ref["target_id"].astype(str).str.strip()
+    dup = sorted(set(ref["target_id"][ref["target_id"].duplicated()]))
+    if dup:
+        raise InputError(f"{path}: duplicate target ID(s) {', '.join(dup[:10])}")
+    return ref
+
+
+def _run_uncertainty(
+    store: Store, run: RunPoints, rows: np.ndarray, params: UncertaintyParams
+) -> float | None:
+    pts = run.points.iloc[rows]
+    cov_path = Path(run.ref.dir) / f"{POINTS3D_COVARIANCE.name}.parquet"
+    xyz = pts[_XYZ].to_numpy()
+    if cov_path.is_file():
+        cov = covariance_from_table(store.read_table(run.ref, POINTS3D_COVARIANCE), _ids(pts))
+        return flatness_uncertainty(xyz, params, covariance_mm2=cov).get().u_mm
+    sig = pts[_SIG].to_numpy(dtype=float)
+    if not np.isfinite(sig).all():
+        return None
+    return flatness_uncertainty(xyz, params, sigmas_mm=sig).get().u_mm
+
+
+def compare_reference(
+    store: Store, run_id: str, path: Path, params: UncertaintyParams
+) -> dict[str, Any]:
+    """Contract 11, reference form: rigid fit by ID, per-target differences, flatness of both."""
+    run = load_run(store, run_id)
+    ref = read_reference(path)
+    run_ids = set(_ids(run.points))
+    unknown = sorted(t for t in ref["target_id"] if not t.startswith("u") and t not in run_ids)
+    if unknown:
+        raise InputError(
+            f"{path}: {len(unknown)} target ID(s) unknown to run {run_id}: {', '.join(unknown[:10])}"
+        )
+    ri, pi = match_targets(
+        ref["target_id"].tolist(),
+        ref[_XYZ].to_numpy(),
+        _ids(run.points),
+        run.points[_XYZ].to_numpy(),
+        what=f"run {run_id} vs {path.name}",
+    )
+    from ivmp_core.flatness.comparison import fit_rigid
+
+    ours = run.points.iloc[pi]
+    theirs = ref.iloc[ri]
+    fit = fit_rigid(ours[_XYZ].to_numpy(), theirs[_XYZ].to_numpy())
+    mine = evaluate_flatness(ours[_XYZ].to_numpy(), FlatnessParams(method="lsq"))
+    other = evaluate_flatness(theirs[_XYZ].to_numpy(), FlatnessParams(method="lsq"))
+    u_run = _run_uncertainty(store, run, pi, params)
+    u_ref = None
+    if all(c in ref.columns for c in _SIG):
+        u_ref = (
+            flatness_uncertainty(theirs[_XYZ].to_numpy(), params, sigmas_mm=theirs[_SIG].to_numpy())
+            .get()
+            .u_mm
+        )
+    u_c = None if u_run is None else float(np.hypot(u_run, u_ref or 0.0))
+    diff = mine.flatness_mm - other.flatness_mm
+    d = fit.residuals_mm
+    return {
+        "run_id": run_id,
+        "reference": str(path),
+        "n_common": len(pi),
+        "n_reference": len(ref),
+        "n_run": len(run.points),
+        "rmse_mm": [float(v) for v in fit.rmse_mm],
+        "rmse_3d_mm": float(np.sqrt(np.mean(np.sum(d**2, axis=1)))),
+        "flatness_mm": mine.flatness_mm,
+        "reference_flatness_mm": other.flatness_mm,
+        "difference_mm": diff,
+        "flatness_u_mm": u_run,
+        "reference_flatness_u_mm": u_ref,
+        "difference_u_mm": u_c,
+        "en": None if not u_c else abs(diff) / (2.0 * u_c),
+        "rows": [
+            {
+                "detection": name,
+                "flatness_mm": r.flatness_mm,
+                "max_dev_mm": r.max_dev_mm,
+                "min_dev_mm": r.min_dev_mm,
+                "lsq_flatness_mm": r.lsq_flatness_mm,
+            }
+            for name, r in (("IVMP", mine), ("reference", other))
+        ],
+        "per_target": [
+            {"target_id": t, "dx_mm": float(a), "dy_mm": float(b), "dz_mm": float(c)}
+            for t, (a, b, c) in zip(theirs["target_id"], d, strict=True)
+        ],
+    }
+
+
+def _fmt(v: Any, spec: str = ".4f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def print_repeatability(out: dict[str, Any]) -> None:
+    print("Flatness detection repetition (paper Table 2 layout), mm")
+    print(f"{'run':<28} {'flatness':>9} {'largest dev':>12} {'smallest dev':>13} {'u':>8}")
+    for r in out["runs"]:
+        print(
+            f"{r['run_id']:<28} {r['flatness_mm']:9.4f} {_fmt(r['max_dev_mm'], '+12.4f')}"
+            f" {_fmt(r['min_dev_mm'], '+13.4f')} {_fmt(r['flatness_u_mm'], '8.4f')}"
+        )
+    sx, sy, sz = out["coord_std_mm"]
+    print(
+        f"flatness std {out['flatness_std_mm']:.4f}  range {out['flatness_range_mm']:.4f};"
+        f" {out['n_common_targets']} common targets, coordinate std (RMS over targets)"
+        f" x {sx:.4f} y {sy:.4f} z {sz:.4f}"
+    )
+
+
+def print_reference(out: dict[str, Any]) -> None:
+    print("Flatness detection compared with a reference (paper Tables 3-4 layout), mm")
+    print(f"{'detection':<12} {'flatness':>9} {'largest dev':>12} {'smallest dev':>13}")
+    for r in out["rows"]:
+        print(
+            f"{r['detection']:<12} {r['flatness_mm']:9.4f} {r['max_dev_mm']:+12.4f}"
+            f" {r['min_dev_mm']:+13.4f}"
+        )
+    print(
+        f"difference {out['difference_mm']:+.4f} mm, combined u {_fmt(out['difference_u_mm'])}"
+        f" mm (En {_fmt(out['en'], '.2f')}); {out['n_common']} common targets; RMSE after rigid"
+        f" fit x {out['rmse_mm'][0]:.4f} y {out['rmse_mm'][1]:.4f} z {out['rmse_mm'][2]:.4f}"
+    )
+
+
+def compare_command(args: argparse.Namespace) -> int:
+    store = Store()
+    if args.reference:
+        if len(args.runs) != 1:
+            raise InputError("compare --reference takes exactly one run")
+        if not 50 <= args.draws <= 200_000:
+            raise InputError(f"--draws {args.draws}: between 50 and 200000")
+        params = UncertaintyParams(draws=args.draws)
+        out = compare_reference(store, args.runs[0], Path(args.reference), params)
+        (_print_json if args.json else print_reference)(out)
+    else:
+        if len(args.runs) < 2:
+            raise InputError("compare needs at least 2 runs (or one run and --reference FILE)")
+        out = compare_runs(store, args.runs)
+        (_print_json if args.json else print_repeatability)(out)
+    return 0

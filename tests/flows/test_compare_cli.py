@@ -1,0 +1,153 @@
+"""`ivmp compare` (contract 11) and `ivmp audit --recompute` (contract 12) on stored point runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from flows.compare import RunPoints, _check_same_panel, compare_reference, compare_runs
+from ivmp_core.errors import InputError
+from ivmp_core.flatness.evaluation import evaluate_flatness
+from ivmp_core.flatness.uncertainty import UncertaintyParams
+from tasks.schemas import POINTS3D
+from tasks.store import Store, sha256_file
+from tests.flows.test_cli import ivmp
+from tests.ivmp_core.flatness.flatness_cases import deformed_panel
+
+N, N_CODED, SIGMA = 80, 20, 0.01
+
+
+@pytest.fixture
+def store_env(prefect_server: dict[str, str], tmp_path: Path) -> dict[str, str]:
+    return {**prefect_server, "IVMP_STORE": str(tmp_path / "store")}
+
+
+def _ids() -> list[str]:
+    return [str(i + 1) for i in range(N_CODED)] + [f"u{i:04d}" for i in range(N - N_CODED)]
+
+
+def _inspection(truth: np.ndarray, seed: int, path: Path) -> Path:
+    """One 'inspection': truth + noise, in its own datum, uncoded labels in its own order."""
+    rng = np.random.default_rng(seed)
+    rot = Rotation.from_euler("xyz", rng.normal(0, 0.01, 3), degrees=True).as_matrix()
+    pts = (truth + rng.normal(0, SIGMA, truth.shape)) @ rot.T + rng.normal(0, 1, 3)
+    perm = np.concatenate([np.arange(N_CODED), N_CODED + rng.permutation(N - N_CODED)])
+    df = pd.DataFrame(pts[perm], columns=["x", "y", "z"]).assign(
+        target_id=_ids(), sx_mm=SIGMA, sy_mm=SIGMA, sz_mm=SIGMA
+    )
+    df.to_csv(path, index=False)
+    return path
+
+
+def _json(env: dict[str, str], *args: str) -> dict:
+    out = ivmp(*args, "--json", env=env)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.server
+def test_compare_repeatability_reference_and_audit_recompute(
+    store_env: dict[str, str], tmp_path: Path
+) -> None:
+    truth = deformed_panel("waves", n=N, amplitude_mm=0.3, seed=7, noise_mm=0.02)
+    runs = [
+        _json(
+            store_env,
+            "flatness",
+            str(_inspection(truth, k, tmp_path / f"run{k}.csv")),
+            "--store",
+            "--set",
+            "flatness.uncertainty.draws=50",
+        )
+        for k in range(3)
+    ]
+    ids = [r["run_id"] for r in runs]
+    rep = _json(store_env, "compare", *ids)
+    flat = np.array([r["flatness_mm"] for r in runs])
+    assert [r["run_id"] for r in rep["runs"]] == ids
+    assert rep["flatness_std_mm"] == pytest.approx(flat.std(ddof=1), abs=1e-12)
+    assert rep["flatness_range_mm"] == pytest.approx(np.ptp(flat), abs=1e-12)
+    assert rep["n_common_targets"] == N  # uncoded ones matched by position despite new labels
+    # 3 runs: the per-target std has 2 degrees of freedom; RMS over 80 targets within 20 %.
+    assert np.allclose(rep["coord_std_mm"], SIGMA, rtol=0.2), rep["coord_std_mm"]
+
+    # Reference instrument: the truth in another frame, with 5 um noise, by ID (coded) and
+    # tracker labels for the uncoded ones.
+    rng = np.random.default_rng(11)
+    rot = Rotation.from_euler("xyz", [2, -1, 40], degrees=True).as_matrix()
+    ref_pts = truth @ rot.T + [1000, 2000, 300] + rng.normal(0, 0.005, truth.shape)
+    ref_ids = [str(i + 1) for i in range(N_CODED)] + [f"u-T{i}" for i in range(N - N_CODED)]
+    ref_path = tmp_path / "tracker.csv"
+    pd.DataFrame(ref_pts, columns=["x_mm", "y_mm", "z_mm"]).assign(
+        target_id=ref_ids, sx_mm=0.005, sy_mm=0.005, sz_mm=0.005
+    ).to_csv(ref_path, index=False)
+    out = _json(store_env, "compare", ids[0], "--reference", str(ref_path), "--draws", "60")
+    assert out["n_common"] == N
+    assert np.allclose(out["rmse_mm"], np.hypot(SIGMA, 0.005), rtol=0.3), out["rmse_mm"]
+    assert out["reference_flatness_mm"] == pytest.approx(
+        evaluate_flatness(ref_pts).flatness_mm, abs=1e-12
+    )
+    assert out["difference_mm"] == pytest.approx(
+        out["flatness_mm"] - out["reference_flatness_mm"], abs=1e-15
+    )
+    assert out["difference_u_mm"] == pytest.approx(
+        np.hypot(out["flatness_u_mm"], out["reference_flatness_u_mm"])
+    )
+
+    store = Store(store_env["IVMP_STORE"])
+    params = UncertaintyParams(draws=50)
+    bad = pd.read_csv(ref_path, dtype={"target_id": str})
+    cases = {
+        "duplicate target ID(s) 3": bad.assign(target_id=bad.target_id.replace("2", "3")),
+        "unknown to run": bad.assign(target_id=bad.target_id.replace("5", "99")),
+        "3 targets in common": bad.iloc[[0, 1, 2, *range(N_CODED, N)]],
+    }
+    for words, frame in cases.items():
+        frame.to_csv(tmp_path / "bad.csv", index=False)
+        with pytest.raises(InputError, match=words):
+            compare_reference(store, ids[0], tmp_path / "bad.csv", params)
+    with pytest.raises(InputError, match="given twice"):
+        compare_runs(store, [ids[0], ids[0]])
+
+    # Contract 12: intact -> 0; points3d altered together with its manifest -> named, non-zero.
+    assert ivmp("audit", ids[0], "--recompute", env=store_env).returncode == 0
+    record = json.loads((Path(store_env["IVMP_STORE"]) / "runs" / ids[0] / "run.json").read_text())
+    stage_dir = Path(store.ref_from_run(record, "points").dir)
+    table = store.read_table(store.ref_from_run(record, "points"), POINTS3D)
+    table.loc[3, "z_mm"] += 0.05
+    points_file = stage_dir / "points3d.parquet"
+    points_file.chmod(0o644)
+    POINTS3D_writer(table, points_file)
+    manifest_path = stage_dir / "manifest.json"
+    manifest_path.chmod(0o644)
+    manifest = json.loads(manifest_path.read_text())
+    manifest["files"]["points3d.parquet"] = {
+        "sha256": sha256_file(points_file),
+        "bytes": points_file.stat().st_size,
+    }
+    manifest_path.write_text(json.dumps(manifest))
+    assert ivmp("audit", ids[0], env=store_env).returncode == 0  # hashes cannot see it
+    audit = ivmp("audit", ids[0], "--recompute", env=store_env)
+    assert audit.returncode != 0
+    assert "points3d.parquet" in audit.stdout and "flatness_mm" in audit.stdout, audit.stdout
+
+
+def POINTS3D_writer(table: pd.DataFrame, path: Path) -> None:  # noqa: N802
+    import pyarrow.parquet as pq
+
+    pq.write_table(POINTS3D.to_arrow(table), path)
+
+
+def test_runs_of_different_panels_are_refused() -> None:
+    def run(run_id: str, scene: dict) -> RunPoints:
+        return RunPoints(run_id, None, pd.DataFrame(), 1, scene, {})  # type: ignore[arg-type]
+
+    scene = {"antenna": {"length_mm": 10000}, "seed": 0}
+    _check_same_panel([run("a", scene), run("b", dict(scene))])
+    with pytest.raises(InputError, match="runs a and c are of different panels.*seed"):
+        _check_same_panel([run("a", scene), run("c", {**scene, "seed": 1})])
