@@ -153,7 +153,8 @@ def publish_artifacts(store: Store, result: StageResult, flatness: StageRef) -> 
         key="ivmp-report-link",
         link=path.as_uri(),
         link_text=f"inspection report ({report['verdict']['headline']})",
-        description="The self-contained HTML report of this run (open on the store's machine)",
+        # The UI shows no href for a file:// link, so the path is spelled out for copying.
+        description=f"Self-contained HTML report, on the store's machine: {path}",
     )
 
 

@@ -165,51 +165,103 @@ def lineage(store: Store, inputs: dict[str, StageRef]) -> list[dict[str, Any]]:
     return list(seen.values())
 
 
-def _rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """src (n, 3) moved onto dst by the least-squares rotation + translation (Kabsch)."""
+def _rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation R (3, 3) and translation t (3,) with dst ~ src @ R.T + t (Kabsch)."""
     cs, cd = src.mean(axis=0), dst.mean(axis=0)
     u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
     d = np.sign(np.linalg.det(vt.T @ u.T))
     rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return (src - cs) @ rot.T + cd
+    return rot, cd - cs @ rot.T
+
+
+def match_truth(
+    points: pd.DataFrame, truth: pd.DataFrame, radius_mm: float = 5.0
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Row indices (measured, truth) of corresponding targets, and how many matched by ID.
+
+    Coded targets carry the same ID in both tables; an uncoded target's label is the
+    reconstruction's own, so it is matched by position: nearest truth target, after the rigid
+    transform fitted on the coded ones, within `radius_mm` (well under the target spacing) and
+    mutual (no truth target taken twice).
+    """
+    from scipy.spatial import cKDTree
+
+    t_index = {tid: i for i, tid in enumerate(truth["target_id"].astype(str))}
+    ids = points["target_id"].astype(str).to_numpy()
+    by_id = [(i, t_index[tid]) for i, tid in enumerate(ids) if tid in t_index]
+    pairs = list(by_id)
+    meas = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
+    true = truth[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
+    if len(by_id) >= 3:
+        mi, ti = (np.array(v) for v in zip(*by_id, strict=True))
+        rot, t = _rigid_fit(meas[mi], true[ti])
+        free_t = np.setdiff1d(np.arange(len(true)), ti)
+        free_m = np.setdiff1d(np.arange(len(meas)), mi)
+        if len(free_t) and len(free_m):
+            moved = meas[free_m] @ rot.T + t
+            dist, nearest = cKDTree(true[free_t]).query(moved)
+            back = cKDTree(moved).query(true[free_t][nearest])[1]
+            for k, (d, j) in enumerate(zip(dist, nearest, strict=True)):
+                if d <= radius_mm and back[k] == k:
+                    pairs.append((int(free_m[k]), int(free_t[j])))
+    if not pairs:
+        return np.empty(0, int), np.empty(0, int), 0
+    m, tr = (np.array(v, dtype=int) for v in zip(*pairs, strict=True))
+    return m, tr, len(by_id)
 
 
 def simulation_check(
     points: pd.DataFrame, truth: pd.DataFrame, summary: dict[str, Any]
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """Errors of the measured points against simulated truth, by target ID.
+    """Errors of the measured points against simulated truth (see `match_truth`).
 
-    Coordinates are compared after a best-fit rigid transform (the adjustment's datum is its
-    own); the flatness needs none (it is invariant to the datum). `normalised_rms` is the RMS
-    of error / reported sigma per axis: near 1 when the reported sigmas are honest.
+    Coordinates are compared in the measured frame, truth moved onto it by the best-fit rigid
+    transform over every matched target (the adjustment's datum is its own); the flatness needs none (it is invariant to the datum), and
+    is compared with the true flatness of the same targets. `normalised_rms` is the RMS of
+    error / reported sigma per axis: near 1 when the reported sigmas are honest.
     """
-    merged = points.merge(truth, on="target_id", suffixes=("", "_true"))
-    meas = merged[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
-    true = merged[["x_mm_true", "y_mm_true", "z_mm_true"]].to_numpy(dtype=float)
-    d = _rigid_fit(meas, true) - true if len(merged) >= 3 else np.full_like(meas, np.nan)
+    mi, ti, n_by_id = match_truth(points, truth)
+    meas = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)[mi]
+    true = truth[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)[ti]
+    if len(mi) >= 3:
+        # Truth moved into the measured frame: the errors then share axes with the sigmas.
+        rot, t = _rigid_fit(true, meas)
+        d = meas - (true @ rot.T + t)
+    else:
+        d = np.full_like(meas, np.nan)
     errors = pd.DataFrame(
-        {"target_id": merged["target_id"], "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]}
+        {
+            "target_id": points["target_id"].to_numpy()[mi],
+            "dx_mm": d[:, 0],
+            "dy_mm": d[:, 1],
+            "dz_mm": d[:, 2],
+        }
     )
-    sig = merged[["sx_mm", "sy_mm", "sz_mm"]].to_numpy(dtype=float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        norm = np.sqrt(np.nanmean(np.square(d / sig), axis=0)) if np.isfinite(sig).any() else None
-    true_flat = (
-        evaluate_flatness(true, FlatnessParams(method="exact")).flatness_mm
-        if len(merged) >= 4
-        else None
-    )
+    sig = points[["sx_mm", "sy_mm", "sz_mm"]].to_numpy(dtype=float)[mi]
+    norm = None
+    if len(mi) and np.isfinite(sig).all():
+        norm = [float(v) for v in np.sqrt(np.mean(np.square(d / sig), axis=0))]
+    params = FlatnessParams(method="exact")
+    true_flat = evaluate_flatness(true, params).flatness_mm if len(mi) >= 4 else None
+    meas_flat = evaluate_flatness(meas, params).flatness_mm if len(mi) >= 4 else None
+    all_flat = evaluate_flatness(truth[["x_mm", "y_mm", "z_mm"]].to_numpy(float), params)
     ci = summary.get("flatness_ci95_mm")
+    whole = len(mi) == len(points)
     check = {
         "n_truth": len(truth),
-        "n_matched": len(merged),
-        "n_unmatched_measured": int(len(points) - len(merged)),
-        "rmse_mm": [float(v) for v in np.sqrt(np.mean(np.square(d), axis=0))],
+        "n_measured": len(points),
+        "n_matched_by_id": n_by_id,
+        "n_matched_by_position": int(len(mi) - n_by_id),
+        "rmse_mm": [float(v) for v in np.sqrt(np.mean(np.square(d), axis=0))] if len(d) else None,
         "max_abs_mm": [float(v) for v in np.max(np.abs(d), axis=0)] if len(d) else None,
-        "normalised_rms": None if norm is None else [float(v) for v in norm],
+        "normalised_rms": norm,
+        "true_flatness_all_targets_mm": float(all_flat.flatness_mm),
         "true_flatness_mm": true_flat,
-        "flatness_error_mm": None if true_flat is None else summary["flatness_mm"] - true_flat,
+        "flatness_error_mm": None
+        if true_flat is None or meas_flat is None
+        else float(meas_flat - true_flat),
         "ci95_covers_truth": None
-        if ci is None or true_flat is None
+        if ci is None or true_flat is None or not whole
         else bool(ci[0] <= true_flat <= ci[1]),
     }
     return errors, check

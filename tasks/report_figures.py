@@ -281,7 +281,7 @@ def truth_errors(errors: pd.DataFrame, dpi: int) -> bytes:
                 color=AXIS_COLOURS[axis],
                 label=f"d{axis} (rms {np.sqrt(np.mean(values**2)):.1f} um)",
             )
-        ax.set_xlabel("measured - true, after best-fit rigid transform [um]")
+        ax.set_xlabel("measured - true, measured frame, after best-fit rigid transform [um]")
         ax.set_ylabel("targets")
         ax.legend(fontsize=8)
         return _png(fig)

@@ -185,7 +185,12 @@ def _photogrammetry(c: ReportContent, figures: dict[str, bytes], max_rows: int) 
     if "residuals" in c.adjust:
         if c.adjust_summary:
             keep = {k: v for k, v in c.adjust_summary.items() if not isinstance(v, dict | list)}
-            out.append(_kv(list(keep.items())))
+            out.append(
+                "<details><summary>adjustment summary: sigma0 "
+                f"{_fmt(keep.get('sigma0'), 4)}, {_fmt(keep.get('n_observations'))} observations,"
+                f" {_fmt(keep.get('n_rejected'))} rejected</summary>{_kv(list(keep.items()))}"
+                "</details>"
+            )
         out.append('<div class="row">')
         out.append(
             _img(
@@ -228,7 +233,12 @@ def _photogrammetry(c: ReportContent, figures: dict[str, bytes], max_rows: int) 
         rej = c.adjust["rejected_observations"]
         out.append(f"<p>{len(rej)} observation(s) rejected by the adjustment.</p>")
         if len(rej):
-            out.append(table(rej, max_rows=max_rows))
+            out.append(table(rej.head(10)))
+        if len(rej) > 10:
+            out.append(
+                f"<details><summary>all {len(rej)} rejected observations</summary>"
+                f"{table(rej, max_rows=max_rows)}</details>"
+            )
     else:
         out.append(_missing(c.missing.get("rejected_observations", "no rejections table")))
     return "".join(out)
@@ -274,13 +284,17 @@ def _simulation(c: ReportContent, figures: dict[str, bytes]) -> str:
         return "-" if v is None else ", ".join(f"{x * scale:.2f}" for x in v) + unit
 
     rows = [
-        ("targets in truth / matched by ID", f"{t['n_truth']} / {t['n_matched']}"),
-        ("measured targets not in truth", t["n_unmatched_measured"]),
+        ("targets: truth / measured", f"{t['n_truth']} / {t['n_measured']}"),
+        (
+            "matched by ID (coded) / by position (uncoded, within 5 mm)",
+            f"{t['n_matched_by_id']} / {t['n_matched_by_position']}",
+        ),
         ("RMSE x, y, z after best-fit rigid transform", xyz(t["rmse_mm"])),
         ("max |error| x, y, z", xyz(t["max_abs_mm"])),
         ("RMS of error / reported sigma x, y, z (1 = honest)", xyz(t["normalised_rms"], 1.0, "")),
-        ("true flatness [mm]", t["true_flatness_mm"]),
-        ("measured - true flatness [mm]", t["flatness_error_mm"]),
+        ("true flatness of the matched targets [mm]", t["true_flatness_mm"]),
+        ("true flatness of all truth targets [mm]", t["true_flatness_all_targets_mm"]),
+        ("measured - true flatness, matched targets [mm]", t["flatness_error_mm"]),
         ("95 % interval covers the true flatness", t["ci95_covers_truth"]),
     ]
     return (
