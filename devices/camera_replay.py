@@ -19,10 +19,24 @@ from devices.camera import Camera, CameraError, Frame
 class ReplayCamera(Camera):
     """Serves ``paths`` in the given order; the n-th trigger yields ``paths[n]``."""
 
-    def __init__(self, paths: Sequence[Path | str], name: str) -> None:
+    def __init__(
+        self, paths: Sequence[Path | str], name: str, data: Sequence[bytes] | None = None
+    ) -> None:
         super().__init__(name)
         self._paths = [Path(p) for p in paths]
+        # Encoded file contents already read (and hashed) by the caller: served instead of
+        # reading the files again, so what is decoded is exactly what was hashed.
+        self._data = list(data) if data is not None else None
+        if self._data is not None and len(self._data) != len(self._paths):
+            raise ValueError("one data item per path")
         self._pending: collections.deque[tuple[int, int]] = collections.deque()
+
+    @classmethod
+    def from_bytes(
+        cls, data: Sequence[bytes], paths: Sequence[Path | str], name: str
+    ) -> ReplayCamera:
+        """Serves the encoded images `data` (their files' names in `paths`, for messages)."""
+        return cls(paths, name, data=data)
 
     @classmethod
     def from_folder(cls, folder: Path | str, pattern: str, name: str) -> ReplayCamera:
@@ -37,7 +51,7 @@ class ReplayCamera(Camera):
     def _open_backend(self) -> None:
         if not self._paths:
             raise CameraError(self.name, "replay folder has no matching images")
-        missing = [p for p in self._paths if not p.is_file()]
+        missing = [p for p in self._paths if not p.is_file()] if self._data is None else []
         if missing:
             raise CameraError(self.name, f"replay image missing: {missing[0]}")
         self._pending.clear()
@@ -52,7 +66,11 @@ class ReplayCamera(Camera):
             raise CameraError(self.name, "grab() without a pending trigger")
         frame_id, timestamp_ns = self._pending.popleft()
         path = self._paths[frame_id]
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if self._data is not None:
+            buf = np.frombuffer(self._data[frame_id], dtype=np.uint8)
+            image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+        else:
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:
             raise CameraError(self.name, f"cannot decode replay image {path}")
         if image.ndim == 3:

@@ -156,8 +156,9 @@ def rerun_config(parent_id: str, sets: list[str]) -> tuple[dict[str, Any], Any, 
     validate_run_id(parent_id)
     parent = Store().read_run(parent_id)
     source, config_sets = _rerun_source(parent, sets)
-    model = config_model(parent["pipeline"])
-    return parent, load_model(model, None, config_sets, base=parent["config"]), source
+    model = config_model(str(parent.get("pipeline")))
+    base = parent.get("config")
+    return parent, load_model(model, None, config_sets, base=base or {}), source
 
 
 def rerun_run(

@@ -7,10 +7,13 @@ cached. run.json is rewritten after every stage, so an interrupted run shows how
 
 from __future__ import annotations
 
+import os
+import socket
 import sys
 import time
 from collections.abc import Mapping
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 from prefect import flow
@@ -23,7 +26,7 @@ from tasks import flatness as flatness_stage
 from tasks import points as points_stage
 from tasks import report as report_stage
 from tasks import sweep as sweep_stage
-from tasks.stage import StageResult
+from tasks.stage import StageResult, check_outside_inputs
 from tasks.store import StageRef, Store, StoreError, code_version
 
 POINTS_PIPELINE: tuple[Step, ...] = (
@@ -93,6 +96,9 @@ def new_run_record(
         "parent_run": parent,
         "from_stage": from_stage,
         "command": sys.argv,
+        # Who runs it: a "running" record whose process is gone was interrupted (`ivmp runs`).
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
         "software": code_version(),
         "config": config.model_dump(mode="json"),
         "source": dict(source),
@@ -174,10 +180,29 @@ def run_flow(
     return record
 
 
+def check_outside(
+    pipeline: str, config: Params, source: Mapping[str, Any], skip: tuple[str, ...] = ()
+) -> None:
+    """Before a run starts: every outside input of the stages it will compute (all but `skip`)
+    still has the content its key records; else InputError naming the file and both hashes."""
+    for step in pipeline_steps(pipeline):
+        if step.name not in skip:
+            check_outside_inputs(step.spec, step.params(config, source), step.runtime(source))
+
+
 def plan_rerun(
-    store: Store, parent: Mapping[str, Any], from_stage: str, config: Params
+    store: Store,
+    parent: Mapping[str, Any],
+    from_stage: str,
+    config: Params,
+    source: Mapping[str, Any] | None = None,
 ) -> tuple[dict[str, StageRef], tuple[str, ...]]:
-    """Which stages a rerun reuses (upstream of `from_stage`) and which it recomputes."""
+    """Which stages a rerun reuses (upstream of `from_stage`) and which it computes.
+
+    `source`: the rerun's source (default: the parent's; `--set points.path=...` changes it).
+    Raises StoreError, before anything is recorded, when a reused stage is missing or damaged
+    or when the overrides change a stage upstream of `from_stage`.
+    """
     pipeline = parent["pipeline"]
     names = stage_names(pipeline)
     if from_stage not in names:
@@ -188,12 +213,27 @@ def plan_rerun(
     upstream = names[:cut]
     old_config = config_model(pipeline).model_validate(parent["config"])
     steps = {s.name: s for s in pipeline_steps(pipeline)}
-    source = parent.get("source", {})
+    old_source = parent.get("source", {})
+    source = old_source if source is None else source
     for name in upstream:
         # Overriding an upstream stage's parameters would make the reused stage a lie.
-        if steps[name].params(old_config, source) != steps[name].params(config, source):
+        try:
+            old_params = steps[name].params(old_config, old_source)
+            new_params = steps[name].params(config, source)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StoreError(
+                f"run {parent.get('run_id')}: stage {name}'s parameters cannot be derived from "
+                f"its run record ({type(exc).__name__}: {exc})"
+            ) from None
+        if old_params != new_params:
             raise StoreError(
                 f"--set changes stage {name}, which is upstream of --from {from_stage}"
             )
     reuse = {name: store.ref_from_run(parent, name) for name in upstream}
+    for name, ref in reuse.items():
+        if (problems := store.verify_stage_dir(Path(ref.dir), key=ref.key)) != []:
+            raise StoreError(
+                f"stage {name} ({ref.key}) of run {parent.get('run_id')} is damaged or missing "
+                f"({problems[0]}); run `ivmp audit {parent.get('run_id')}`"
+            )
     return reuse, tuple(names[cut:])

@@ -32,4 +32,6 @@ def config_model(pipeline: str) -> type[Params]:
         return PointsConfig
     if base in ("inspection", "replay"):
         return inspection_config_model()
-    raise ValueError(f"unknown pipeline {pipeline!r}")
+    from flows.config import ConfigError
+
+    raise ConfigError(f"unknown pipeline {pipeline!r}")

@@ -10,8 +10,11 @@ and the sweep is a run of its own, so it can be audited and compared.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import itertools
+import socket
 import sys
+import urllib.parse
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +55,28 @@ def load_grid(path: Path | str) -> list[dict[str, Any]]:
     return settings
 
 
+def check_dask_address(address: str, timeout_s: float = 3.0) -> tuple[str, int]:
+    """(host, port) of a `tcp://host:port` scheduler address that accepts a connection now;
+    else a one-line ConfigError (malformed, or nothing listening), before anything is recorded."""
+    try:
+        parts = urllib.parse.urlsplit(address)
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host = port = None
+    if parts_ok := (address.startswith(("tcp://", "tls://")) and host and port):
+        try:
+            with socket.create_connection((host, port), timeout=timeout_s):
+                pass
+        except OSError as exc:
+            reason = exc.strerror or type(exc).__name__
+            raise ConfigError(
+                f"--address {address}: no Dask scheduler reachable ({reason})"
+            ) from None
+    if not parts_ok or host is None or port is None:
+        raise ConfigError(f"--address {address!r}: expected tcp://host:port")
+    return host, port
+
+
 def sweep_command(args: argparse.Namespace) -> int:
     from tasks.store import Store, validate_run_id
 
@@ -62,12 +87,12 @@ def sweep_command(args: argparse.Namespace) -> int:
     if args.runner != "dask" and args.address:
         raise ConfigError("--address needs --runner dask")
     if args.runner == "dask":
-        try:
-            import prefect_dask  # noqa: F401
-        except ImportError:
-            raise ConfigError(
-                "--runner dask needs the dask extra: pip install 'ivmp[dask]'"
-            ) from None
+        # Found, not imported: prefect_dask imports Prefect, which must not read its settings
+        # before `use_server` has named the server (else runs go to an ephemeral one).
+        if importlib.util.find_spec("prefect_dask") is None:
+            raise ConfigError("--runner dask needs the dask extra: pip install 'ivmp[dask]'")
+        if args.address:
+            check_dask_address(args.address)
     from flows.server import use_server
 
     use_server(progress=not args.json)

@@ -13,6 +13,7 @@ from flows.pipeline import new_run_record, pipeline_steps
 from flows.run_config import config_model
 from flows.server import flow_run_link
 from tasks import sweep as sweep_stage
+from tasks.progress import Progress
 from tasks.stage import StageResult, key_for
 from tasks.store import Store, StoreError
 
@@ -54,12 +55,12 @@ def _sweep_flow(
             store_root, points, list(range(len(params.settings))), list(params.settings)
         )
         rows = []
+        progress = Progress("sweep", len(futures), unit="setting")
         for i, fut in enumerate(futures, 1):
             rows.append(fut.result())
             if not quiet:
-                print(f"\rsweep: {i}/{len(futures)} settings", end="", file=sys.stderr, flush=True)
-        if not quiet:
-            print(file=sys.stderr)
+                progress.update(i)
+        progress.close()
         result = sweep_stage.sweep_task(store_root, params, inputs, rows=rows)
     record["stages"]["sweep"] = {
         "key": result.ref.key,
@@ -70,6 +71,31 @@ def _sweep_flow(
     record["status"] = "complete"
     store.write_run(run_id, record)
     return record
+
+
+# A temporary local cluster listens on 127.0.0.1 only and serves no dashboard (its default
+# is every interface, port 8787).
+LOCAL_CLUSTER_KWARGS: dict[str, Any] = {
+    "host": "127.0.0.1",
+    "dashboard_address": None,
+    "n_workers": 2,
+    "threads_per_worker": 1,
+}
+
+
+def dask_task_runner(address: str | None) -> Any:
+    """DaskTaskRunner on the scheduler at `address`, or on a temporary loopback-only cluster.
+
+    Call after `use_server`: the runner's workers inherit the API URL from the environment.
+    """
+    import dask
+    from prefect_dask import DaskTaskRunner
+
+    # A scheduler that stops answering fails the sweep in seconds, not after dask's 30 s.
+    dask.config.set({"distributed.comm.timeouts.connect": "5s"})
+    if address:
+        return DaskTaskRunner(address=address)
+    return DaskTaskRunner(cluster_kwargs=dict(LOCAL_CLUSTER_KWARGS))
 
 
 def run_sweep(
@@ -96,9 +122,7 @@ def run_sweep(
     )
     store.write_run(run_id, record)
     if runner == "dask":
-        from prefect_dask import DaskTaskRunner
-
-        task_runner: Any = DaskTaskRunner(address=address) if address else DaskTaskRunner()
+        task_runner: Any = dask_task_runner(address)
     else:
         task_runner = ThreadPoolTaskRunner(max_workers=2)
     try:

@@ -2,14 +2,44 @@
 
 One pydantic model per configurable thing, defaults in code, unknown keys rejected, frozen so
 that a parameter set can be hashed into a cache key and passed around without being mutated.
+
+Numbers are bounded centrally, whatever a field's own bounds say: no float anywhere in a
+parameter model (nested models, tuples and lists included) may be NaN or infinite, and no number
+may exceed +-MAX_PARAMETER_MAGNITUDE (a value that large is a typo, and downstream maths would
+overflow or allocate without limit). Fields add their own, tighter bounds (`Field(ge=, le=)`).
 """
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, model_validator
+
+MAX_PARAMETER_MAGNITUDE = 1e15
+
+
+def _too_large(value: Any) -> bool:
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, int | float):
+        return abs(value) > MAX_PARAMETER_MAGNITUDE
+    if isinstance(value, tuple | list):
+        return any(_too_large(v) for v in value)
+    return False
 
 
 class Params(BaseModel):
     """Frozen, strict-keyed parameter model; subclass it for each configurable thing."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
+
+    @model_validator(mode="after")
+    def _bounded_numbers(self) -> Params:
+        for name in type(self).model_fields:
+            if _too_large(getattr(self, name)):
+                raise ValueError(
+                    f"{name}: {getattr(self, name)!r} is beyond +-{MAX_PARAMETER_MAGNITUDE:.0e}"
+                )
+        return self

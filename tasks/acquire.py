@@ -9,9 +9,19 @@ true projected centres of every target in every image).
 
 Resume: the stage is written in the store's stable partial directory. A station is complete
 once its record `stations/<station>.json` exists (written last, atomically, after its images);
-a rerun after a crash or `kill -9` skips complete stations and redoes the one that was cut off,
-so nothing is lost and nothing is duplicated. Images depend on (seed, station) only, never on
-how many stations came before, so a resumed acquisition equals an uninterrupted one.
+a station being acquired has a marker `stations/<station>.started` (written before the platform
+moves). After a crash or `kill -9`, a rerun keeps every complete station as it is, bit for bit
+(its images and records are not touched again), and acquires the station that was cut off
+again from the start: the platform drives to it anew, so its achieved pose, and therefore its
+images, are those of the new attempt (a real platform would not stop where it stopped before),
+and its rows in `images.parquet` say so: `interrupted_attempts` (attempts cut off before the one
+kept) is >= 1 for it and 0 for every other station. Nothing is lost and nothing is duplicated;
+stations after the interrupted one are acquired as in any run (their noise depends on
+(seed, station) only), but the guarantee is the one above, not equality with an uninterrupted
+acquisition.
+
+Replay: the stored images are outside inputs (see `tasks.stage`): each is read once, hashed as
+read, and refused if it no longer has the sha256 that the stage's key records.
 """
 
 from __future__ import annotations
@@ -19,8 +29,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -35,11 +43,11 @@ from devices.modbus import DeviceLog
 from devices.platform import Platform, Station
 from devices.sim.camera import SimulatedCamera
 from devices.sim.cli import run_simulators
-from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, Rig
 from ivmp_core.geometry.kinematics import PlatformMount, pose_record, world_from_rig
 from ivmp_core.simulation.scene import SceneParams, build_scene
 from tasks.image_files import write_image
+from tasks.progress import Progress
 from tasks.schemas import (
     DEVICE_LOG,
     IMAGES,
@@ -51,23 +59,30 @@ from tasks.schemas import (
 )
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import AcquireParams, ReplaySource
-from tasks.store import StageRef, StageWriter, Store, sha256_file, write_json_atomic
+from tasks.store import (
+    OutsideInput,
+    StageRef,
+    StageWriter,
+    Store,
+    sha256_file,
+    write_json_atomic,
+)
 
-SPEC = StageSpec("acquire", 1)
+
+def _outside(params: AcquireParams, runtime: Any) -> list[OutsideInput]:
+    """The replayed image files (none when devices are driven)."""
+    if params.replay is None:
+        return []
+    return [
+        OutsideInput(f"{f.camera}/{f.station_id}", f.path, f.sha256) for f in params.replay.files
+    ]
+
+
+SPEC = StageSpec("acquire", 1, outside=_outside)
 
 
 def _station_seed(seed: int, station_id: int) -> int:
     return int(np.random.SeedSequence([seed, station_id]).generate_state(1)[0])
-
-
-def _progress(done: int, total: int, t0: float, note: str = "") -> None:
-    rate = (time.perf_counter() - t0) / max(done, 1)
-    print(
-        f"\racquire: station {done}/{total}  {rate:5.1f} s/station {note:<30}",
-        end="",
-        file=sys.stderr,
-        flush=True,
-    )
 
 
 def _pose(fields: dict[str, float], mount: PlatformMount) -> np.ndarray:
@@ -165,16 +180,14 @@ def _acquire_station(
 
 
 def _replay(writer: StageWriter, replay: ReplaySource, params: AcquireParams) -> None:
-    """Copy stored images through the replay camera into the stage, verifying each file's hash."""
+    """Copy stored images into the stage; each file is read once, hashed as read and checked
+    against the key (the replay camera serves the very bytes that were hashed)."""
     rows = []
     for cam_name in CAMERAS:
         files = [f for f in replay.files if f.camera == cam_name]
-        with ReplayCamera([f.path for f in files], cam_name) as cam:
+        data = [writer.read_outside(f"{cam_name}/{f.station_id}") for f in files]
+        with ReplayCamera.from_bytes(data, [f.path for f in files], cam_name) as cam:
             for f in files:
-                if sha256_file(Path(f.path)) != f.sha256:
-                    raise InputError(
-                        f"{f.path}: changed since the replay was set up (sha256 differs)"
-                    )
                 cam.trigger()
                 frame = cam.grab()
                 image_id = f"s{f.station_id:03d}_{cam_name}"
@@ -219,11 +232,13 @@ def _compute(
     done_dir = out / "stations"
     done_dir.mkdir(exist_ok=True)
     done = {p.stem for p in done_dir.glob("*.json")}
+    for tmp in (out / "images").glob(".*.tmp.*"):  # an image cut off before its rename
+        tmp.unlink()
     records: list[dict[str, Any]] = [
         {str(k): v for k, v in r.items()} for r in stations.to_dict(orient="records")
     ]
     todo = [r for r in records if f"{int(r['station_id']):03d}" not in done]
-    t0 = time.perf_counter()
+    progress = Progress("acquire", len(stations), unit="station")
     if todo:
         with contextlib.ExitStack() as stack:
             sims, cameras = None, None
@@ -242,10 +257,16 @@ def _compute(
                     cameras[name] = stack.enter_context(cam)
                     cameras[name].configure(params.camera)
             for i, row in enumerate(todo, 1):
+                sid = f"{int(row['station_id']):03d}"
+                # Marker first: a station cut off by a kill is known to be re-acquired.
+                marker = done_dir / f"{sid}.started"
+                attempts = _cut_off_attempts(marker)
+                write_json_atomic(marker, {"attempts_cut_off": attempts})
                 result = _acquire_station(
                     row, platform, sims, cameras, scene, rig, mount, params, out
                 )
-                sid = f"{int(row['station_id']):03d}"
+                for image in result["images"]:
+                    image["interrupted_attempts"] = attempts
                 if result["truth_points"]:
                     pd.concat(result["truth_points"], ignore_index=True).to_parquet(
                         done_dir / f"{sid}_truth.parquet"
@@ -255,11 +276,21 @@ def _compute(
                 write_json_atomic(
                     done_dir / f"{sid}.json", {"images": result["images"], "poses": result["poses"]}
                 )
+                marker.unlink()
                 if not quiet:
-                    _progress(len(done) + i, len(stations), t0)
-        if not quiet:
-            print(file=sys.stderr)
+                    progress.update(len(done) + i)
+        progress.close()
     _consolidate(writer, done_dir, scene if params.simulate else None)
+
+
+def _cut_off_attempts(marker: Path) -> int:
+    """How many earlier attempts at this station were cut off (a marker left by a killed run)."""
+    if not marker.is_file():
+        return 0
+    try:
+        return int(json.loads(marker.read_text())["attempts_cut_off"]) + 1
+    except (OSError, ValueError, KeyError, TypeError):
+        return 1
 
 
 def _consolidate(writer: StageWriter, done_dir: Path, scene: Any | None) -> None:

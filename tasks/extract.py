@@ -20,6 +20,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.targets.detection import ExtractionParams, detect_targets, empty_targets_table
 from tasks.fan_out import map_items
 from tasks.image_files import read_image
+from tasks.progress import Progress
 from tasks.schemas import EXTRACTION_STATUS, IMAGES, OBSERVATIONS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
@@ -65,7 +66,10 @@ def _compute(
     images = store.read_table(acquire, IMAGES)
     paths = [str(Path(acquire.dir) / p) for p in images["path"]]
     results = map_items(
-        extract_image_task, list(zip(paths, images["image_id"], strict=True)), params
+        extract_image_task,
+        list(zip(paths, images["image_id"], strict=True)),
+        params,
+        progress=Progress("extract", len(paths), unit="image"),
     )
     tables = [t for t, _ in results if len(t)]
     obs = (

@@ -13,14 +13,29 @@ from typing import Any
 from prefect import Task, unmapped
 from prefect.context import FlowRunContext
 
+from tasks.progress import Progress
 
-def map_items(task: Task[..., Any], items: Sequence[Any], *shared: Any) -> list[Any]:
+
+def map_items(
+    task: Task[..., Any], items: Sequence[Any], *shared: Any, progress: Progress | None = None
+) -> list[Any]:
     """``[task(item, *shared) for item in items]`` on the running flow's task runner, in order.
 
     Results come back in item order whatever the runner, so the stage writes the same rows.
     Outside a flow (a unit test calling `run_stage` directly) the items run here, one by one.
+    `progress` is updated as results come in (in item order) and closed at the end.
     """
+    results: list[Any] = []
     if FlowRunContext.get() is None:
-        return [task.fn(item, *shared) for item in items]
-    futures = task.map(list(items), *(unmapped(s) for s in shared))
-    return [f.result() for f in futures]
+        for item in items:
+            results.append(task.fn(item, *shared))
+            if progress is not None:
+                progress.update(len(results))
+    else:
+        for f in task.map(list(items), *(unmapped(s) for s in shared)):
+            results.append(f.result())
+            if progress is not None:
+                progress.update(len(results))
+    if progress is not None:
+        progress.close()
+    return results

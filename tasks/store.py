@@ -382,9 +382,15 @@ class Store:
         problems = []
         if strict and record.get("run_id") != run_id:
             problems.append(f"run_id {record.get('run_id')!r} is not the run's own id {run_id!r}")
+        for field, kind in (("pipeline", str), ("config", dict), ("stages", dict)):
+            if not isinstance(record.get(field), kind):
+                got = type(record.get(field)).__name__ if field in record else "missing"
+                problems.append(
+                    f"{field} is {got}, expected {'text' if kind is str else 'an object'}"
+                )
         stages = record.get("stages")
         if not isinstance(stages, dict):
-            return [*problems, f"stages is {type(stages).__name__}, expected an object"]
+            return problems
         for name, entry in stages.items():
             if not isinstance(entry, dict):
                 problems.append(f"stages.{name} is not an object")

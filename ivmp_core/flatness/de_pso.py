@@ -55,16 +55,21 @@ from ivmp_core.params import Params
 class DePsoParams(Params):
     """Parameters of the DE-PSO flatness search (TOML section `flatness.de_pso`)."""
 
-    population: int = Field(default=30, ge=4, description="particles (the paper's E)")
-    generations: int = Field(default=1000, ge=1, description="maximum generations (t_max)")
+    population: int = Field(default=30, ge=4, le=100_000, description="particles (the paper's E)")
+    generations: int = Field(
+        default=1000, ge=1, le=1_000_000, description="maximum generations (t_max)"
+    )
     F: float = Field(default=0.5, gt=0.0, le=2.0, description="mutation scale factor")
     CR: float = Field(default=0.9, ge=0.0, le=1.0, description="crossover probability (C_g)")
-    w: float = Field(default=0.3, ge=0.0, description="PSO inertia weight")
-    c1: float = Field(default=0.5, ge=0.0, description="PSO cognitive factor")
-    c2: float = Field(default=0.5, ge=0.0, description="PSO social factor")
-    seed: int = Field(default=0, description="seed of the random generator")
+    w: float = Field(default=0.3, ge=0.0, le=2.0, description="PSO inertia weight")
+    c1: float = Field(default=0.5, ge=0.0, le=4.0, description="PSO cognitive factor")
+    c2: float = Field(default=0.5, ge=0.0, le=4.0, description="PSO social factor")
+    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="seed of the random generator")
     tolerance_mm: float = Field(
-        default=1e-10, ge=0.0, description="stop when the population's fitness spread is below"
+        default=1e-10,
+        ge=0.0,
+        le=1e3,
+        description="stop when the population's fitness spread is below",
     )
     mutation: Literal["current-rand/1", "rand/1"] = Field(
         default="current-rand/1", description="Eq. 17 (paper's Step 4) or Eq. 13"
@@ -73,6 +78,7 @@ class DePsoParams(Params):
     init_halfwidth: float | None = Field(
         default=None,
         gt=0.0,
+        le=10.0,  # a box over unit-normal components: beyond 1 it already holds every direction
         description="half-width of the initial box of (A, B) in the LSQ frame; None: from the LSQ bound",
     )
     on_hull: bool = Field(

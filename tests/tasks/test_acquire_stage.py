@@ -62,43 +62,58 @@ def _finish(proc: subprocess.Popen[str]) -> Path:
     return Path(out.strip().splitlines()[-1])
 
 
-def test_kill_during_acquisition_then_resume_equals_uninterrupted(tmp_path: Path) -> None:
+def test_kill_inside_a_station_keeps_completed_stations_and_reacquires_the_cut_one(
+    tmp_path: Path,
+) -> None:
+    """The stated resume guarantee (tasks/acquire.py): stations completed before a `kill -9`
+    are kept bit for bit; the station being acquired is acquired again and says so."""
     reference = _finish(_acquire(tmp_path / "a"))
     images_ref = pd.read_parquet(reference / "images.parquet")
     n_stations = images_ref["station_id"].nunique()
-    assert n_stations >= 3 and len(images_ref) == 2 * n_stations
+    assert n_stations >= 4 and len(images_ref) == 2 * n_stations
+    assert (images_ref["interrupted_attempts"] == 0).all()
 
     proc = _acquire(tmp_path / "b")
-    partial = next(iter([]), None)
+    stages = tmp_path / "b" / "stages" / "acquire"
+    cut: Path | None = None
     deadline = time.monotonic() + 240
-    while time.monotonic() < deadline:
-        found = list((tmp_path / "b" / "stages" / "acquire").glob(".partial-*/stations/*.json"))
-        if len(found) >= 2:
-            partial = found[0].parents[1]
-            break
-        time.sleep(0.05)
-    assert partial is not None, "acquisition made no progress"
+    while time.monotonic() < deadline and cut is None:
+        # Inside a station: its marker is written before the platform moves, its record after
+        # its images; kill while the third station is under way.
+        for marker in stages.glob(".partial-*/stations/*.started"):
+            if len(list(marker.parent.glob("*.json"))) >= 2:
+                cut = marker
+        time.sleep(0.01)
+    assert cut is not None, "acquisition made no progress"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    partial = cut.parents[1]
     done_before = {p.stem for p in (partial / "stations").glob("*.json")}
-    assert 2 <= len(done_before) < n_stations, "kill came too late to test resuming"
-    assert not list((tmp_path / "b" / "stages" / "acquire").glob("[!.]*")), (
-        "looks complete after kill"
-    )
+    cut_station = int(cut.stem)
+    assert 2 <= len(done_before) < n_stations and f"{cut_station:03d}" not in done_before
+    kept = {p.name: p.read_bytes() for p in (partial / "images").glob("s*.png")}
+    assert not list(stages.glob("[!.]*")), "looks complete after kill"
 
     resumed = _finish(_acquire(tmp_path / "b"))
     images = pd.read_parquet(resumed / "images.parquet")
-    # Same images, bit for bit, and the same index (but for clocks and the trigger counter).
-    cols = [c for c in images_ref.columns if c not in VOLATILE]
-    pd.testing.assert_frame_equal(
-        images[cols].reset_index(drop=True), images_ref[cols].reset_index(drop=True)
-    )
-    assert images["image_id"].is_unique
-    for table in ("truth_poses", "truth_image_points", "truth_targets", "truth_scale_bars"):
-        a = pd.read_parquet(reference / f"{table}.parquet")
-        b = pd.read_parquet(resumed / f"{table}.parquet")
-        keep = [c for c in a.columns if c not in VOLATILE and not c.startswith("true_t")]
-        pd.testing.assert_frame_equal(a[keep], b[keep])
+    assert images["image_id"].is_unique and len(images) == len(images_ref)
+    by_id = images.set_index("image_id")
+    ref_by_id = images_ref.set_index("image_id")
+    for sid in sorted(int(s) for s in done_before):
+        for cam in ("main", "assistant"):
+            image_id = f"s{sid:03d}_{cam}"
+            # Bit for bit: the very file kept from before the kill, equal to the reference.
+            data = (resumed / "images" / f"{image_id}.png").read_bytes()
+            assert data == kept[f"{image_id}.png"]
+            assert by_id.loc[image_id, "sha256"] == ref_by_id.loc[image_id, "sha256"]
+            assert by_id.loc[image_id, "interrupted_attempts"] == 0
+    again = images[images["station_id"] == cut_station]
+    assert len(again) == 2 and (again["interrupted_attempts"] == 1).all()
+    others = images[images["station_id"] != cut_station]
+    assert (others["interrupted_attempts"] == 0).all()
+    # The re-acquired station's images and truth agree: its truth poses are its own.
+    poses = pd.read_parquet(resumed / "truth_poses.parquet")
+    assert set(poses.loc[poses["station_id"] == cut_station, "image_id"]) == set(again["image_id"])
     log = pd.read_parquet(resumed / "device_log.parquet")
     assert (log["outcome"] == "ok").mean() > 0.9 and log["device"].nunique() >= 6
     assert not (resumed / "stations").exists()
