@@ -115,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("audit", help="verify every file and the lineage of a stored run")
     p.add_argument("run_id", metavar="RUN_ID")
+    p.add_argument(
+        "--recompute",
+        action="store_true",
+        help="also recompute the flatness from the stored points",
+    )
     p.add_argument("--json", action="store_true")
     _store_arg(p)
 
@@ -264,7 +269,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_BAD_INPUT
     if getattr(args, "store", None):
-        os.environ["IVMP_STORE"] = str(Path(args.store).resolve())
+        store = Path(args.store)
+        if store.exists() and not store.is_dir():
+            print(f"ivmp: error: --store {store}: is a file, not a directory", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        os.environ["IVMP_STORE"] = str(store.resolve())
     try:
         return _verb(args.verb)(args)
     except KeyboardInterrupt:
