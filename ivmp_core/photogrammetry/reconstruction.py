@@ -62,6 +62,7 @@ class ReconstructParams(Params):
     ransac_confidence: float = Field(default=0.9999, gt=0.0, lt=1.0)
     ransac_min_trials: int = Field(default=100, ge=1, le=10_000_000)
     ransac_max_trials: int = Field(default=100_000, ge=1, le=10_000_000)
+    min_inlier_ratio: float = Field(default=0.5, gt=0.0, le=1.0)  # of a station's coded obs
     max_station_rms_px: float = Field(default=2.0, gt=0.0, le=100.0)
     rig_fit_sigma_factor: float = Field(default=20.0, gt=0.0, le=10000.0)
     rig_fit_min_px: float = Field(default=0.5, gt=0.0, le=100.0)

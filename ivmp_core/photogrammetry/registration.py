@@ -189,6 +189,12 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
                 f"{n_known[s]} known coded targets ({n_in} consistent)"
             )
             continue
+        if inl.mean() < params.min_inlier_ratio:
+            reg.reasons[s] = (
+                f"inconsistent: only {int(inl.sum())} of its {len(rows)} coded observations "
+                f"agree on a pose (needs {params.min_inlier_ratio:.0%})"
+            )
+            continue
         trial = {s: pose}
         res = reprojection_px(
             views,
@@ -204,6 +210,8 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
         reg.method[s] = "coded"
         reg.n_inliers[s] = int(inl.sum())
         excluded[rows[~inl]] = True
+        for r in rows[~inl].tolist():
+            reg.rejected[r] = f"coded observation inconsistent with station {s}'s pose (RANSAC)"
         new = coded[~excluded[coded] & ~np.isin(views.code[coded], list(points))]
         points.update(triangulate_codes(views, new, rig, poses, params.min_triangulation_angle_deg))
     refine_coded_points(views, rig, reg, params, excluded)

@@ -1,0 +1,97 @@
+"""Station registration from coded targets, and guided registration of weakly coded stations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from recon_sim import Sim, pose_errors, simulate
+
+from ivmp_core.geometry.camera_model import default_rig
+from ivmp_core.geometry.kinematics import rotation_from_rotvec, transform
+from ivmp_core.photogrammetry.guided_registration import _line_pose, register_guided
+from ivmp_core.photogrammetry.matching import match_uncoded
+from ivmp_core.photogrammetry.rays import prepare_views
+from ivmp_core.photogrammetry.reconstruction import ReconstructParams, _poses_table
+from ivmp_core.photogrammetry.registration import register_coded
+
+RIG = default_rig("full")
+PARAMS = ReconstructParams()
+
+
+@pytest.fixture(scope="module")
+def sim() -> Sim:
+    return simulate("default", noise_px=0.05, seed=3)
+
+
+def _coded_in_both(sim: Sim) -> dict[int, int]:
+    st = sim.images.set_index("image_id")["station_id"]
+    cam = sim.images.set_index("image_id")["camera"]
+    o = sim.observations[sim.observations["code_id"].notna()]
+    per = o.assign(s=o["image_id"].map(st), c=o["image_id"].map(cam))
+    both = per.groupby(["s", "code_id"])["c"].nunique() == 2
+    return both.groupby(level=0).sum().astype(int).to_dict()
+
+
+def test_coded_registration_places_the_well_coded_stations(sim: Sim) -> None:
+    views = prepare_views(sim.observations, sim.images, RIG, 0.05)
+    reg = register_coded(views, RIG, PARAMS)
+    both = _coded_in_both(sim)
+    # The first station sees the most coded targets in both cameras; it is the world frame.
+    assert both[reg.first_station] == max(both.values())
+    np.testing.assert_array_equal(reg.poses[reg.first_station], np.eye(4))
+    assert reg.rig_fit_rms_px < 0.1
+    # Stations 4 and 5 see 3 coded targets (collinear): not placed by RANSAC, with a reason.
+    assert set(reg.reasons) == {4, 5}
+    assert all("sees 3 coded targets" in r for r in reg.reasons.values())
+    poses = _poses_table(views, reg)
+    assert (~poses["registered"]).sum() == 2 and poses["reason"].notna().sum() == 2
+    centre_mm, rot_deg, _ = pose_errors(poses, sim)
+    assert centre_mm.max() < 2.0 and rot_deg.max() < 0.06
+    # Every coded observation of the registered stations supports its point.
+    reg_rows = np.isin(views.station, list(reg.poses)) & (views.code >= 0)
+    assert reg.coded_used[reg_rows].all() and not reg.rejected
+
+
+def test_guided_registration_places_the_collinear_stations(sim: Sim) -> None:
+    views = prepare_views(sim.observations, sim.images, RIG, 0.05)
+    reg = register_coded(views, RIG, PARAMS)
+    match = match_uncoded(views, RIG, reg, PARAMS)
+    known = np.vstack([np.array(list(reg.coded_points.values())), match.points])
+    added = register_guided(
+        views, RIG, reg, known, PARAMS, match.epipolar_tolerance_px, match.projection_tolerance_px
+    )
+    assert added == [4, 5] and not reg.reasons
+    assert all(reg.method[s] == "coded+guided" and reg.n_inliers[s] >= 20 for s in added)
+    centre_mm, rot_deg, _ = pose_errors(_poses_table(views, reg), sim)
+    assert centre_mm.max() < 2.0 and rot_deg.max() < 0.06
+
+
+def test_line_pose_votes_the_free_angle() -> None:
+    """Collinear coded points leave a rotation about their line; stereo points fix it."""
+    rng = np.random.default_rng(2)
+    world_from_rig = transform(rotation_from_rotvec([0.3, -1.1, 0.4]), [500.0, -2000.0, 900.0])
+    line = np.outer(np.linspace(-800, 800, 3), [1.0, 0.0, 0.0]) + [0.0, 0.0, 2500.0]
+    rig_pts = np.vstack([line, rng.uniform([-1500, -900, 2200], [1500, 900, 2800], (40, 3))])
+    world = rig_pts @ world_from_rig[:3, :3].T + world_from_rig[:3, 3]
+    hyp = np.vstack([rig_pts[3:] + rng.normal(0, 0.1, (40, 3)), rng.uniform(-3000, 3000, (80, 3))])
+    got, votes = _line_pose(line, world[:3], hyp, world[3:], tol_mm=2.0)
+    assert got is not None and votes >= 30
+    err = got[:3, :3] @ world_from_rig[:3, :3].T
+    assert np.degrees(np.arccos(np.clip((np.trace(err) - 1) / 2, -1, 1))) < 0.01
+    assert np.abs(got[:3, 3] - world_from_rig[:3, 3]).max() < 1.0
+    # Without stereo points that match anything there is no angle to find.
+    none, n = _line_pose(line, world[:3], rng.uniform(-1e5, -9e4, (10, 3)), world[3:], 2.0)
+    assert none is None and n == 0
+
+
+def test_a_station_with_scrambled_codes_is_reported_not_dropped(sim: Sim) -> None:
+    obs = sim.observations.copy()
+    st = sim.images.set_index("image_id")["station_id"]
+    rows = np.flatnonzero((obs["image_id"].map(st) == 10).to_numpy() & obs["code_id"].notna())
+    codes = obs.loc[rows, "code_id"].to_numpy()
+    obs.loc[rows, "code_id"] = np.roll(codes, 5)  # every code read wrong
+    views = prepare_views(obs, sim.images, RIG, 0.05)
+    reg = register_coded(views, RIG, PARAMS)
+    assert 10 not in reg.poses
+    assert "RANSAC" in reg.reasons[10] or "inconsistent" in reg.reasons[10]
+    assert len(reg.poses) == 21  # 24 - station 10 - the two collinear ones
