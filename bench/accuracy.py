@@ -442,7 +442,7 @@ def main() -> None:
     cal_line = calibration_errors(t.rig, cal)
     print(
         _row(
-            "rig, calibration errors (assumed)",
+            "rig, plate calibration (obs. level)",
             _pool(monte_carlo(t, few, cal, AdjustParams(), 100)[0]),
         )
     )
@@ -451,7 +451,7 @@ def main() -> None:
     )
     print(
         _row(
-            "rig, self-calibrated f, c, k1 k2 p1 p2",
+            "rig, plate cal. + self-cal. f, c, k1..k3, p1 p2",
             _pool(monte_carlo(t, few, cal, selfcal, 100)[0]),
         )
     )

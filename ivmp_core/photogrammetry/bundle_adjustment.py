@@ -9,7 +9,8 @@ scale, and pycolmap's two-cameras gauge would remove a seventh, real degree of f
 Steps: pycolmap solves with a robust loss (scale = a few sigma_px); observations whose
 residual exceeds ``reject_k`` robust sigma0 are rejected (the worst per target per round, each
 with its reason) and the adjustment repeats until none is; a few Gauss-Newton steps then weigh
-each observation by its own sigma_px (pycolmap cannot). With the rig refined, scale comes from
+each observation by its own sigma_px (pycolmap cannot) and self-calibrate distortion (k1, k2,
+p1, p2, k3: COLMAP would free FULL_OPENCV's rational terms too). With the rig refined, scale comes from
 the bars' certificates (a similarity about the origin); without, the bars only check it. The
 result is moved into the antenna datum (`datum`), and the full marginal covariance of the panel
 points comes from `covariance` in the free-network datum, scaled by sigma0^2.
@@ -77,7 +78,7 @@ class AdjustParams(Params):
     refine_sensor_from_rig: bool = False  # True: baseline free, scale from the bars
     refine_focal_length: bool = False  # self-calibration per camera: fx, fy
     refine_principal_point: bool = False  # cx, cy
-    refine_distortion: bool = False  # k1, k2, p1, p2 (needs k3 = 0 in the calibration)
+    refine_distortion: bool = False  # k1, k2, p1, p2, k3 (in the weighted steps, see below)
     loss: Literal["huber", "cauchy", "soft_l1", "trivial"] = "huber"
     loss_scale_sigmas: float = Field(default=3.0, gt=0.0, le=1000.0, allow_inf_nan=False)
     reject_k: float = Field(default=5.0, ge=2.0, le=100.0, allow_inf_nan=False)
@@ -128,23 +129,8 @@ def _free_intrinsics(p: AdjustParams) -> tuple[str, ...]:
     if p.refine_principal_point:
         names += ["cx", "cy"]
     if p.refine_distortion:
-        names += ["k1", "k2", "p1", "p2"]
+        names += ["k1", "k2", "p1", "p2", "k3"]
     return tuple(names)
-
-
-def _use_opencv_model(model: ColmapModel, rig: Rig) -> None:
-    """Self-calibrating distortion: COLMAP refines all extra parameters of a model at once, and
-    FULL_OPENCV's rational k4..k6 are not ours; OPENCV (k1, k2, p1, p2) is, when k3 = 0."""
-    for cam, cid in CAMERA_IDS.items():
-        if rig.intrinsics(cam).dist[4] != 0.0:
-            raise InputError(
-                f"self-calibration of distortion refines k1, k2, p1, p2 with k3 = 0, but the "
-                f"{cam} camera's calibration has k3 = {rig.intrinsics(cam).dist[4]:g}"
-            )
-        camera = model.reconstruction.camera(cid)
-        params = list(np.asarray(camera.params, dtype=float)[:8])
-        camera.model = pycolmap.CameraModelId.OPENCV
-        camera.params = params
 
 
 def _solve(model: ColmapModel, params: AdjustParams, fixed_frame: int, loss_px: float) -> None:
@@ -152,7 +138,9 @@ def _solve(model: ColmapModel, params: AdjustParams, fixed_frame: int, loss_px: 
     opt.refine_sensor_from_rig = params.refine_sensor_from_rig
     opt.refine_focal_length = params.refine_focal_length
     opt.refine_principal_point = params.refine_principal_point
-    opt.refine_extra_params = params.refine_distortion
+    # COLMAP refines a camera's extra parameters as one group, and FULL_OPENCV's rational
+    # k4..k6 are not in our model: distortion is self-calibrated in the weighted steps instead.
+    opt.refine_extra_params = False
     opt.print_summary = False
     opt.min_track_length = params.min_rays
     opt.ceres.loss_function_type = _LOSSES[params.loss]
@@ -168,7 +156,7 @@ def _solve(model: ColmapModel, params: AdjustParams, fixed_frame: int, loss_px: 
     rec = model.reconstruction
     for image_id in rec.reg_image_ids():
         cfg.add_image(image_id)
-    if not _free_intrinsics(params):
+    if not (params.refine_focal_length or params.refine_principal_point):
         for cid in CAMERA_IDS.values():
             cfg.set_constant_cam_intrinsics(cid)
     cfg.set_constant_rig_from_world_pose(fixed_frame)
@@ -293,8 +281,6 @@ def adjust(
                 "iteration": round_no,
                 "reason": f"target seen in fewer than {params.min_rays} registered images",
             }
-        if params.refine_distortion:
-            _use_opencv_model(model, cur_rig)
         fixed_station, fixed_frame = _fixed_frame(model, params)
         _solve(model, params, fixed_frame, loss_px)
         cur_rig = _model_rig(model, rig, params)
@@ -311,7 +297,9 @@ def adjust(
     net, targets, stations = to_network(model, cur_rig, (free, free), params.refine_sensor_from_rig)
     used = np.arange(len(net.uv))
     fixed_index = stations.index(fixed_station)
-    steps = weighted_refinement(net, used, fixed_index, params.weighted_steps)
+    # Distortion is only refined here, from pycolmap's optimum: allow steps to convergence.
+    n_steps = max(params.weighted_steps, 20) if params.refine_distortion else params.weighted_steps
+    steps = weighted_refinement(net, used, fixed_index, n_steps)
 
     bar_ids = bar_target_ids(bars)
     n_img = {str(k): int(v) for k, v in model.obs["target_id"].value_counts().items()}

@@ -130,21 +130,17 @@ def test_self_calibration_of_focal_and_principal_point(case: Case) -> None:
     assert np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0)).max() < 0.02
 
 
-def test_distortion_self_calibration_needs_k3_zero(case: Case) -> None:
-    main = case.rig.main.model_copy(update={"dist": (-0.045, 0.012, 2e-5, -1.5e-5, 1e-3)})
+def test_distortion_self_calibration_with_k3(case: Case) -> None:
+    # A calibration with a wrong k1 and a (spurious) k3, as OpenCV estimates it.
+    main = case.rig.main.model_copy(update={"dist": (-0.0448, 0.012, 2e-5, -1.5e-5, 1e-4)})
     rig = case.rig.model_copy(update={"main": main})
     poses, pts = initial(case, seed=1)
-    with pytest.raises(InputError, match="k3"):
-        adjust(
-            noisy(case, 2, NOISE_PX),
-            case.images,
-            rig,
-            poses,
-            case.tracks,
-            pts,
-            case.bars,
-            AdjustParams(refine_distortion=True),
-        )
+    p = AdjustParams(refine_distortion=True)
+    r = adjust(noisy(case, 2, NOISE_PX), case.images, rig, poses, case.tracks, pts, case.bars, p)
+    assert r.summary["sigma0"] == pytest.approx(1.0, abs=0.15)
+    assert r.summary["rig_used"] == "self-calibrated"
+    assert r.rig.main.dist != main.dist and r.rig.assistant.dist != case.rig.assistant.dist
+    assert np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0)).max() < 0.02
 
 
 def test_bar_end_seen_once_or_never_fails_gate_without_crash(case: Case) -> None:
