@@ -83,6 +83,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", metavar="FILE")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        metavar="N",
+        help="N inspections of the same panel (acquisition seeds seed..seed+N-1), then compared",
+    )
+    p.add_argument(
+        "--reference-out",
+        metavar="FILE",
+        help="also write a laser-tracker-like reference CSV of the simulated truth",
+    )
+    p.add_argument(
         "--quick", action="store_true", help="reduced camera resolution (well under a minute)"
     )
     p.add_argument("--json", action="store_true")

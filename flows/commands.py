@@ -67,7 +67,6 @@ def flatness_command(args: argparse.Namespace) -> int:
     config = load_model(PointsConfig, args.config, sets)
     if args.store is None:
         from ivmp_core.flatness.evaluation import evaluate_flatness
-
         from tasks.flatness_uncertainty import points_uncertainty, summary_with_uncertainty
 
         points = read_points_file(args.points)
@@ -327,7 +326,8 @@ def _flow_with_runner(args: argparse.Namespace) -> Any:
     return run_flow.with_options(task_runner=runner)
 
 
-def demo_command(args: argparse.Namespace) -> int:
+def run_demo(args: argparse.Namespace) -> dict[str, Any]:
+    """One simulated inspection as `ivmp demo` runs it; returns its run record."""
     from flows.task_runners import check_runner
 
     check_runner(args.runner, args.address)  # bad input fails before a server is started
@@ -350,7 +350,15 @@ def demo_command(args: argparse.Namespace) -> int:
         refresh=redo,
         quiet=args.json,
     )
-    summary = stage_summary(record, "flatness")
+    return record
+
+
+def demo_command(args: argparse.Namespace) -> int:
+    if getattr(args, "repeat", 1) != 1 or getattr(args, "reference_out", None):
+        from flows.campaign import demo_campaign  # --repeat N, --reference-out FILE
+
+        return demo_campaign(args)
+    summary = stage_summary(run_demo(args), "flatness")
     (_print_json if args.json else _print_flatness)(summary)
     return 0
 

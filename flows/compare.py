@@ -278,3 +278,56 @@ def compare_command(args: argparse.Namespace) -> int:
         out = compare_runs(store, args.runs)
         (_print_json if args.json else print_repeatability)(out)
     return 0
+
+
+def _qa_gates(store: Store, run_id: str) -> dict[str, bool]:
+    """gate -> passed of the run's adjust stage QA table ({} when it has none)."""
+    record = store.read_run(run_id)
+    if "adjust" not in record.get("stages", {}):
+        return {}
+    path = Path(store.ref_from_run(record, "adjust").dir) / "qa.parquet"
+    if not path.is_file():
+        return {}
+    qa = pd.read_parquet(path)
+    return {str(g): bool(p) for g, p in zip(qa["gate"], qa["passed"], strict=True)}
+
+
+def changes_from_parent(store: Store, parent_id: str, run_id: str, tolerances: Any) -> list[str]:
+    """What moved between a run and its rerun beyond `tolerances` (flows.nightly_config
+    NightlyTolerances), one line per named item; [] when nothing did."""
+    old, new = load_run(store, parent_id), load_run(store, run_id)
+    flags = []
+    for key in ("flatness_mm", "lsq_flatness_mm"):
+        a, b = old.flatness.get(key), new.flatness.get(key)
+        if a is not None and b is not None and abs(b - a) > tolerances.flatness_mm:
+            flags.append(
+                f"{key} {a:.6f} -> {b:.6f} mm ({b - a:+.6f}, tolerance {tolerances.flatness_mm})"
+            )
+    ri, pi = match_targets(
+        _ids(old.points), old.points[_XYZ].to_numpy(), _ids(new.points), new.points[_XYZ].to_numpy()
+    )
+    lost = len(old.points) - len(ri)
+    if lost or len(new.points) != len(old.points):
+        flags.append(
+            f"targets {len(old.points)} -> {len(new.points)} ({lost} of the parent's unmatched)"
+        )
+    delta = new.points[_XYZ].to_numpy()[pi] - old.points[_XYZ].to_numpy()[ri]
+    worst = np.abs(delta).max(axis=0) if len(delta) else np.zeros(3)
+    for axis, w in zip("xyz", worst, strict=True):
+        if w > tolerances.coordinate_mm:
+            k = int(np.argmax(np.abs(delta[:, "xyz".index(axis)])))
+            flags.append(
+                f"{axis} of target {old.points['target_id'].iloc[ri[k]]} moved {w:.6f} mm"
+                f" (largest; tolerance {tolerances.coordinate_mm})"
+            )
+    if tolerances.qa_gates:
+        gates_old, gates_new = _qa_gates(store, parent_id), _qa_gates(store, run_id)
+        for gate in sorted(set(gates_old) | set(gates_new)):
+            a, b = gates_old.get(gate), gates_new.get(gate)
+            if a != b:
+                flags.append(f"QA gate {gate}: {_gate(a)} -> {_gate(b)}")
+    return flags
+
+
+def _gate(passed: bool | None) -> str:
+    return "absent" if passed is None else "passed" if passed else "FAILED"

@@ -52,6 +52,17 @@ def check_cron(expr: str) -> str:
     return expr
 
 
+class NightlyTolerances(Params):
+    """`[tolerances]` of configs/nightly.toml: how far a rerun may move from its parent run
+    before the nightly flags it (by name, in the artifact and the flow's final state)."""
+
+    flatness_mm: float = Field(default=0.0005, ge=0.0, le=100.0, description="|delta| exact, LSQ")
+    coordinate_mm: float = Field(
+        default=0.001, ge=0.0, le=1000.0, description="largest per-target |delta| per axis"
+    )
+    qa_gates: bool = Field(default=True, description="flag any QA gate whose verdict changes")
+
+
 class NightlyConfig(Params):
     """configs/nightly.toml: schedule, selection of runs, and the rerun they get."""
 
@@ -61,6 +72,7 @@ class NightlyConfig(Params):
     select: Literal["latest"] | tuple[str, ...] = "latest"
     limit: int = Field(default=1, ge=1)
     set: tuple[str, ...] = ('flatness.method="all"',)
+    tolerances: NightlyTolerances = NightlyTolerances()
 
     @field_validator("cron")
     @classmethod

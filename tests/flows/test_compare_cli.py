@@ -10,7 +10,14 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from flows.compare import RunPoints, _check_same_panel, compare_reference, compare_runs
+from flows.compare import (
+    RunPoints,
+    _check_same_panel,
+    changes_from_parent,
+    compare_reference,
+    compare_runs,
+)
+from flows.nightly_config import NightlyConfig, NightlyTolerances
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.evaluation import evaluate_flatness
 from ivmp_core.flatness.uncertainty import UncertaintyParams
@@ -114,6 +121,15 @@ def test_compare_repeatability_reference_and_audit_recompute(
     with pytest.raises(InputError, match="given twice"):
         compare_runs(store, [ids[0], ids[0]])
 
+    # Nightly: a rerun compared with its parent; two inspections differ by ~SIGMA everywhere.
+    tol = NightlyTolerances(flatness_mm=1e-4, coordinate_mm=1e-3)
+    assert changes_from_parent(store, ids[0], ids[0], tol) == []
+    flags = changes_from_parent(store, ids[0], ids[1], tol)
+    assert any(f.startswith("flatness_mm ") for f in flags), flags
+    assert any(f.startswith("z of target ") for f in flags), flags
+    loose = NightlyTolerances(flatness_mm=1.0, coordinate_mm=100.0)
+    assert changes_from_parent(store, ids[0], ids[1], loose) == []
+
     # Contract 12: intact -> 0; points3d altered together with its manifest -> named, non-zero.
     assert ivmp("audit", ids[0], "--recompute", env=store_env).returncode == 0
     record = json.loads((Path(store_env["IVMP_STORE"]) / "runs" / ids[0] / "run.json").read_text())
@@ -151,3 +167,22 @@ def test_runs_of_different_panels_are_refused() -> None:
     _check_same_panel([run("a", scene), run("b", dict(scene))])
     with pytest.raises(InputError, match="runs a and c are of different panels.*seed"):
         _check_same_panel([run("a", scene), run("c", {**scene, "seed": 1})])
+
+
+def test_nightly_artifact_names_what_changed() -> None:
+    from flows.nightly_flow import _markdown
+
+    rows = [
+        {"parent_run": "p1", "run_id": "r1", "status": "complete", "flatness_mm": 0.5},
+        {
+            "parent_run": "p2",
+            "run_id": "r2",
+            "status": "changed",
+            "flatness_mm": 0.25,
+            "changes": ["flatness_mm 0.250000 -> 0.251000 mm", "QA gate sigma0: passed -> FAILED"],
+        },
+    ]
+    md = _markdown(NightlyConfig(), rows)
+    assert "| p1 | r1 | complete | 0.500000 | nothing |" in md
+    assert "| p2 | r2 | changed | 0.250000 | flatness_mm 0.250000 -> 0.251000 mm<br>QA gate" in md
+    assert "Tolerances: flatness 0.0005 mm" in md
