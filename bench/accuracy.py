@@ -36,6 +36,7 @@ import pandas as pd
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness  # noqa: E402
+from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty  # noqa: E402
 from ivmp_core.geometry.camera_model import Rig, default_rig  # noqa: E402
 from ivmp_core.geometry.kinematics import rotation_from_rotvec  # noqa: E402
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust  # noqa: E402
@@ -62,6 +63,7 @@ SECOND = SceneParams(
     seed=7,
 )
 FLAT = FlatnessParams(method="exact")
+MC_FLAT = UncertaintyParams(draws=200, seed=0)  # bias correction as the flatness stage does it
 
 
 @dataclass
@@ -212,10 +214,17 @@ class Score:
     missing: int
     seconds: float
     bars_ok: bool
+    flat_corr_err_mm: float = float("nan")  # bias-corrected (UNCERT's Monte Carlo) - truth
+    flat_u_mm: float = float("nan")
 
 
 def score(
-    t: Truth, tracks: pd.DataFrame, points3d: pd.DataFrame, seconds: float, bars_ok: bool
+    t: Truth,
+    tracks: pd.DataFrame,
+    points3d: pd.DataFrame,
+    seconds: float,
+    bars_ok: bool,
+    cov: np.ndarray | None = None,
 ) -> Score:
     """Map result labels to true targets by their tracks' truth (majority), then compare."""
     truth_of = pd.Series(t.truth_id[tracks["obs_index"].to_numpy()], index=tracks.index)
@@ -230,6 +239,10 @@ def score(
     err = est - aligned
     _, k = _align(est, true, scale=True)
     flat = evaluate_flatness(est, FLAT).flatness_mm - t.flatness_mm
+    corr = u = float("nan")
+    if cov is not None and np.isfinite(cov).all():
+        fu = flatness_uncertainty(est, MC_FLAT, covariance_mm2=cov).get("all", "exact")
+        corr, u = fu.corrected_mm - t.flatness_mm, fu.u_mm
     return Score(
         np.sqrt((err**2).mean(0)),
         err,
@@ -240,15 +253,23 @@ def score(
         len(set(t.panel_ids)) - len(set(ids)),
         seconds,
         bars_ok,
+        corr,
+        u,
     )
 
 
-def chain(t: Truth, obs: pd.DataFrame, rig: Rig, params: AdjustParams) -> tuple[Score, object]:
+def chain(
+    t: Truth, obs: pd.DataFrame, rig: Rig, params: AdjustParams, bias: bool = True
+) -> tuple[Score, object]:
+    """reconstruct + adjust, scored; ``bias``: also the flatness stage's bias correction
+    (Monte Carlo from the covariance, ~10 s: only for the first runs of a case)."""
     t0 = time.perf_counter()
     rec = reconstruct(obs, t.images, rig, ReconstructParams())
     r = adjust(obs, t.images, rig, rec.poses, rec.tracks, rec.points, t.bars, params)
     sec = time.perf_counter() - t0
-    return score(t, rec.tracks, r.points3d, sec, bool(r.scale_bars["passed"].all())), (rec, r)
+    ok = bool(r.scale_bars["passed"].all())
+    cov = r.covariance_mm2 if bias else None
+    return score(t, rec.tracks, r.points3d, sec, ok, cov), (rec, r)
 
 
 def independent_ba(t: Truth, obs: pd.DataFrame, rig: Rig, rec: object) -> Score:
@@ -326,12 +347,19 @@ def _pool(scores: list[Score]) -> dict[str, object]:
         "sig_ratio": sig / rmse,
         "scale_ppm": np.array([s.scale_ppm for s in scores]),
         "flat": np.array([s.flat_err_mm for s in scores]),
+        "flat_corr": np.array([s.flat_corr_err_mm for s in scores]),
+        "flat_u": np.array([s.flat_u_mm for s in scores]),
         "wrong": sum(s.wrong for s in scores),
         "missing": max(s.missing for s in scores),
         "sec": float(np.mean([s.seconds for s in scores])),
         "bars_ok": sum(s.bars_ok for s in scores),
         "n": len(scores),
     }
+
+
+def _mean(v: object) -> float:
+    a = np.asarray(v, dtype=float)
+    return float(np.mean(a)) if np.isfinite(a).all() and len(a) else float("nan")
 
 
 def _row(name: str, p: dict[str, object]) -> str:
@@ -341,6 +369,7 @@ def _row(name: str, p: dict[str, object]) -> str:
         f"| {name} | {p['n']} | {r[0]:.4f} / {r[1]:.4f} / {r[2]:.4f} | "  # type: ignore[index]
         f"{q[0]:.3f} / {q[1]:.3f} / {q[2]:.4f} | "  # type: ignore[index]
         f"{np.sqrt(np.mean(sc**2)):.1f} | {np.mean(fl):+.4f} / {np.std(fl):.4f} | "  # type: ignore[operator]
+        f"{_mean(p['flat_corr']):+.4f} / {_mean(p['flat_u']):.4f} | "
         + (f"{g[0]:.2f} / {g[1]:.2f} / {g[2]:.2f}" if np.isfinite(g).all() else "-")  # type: ignore[index, arg-type]
         + f" | {p['wrong']} | {p['missing']} | {p['bars_ok']}/{p['n']} | {p['sec']:.2f} |"
     )
@@ -348,8 +377,9 @@ def _row(name: str, p: dict[str, object]) -> str:
 
 HEADER = (
     "| case | runs | RMSE x / y / z mm (rigid) | / paper 0.040, 0.026, 0.366 | scale RMS ppm | "
-    "flatness err mean / std mm | sigma / RMSE x / y / z | wrong corr. | missing | bars pass | s per run |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|"
+    "flatness err mean / std mm | bias-corrected err / u mm (<= 5 runs) | sigma / RMSE x / y / z | wrong corr. | "
+    "missing | bars pass | s per run |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
@@ -359,7 +389,7 @@ def monte_carlo(
     out, ind = [], []
     for k in range(runs):
         obs = noisy(t, seed0 + k)
-        s, (rec, _) = chain(t, obs, rig, params)
+        s, (rec, _) = chain(t, obs, rig, params, bias=k < 5)
         out.append(s)
         if params == AdjustParams() and k < 5:
             ind.append(independent_ba(t, obs, rig, rec))
@@ -455,8 +485,20 @@ def main() -> None:
             _pool(monte_carlo(t, few, cal, selfcal, 100)[0]),
         )
     )
+    distortion = AdjustParams(refine_distortion=True)
+    print(
+        _row(
+            "rig, plate cal. + self-cal. k1..k3, p1 p2",
+            _pool(monte_carlo(t, few, cal, distortion, 100)[0]),
+        )
+    )
     refined = AdjustParams(refine_sensor_from_rig=True)
-    print(_row("rig refined, scale from bars", _pool(monte_carlo(t, few, cal, refined, 100)[0])))
+    print(
+        _row(
+            "rig, plate cal., relative pose refined, bar scale",
+            _pool(monte_carlo(t, few, cal, refined, 100)[0]),
+        )
+    )
     print(f"\nPlate calibration used above: {cal_line}")
     print("\n## Five seeds (image noise, platform positioning, calibration errors)\n")
     print(HEADER)
