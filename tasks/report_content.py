@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ivmp_core.errors import InputError
+from ivmp_core.flatness.comparison import fit_rigid, match_targets
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from tasks import schemas
 from tasks.flatness import points_input
@@ -165,105 +167,69 @@ def lineage(store: Store, inputs: dict[str, StageRef]) -> list[dict[str, Any]]:
     return list(seen.values())
 
 
-def _rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rotation R (3, 3) and translation t (3,) with dst ~ src @ R.T + t (Kabsch)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return rot, cd - cs @ rot.T
-
-
-def match_truth(
-    points: pd.DataFrame, truth: pd.DataFrame, radius_mm: float = 5.0
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Row indices (measured, truth) of corresponding targets, and how many matched by ID.
-
-    Coded targets carry the same ID in both tables; an uncoded target's label is the
-    reconstruction's own, so it is matched by position: nearest truth target, after the rigid
-    transform fitted on the coded ones, within `radius_mm` (well under the target spacing) and
-    mutual (no truth target taken twice).
-    """
-    from scipy.spatial import cKDTree
-
-    t_index = {tid: i for i, tid in enumerate(truth["target_id"].astype(str))}
-    ids = points["target_id"].astype(str).to_numpy()
-    by_id = [(i, t_index[tid]) for i, tid in enumerate(ids) if tid in t_index]
-    pairs = list(by_id)
-    meas = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
-    true = truth[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
-    if len(by_id) >= 3:
-        mi, ti = (np.array(v) for v in zip(*by_id, strict=True))
-        rot, t = _rigid_fit(meas[mi], true[ti])
-        free_t = np.setdiff1d(np.arange(len(true)), ti)
-        free_m = np.setdiff1d(np.arange(len(meas)), mi)
-        if len(free_t) and len(free_m):
-            moved = meas[free_m] @ rot.T + t
-            dist, nearest = cKDTree(true[free_t]).query(moved)
-            back = cKDTree(moved).query(true[free_t][nearest])[1]
-            for k, (d, j) in enumerate(zip(dist, nearest, strict=True)):
-                if d <= radius_mm and back[k] == k:
-                    pairs.append((int(free_m[k]), int(free_t[j])))
-    if not pairs:
-        return np.empty(0, int), np.empty(0, int), 0
-    m, tr = (np.array(v, dtype=int) for v in zip(*pairs, strict=True))
-    return m, tr, len(by_id)
-
-
 def simulation_check(
     points: pd.DataFrame, truth: pd.DataFrame, summary: dict[str, Any]
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """Errors of the measured points against simulated truth (see `match_truth`).
+    """Errors of the measured points against simulated truth.
 
-    Coordinates are compared in the measured frame, truth moved onto it by the best-fit rigid
-    transform over every matched target (the adjustment's datum is its own); the flatness needs none (it is invariant to the datum), and
-    is compared with the true flatness of the same targets. `normalised_rms` is the RMS of
-    error / reported sigma per axis: near 1 when the reported sigmas are honest.
+    Targets correspond as in `ivmp compare` (coded by ID, uncoded by position after a rigid fit;
+    `ivmp_core.flatness.comparison.match_targets`). Coordinates are compared in the measured
+    frame, truth moved onto it by the best-fit rigid transform over every matched target (the
+    adjustment's datum is its own), so errors share axes with the reported sigmas; the flatness
+    needs no transform (it is datum-invariant) and is compared with the true flatness of the
+    same targets. `normalised_rms` is the per-axis RMS of error / reported sigma: near 1 when
+    the reported sigmas are honest.
     """
-    mi, ti, n_by_id = match_truth(points, truth)
-    meas = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)[mi]
-    true = truth[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)[ti]
-    if len(mi) >= 3:
-        # Truth moved into the measured frame: the errors then share axes with the sigmas.
-        rot, t = _rigid_fit(true, meas)
-        d = meas - (true @ rot.T + t)
-    else:
-        d = np.full_like(meas, np.nan)
-    errors = pd.DataFrame(
-        {
-            "target_id": points["target_id"].to_numpy()[mi],
-            "dx_mm": d[:, 0],
-            "dy_mm": d[:, 1],
-            "dz_mm": d[:, 2],
-        }
-    )
-    sig = points[["sx_mm", "sy_mm", "sz_mm"]].to_numpy(dtype=float)[mi]
-    norm = None
-    if len(mi) and np.isfinite(sig).all():
-        norm = [float(v) for v in np.sqrt(np.mean(np.square(d / sig), axis=0))]
+    true_all = truth[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
+    meas_all = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
     params = FlatnessParams(method="exact")
-    true_flat = evaluate_flatness(true, params).flatness_mm if len(mi) >= 4 else None
-    meas_flat = evaluate_flatness(meas, params).flatness_mm if len(mi) >= 4 else None
-    all_flat = evaluate_flatness(truth[["x_mm", "y_mm", "z_mm"]].to_numpy(float), params)
-    ci = summary.get("flatness_ci95_mm")
-    whole = len(mi) == len(points)
-    check = {
+    check: dict[str, Any] = {
         "n_truth": len(truth),
         "n_measured": len(points),
-        "n_matched_by_id": n_by_id,
-        "n_matched_by_position": int(len(mi) - n_by_id),
-        "rmse_mm": [float(v) for v in np.sqrt(np.mean(np.square(d), axis=0))] if len(d) else None,
-        "max_abs_mm": [float(v) for v in np.max(np.abs(d), axis=0)] if len(d) else None,
-        "normalised_rms": norm,
-        "true_flatness_all_targets_mm": float(all_flat.flatness_mm),
-        "true_flatness_mm": true_flat,
-        "flatness_error_mm": None
-        if true_flat is None or meas_flat is None
-        else float(meas_flat - true_flat),
-        "ci95_covers_truth": None
-        if ci is None or true_flat is None or not whole
-        else bool(ci[0] <= true_flat <= ci[1]),
+        "n_matched_by_id": 0,
+        "n_matched_by_position": 0,
+        "rmse_mm": None,
+        "max_abs_mm": None,
+        "normalised_rms": None,
+        "true_flatness_all_targets_mm": float(evaluate_flatness(true_all, params).flatness_mm),
+        "true_flatness_mm": None,
+        "flatness_error_mm": None,
+        "ci95_covers_truth": None,
+        "problem": None,
     }
+    empty = pd.DataFrame(columns=["target_id", "dx_mm", "dy_mm", "dz_mm"])
+    truth_ids = truth["target_id"].astype(str).tolist()
+    ids = points["target_id"].astype(str).tolist()
+    try:
+        ti, mi = match_targets(truth_ids, true_all, ids, meas_all, what="simulation check")
+    except InputError as exc:
+        check["problem"] = str(exc)
+        return empty, check
+    known = set(truth_ids)
+    n_id = sum(ids[i] in known for i in mi)
+    d = fit_rigid(true_all[ti], meas_all[mi]).residuals_mm  # measured - moved truth
+    errors = pd.DataFrame(
+        {"target_id": np.array(ids)[mi], "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]}
+    )
+    sig = points[["sx_mm", "sy_mm", "sz_mm"]].to_numpy(dtype=float)[mi]
+    true_flat = float(evaluate_flatness(true_all[ti], params).flatness_mm)
+    meas_flat = float(evaluate_flatness(meas_all[mi], params).flatness_mm)
+    ci = summary.get("flatness_ci95_mm")
+    check.update(
+        n_matched_by_id=n_id,
+        n_matched_by_position=int(len(mi) - n_id),
+        rmse_mm=[float(v) for v in np.sqrt(np.mean(np.square(d), axis=0))],
+        max_abs_mm=[float(v) for v in np.max(np.abs(d), axis=0)],
+        normalised_rms=[float(v) for v in np.sqrt(np.mean(np.square(d / sig), axis=0))]
+        if np.isfinite(sig).all()
+        else None,
+        true_flatness_mm=true_flat,
+        flatness_error_mm=meas_flat - true_flat,
+        # The stated interval is for the flatness of all measured points: only then comparable.
+        ci95_covers_truth=None
+        if ci is None or len(mi) != len(points)
+        else bool(ci[0] <= true_flat <= ci[1]),
+    )
     return errors, check
 
 

@@ -297,6 +297,8 @@ def _simulation(c: ReportContent, figures: dict[str, bytes]) -> str:
         ("measured - true flatness, matched targets [mm]", t["flatness_error_mm"]),
         ("95 % interval covers the true flatness", t["ci95_covers_truth"]),
     ]
+    if t.get("problem"):
+        rows.insert(0, ("no comparison possible", t["problem"]))
     return (
         '<h2 id="simulation">Simulation check (simulated run: errors against truth)</h2>'
         '<div class="sim"><p>This run was simulated. The figures below compare the result with'

@@ -98,21 +98,21 @@ def non_blank(image: Any, box: tuple[int, int, int, int]) -> float:
     return float(np.mean(grey < 235.0)) if grey.size else 0.0
 
 
-def test_report_loads_self_contained_with_every_figure(
-    points_run: dict[str, Any], browser: Any
-) -> None:
+def check_report_page(browser: Any, report: Path, shot_name: str) -> tuple[Any, set[str]]:
+    """Open `report` in chromium: no console error, no failed or outside request, every figure
+    decoded and non-blank in a full-page screenshot. Returns the open page and the figure ids."""
     from PIL import Image
 
-    summary = points_run["summary"]
-    report = Path(summary["report"])
     page = browser.new_page(viewport={"width": 1280, "height": 900})
     console: list[str] = []
     requests: list[str] = []
     failed: list[str] = []
-    page.on(
-        "console",
-        lambda m: console.append(f"{m.type}: {m.text}") if m.type in ("error", "warning") else None,
-    )
+
+    def on_console(msg: Any) -> None:
+        if msg.type in ("error", "warning"):
+            console.append(f"{msg.type}: {msg.text}")
+
+    page.on("console", on_console)
     page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
     page.on("request", lambda r: requests.append(r.url))
     page.on("requestfailed", lambda r: failed.append(r.url))
@@ -126,21 +126,9 @@ def test_report_loads_self_contained_with_every_figure(
         " return {id: e.parentElement.id, ok: e.complete && e.naturalWidth > 0,"
         " box: [r.left, r.top + window.scrollY, r.right, r.bottom + window.scrollY]}})",
     )
-    ids = {i["id"] for i in imgs}
-    assert {"fig-deviation_map", "fig-deviation_histogram", "fig-sigma_along_panel",
-            "fig-de_pso_convergence"} <= ids, ids  # fmt: skip
-    assert all(i["ok"] for i in imgs), imgs
-    # Verdict first, with the run's own numbers: 0.10 mm bow + noise, U well inside 0.25 mm.
-    verdict = page.inner_text("#verdict")
-    assert verdict.startswith("PASS"), verdict
-    assert f"{summary['flatness_mm']:.4f} mm" in verdict
-    assert f"U = {2 * summary['flatness_u_mm']:.4f} mm" in verdict
-    assert f"tolerance {TOLERANCE_MM:.4f} mm" in verdict
-    # Sections without data say why (an imported run has no adjustment).
-    assert "no adjust stage in this run" in page.inner_text("#residuals + p")
-
+    assert imgs and all(i["ok"] for i in imgs), imgs
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
-    shot = SCREENSHOTS / "report-points-run.png"
+    shot = SCREENSHOTS / shot_name
     page.screenshot(path=str(shot), full_page=True)
     print(f"\nreport screenshot: {shot}")
     image = Image.open(shot)
@@ -150,6 +138,47 @@ def test_report_loads_self_contained_with_every_figure(
         assert non_blank(image, (left, top, right, bottom)) > 0.03, i["id"]
     # The check can fail: the margin beside the page column is blank.
     assert non_blank(image, (1180, 0, 1280, 800)) < 0.01
+    return page, {i["id"] for i in imgs}
+
+
+def test_report_loads_self_contained_with_every_figure(
+    points_run: dict[str, Any], browser: Any
+) -> None:
+    summary = points_run["summary"]
+    page, ids = check_report_page(browser, Path(summary["report"]), "report-points-run.png")
+    assert {"fig-deviation_map", "fig-deviation_histogram", "fig-sigma_along_panel",
+            "fig-de_pso_convergence"} == ids, ids  # fmt: skip
+    # Verdict first, with the run's own numbers: 0.10 mm bow + noise, U well inside 0.25 mm.
+    verdict = page.inner_text("#verdict")
+    assert verdict.startswith("PASS"), verdict
+    assert f"{summary['flatness_mm']:.4f} mm" in verdict
+    assert f"U = {2 * summary['flatness_u_mm']:.4f} mm" in verdict
+    assert f"tolerance {TOLERANCE_MM:.4f} mm" in verdict
+    # Sections without data say why (an imported run has no adjustment, nor truth).
+    assert "no adjust stage in this run" in page.inner_text("#residuals + p")
+    assert page.locator("#simulation").count() == 0
+    page.close()
+
+
+@pytest.mark.slow
+def test_quick_demo_report_in_chromium(
+    prefect_server: dict[str, str], tmp_path: Path, browser: Any
+) -> None:
+    """The full inspection pipeline's report: photogrammetry sections and the simulation check."""
+    env = {**prefect_server, "IVMP_STORE": str(tmp_path / "store")}
+    out = subprocess.run(
+        [sys.executable, "-m", "flows.cli", "demo", "--quick", "--json"],
+        env=env, cwd=ROOT, capture_output=True, text=True, timeout=1800,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    page, ids = check_report_page(browser, Path(summary["report"]), "report-quick-demo.png")
+    assert {"fig-residuals_per_image", "fig-residual_histogram", "fig-scale_bar_check",
+            "fig-truth_errors", "fig-deviation_map"} <= ids, ids  # fmt: skip
+    assert "no tolerance given" in page.inner_text("#verdict").lower()  # the demo sets none
+    sim = page.inner_text("#simulation + .sim")
+    assert "no processing stage read the truth" in sim
+    assert page.locator("#qa + table td.ok, #qa + table td.bad").count() >= 3
     page.close()
 
 
@@ -167,8 +196,12 @@ def test_prefect_ui_shows_summary_and_report_link(points_run: dict[str, Any], br
     print(f"\nPrefect UI screenshot: {shot}")
     # The summary artifact shows the verdict; the link artifact links the report file.
     page.get_by_text("ivmp-report", exact=True).first.click()
-    page.get_by_text("panel flatness").first.wait_for(timeout=60_000)
-    assert "PASS" in page.inner_text("body")
+    heading = page.get_by_text("PASS: panel flatness", exact=True)
+    try:
+        heading.first.wait_for(timeout=60_000)
+    finally:
+        page.screenshot(path=str(SCREENSHOTS / "prefect-ui-summary.png"))
+    assert f"{points_run['summary']['flatness_mm']:.4f} mm" in page.inner_text("body")
     page.go_back()
     page.get_by_text("ivmp-report-link", exact=True).first.click()
     page.get_by_text("inspection report (PASS)").first.wait_for(timeout=60_000)

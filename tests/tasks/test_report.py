@@ -1,0 +1,113 @@
+"""Report content: the verdict rule, the simulation check against known errors, the page."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
+from tasks.report_content import decide, simulation_check
+from tasks.report_figures import plane_axes
+
+
+@pytest.mark.parametrize(
+    ("tol", "u", "ci", "gates", "status"),
+    [
+        (None, 0.01, (0.48, 0.52), [], "no-tolerance"),
+        (0.6, 0.01, (0.48, 0.52), [], "pass"),
+        (0.45, 0.01, (0.48, 0.52), [], "fail"),
+        (0.5, 0.01, (0.48, 0.52), [], "inconclusive"),
+        (0.6, None, None, [], "no-uncertainty"),
+        (0.6, 0.01, None, [], "pass"),  # interval from U = 2u: [0.48, 0.52]
+        (0.51, 0.01, None, [], "inconclusive"),
+        (0.6, 0.01, (0.48, 0.52), ["sigma0"], "not-valid"),
+    ],
+)
+def test_verdict(
+    tol: float | None,
+    u: float | None,
+    ci: tuple[float, float] | None,
+    gates: list[str],
+    status: str,
+) -> None:
+    v = decide(0.5, tol, u, ci, gates)
+    assert v.status == status, v
+    if status == "no-tolerance":
+        assert v.headline == "NO TOLERANCE GIVEN"
+    if gates:
+        assert "sigma0" in v.reason
+
+
+def _panel(n: int = 120, seed: int = 0) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-3000, 3000, n)
+    y = rng.uniform(-1000, 1000, n)
+    z = 0.2 * (x / 3000) ** 2
+    ids = [str(i) if i < 30 else f"t{i}" for i in range(n)]
+    return pd.DataFrame({"target_id": ids, "x_mm": x, "y_mm": y, "z_mm": z})
+
+
+def test_simulation_check_recovers_known_errors_in_another_datum() -> None:
+    truth = _panel()
+    rng = np.random.default_rng(1)
+    err = rng.normal(0.0, [0.010, 0.020, 0.005], size=(len(truth), 3))
+    # The measurement is in its own datum: rotated and shifted, uncoded targets relabelled.
+    rot = Rotation.from_euler("xyz", [3.0, -2.0, 40.0], degrees=True).as_matrix()
+    xyz = truth[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    meas_xyz = (xyz + err) @ rot.T + [100.0, -50.0, 7.0]
+    ids = [t if not t.startswith("t") else f"u{int(t[1:]):04d}" for t in truth["target_id"]]
+    order = rng.permutation(len(truth))
+    points = pd.DataFrame(
+        {
+            "target_id": np.array(ids)[order],
+            "x_mm": meas_xyz[order, 0],
+            "y_mm": meas_xyz[order, 1],
+            "z_mm": meas_xyz[order, 2],
+            "sx_mm": 0.01,
+            "sy_mm": 0.02,
+            "sz_mm": 0.005,
+            "panel": None,
+        }
+    )
+    summary = {"flatness_mm": 0.2, "flatness_ci95_mm": [0.0, 1.0]}
+    errors, check = simulation_check(points, truth, summary)
+    assert len(errors) == len(truth)
+    assert check["n_matched_by_id"] == 30 and check["n_matched_by_position"] == len(truth) - 30
+    # Errors are in the measured frame: each target's own rotated error, less the mean (the
+    # rigid fit takes it out); a target paired with the wrong truth would be ~100 mm off.
+    e_rot = err @ rot.T
+    e_rot -= e_rot.mean(axis=0)
+    expect = pd.DataFrame(e_rot, index=ids, columns=["dx_mm", "dy_mm", "dz_mm"])
+    got = errors.set_index("target_id").loc[ids]
+    assert np.abs(got.to_numpy() - expect.to_numpy()).max() < 0.003
+    rms = np.sqrt(np.mean(np.square(e_rot), axis=0))
+    assert check["rmse_mm"] == pytest.approx(rms, rel=0.1)
+    exact = evaluate_flatness(xyz, FlatnessParams(method="exact")).flatness_mm
+    assert check["true_flatness_mm"] == pytest.approx(exact, abs=1e-12)
+    assert 0.19 < exact <= np.ptp(truth["z_mm"]) + 1e-12
+    assert check["ci95_covers_truth"] is True
+
+
+def test_simulation_check_needs_no_match_to_say_so() -> None:
+    truth = _panel()
+    points = truth.assign(
+        target_id=[f"x{i}" for i in range(len(truth))],
+        sx_mm=np.nan,
+        sy_mm=np.nan,
+        sz_mm=np.nan,
+        panel=None,
+    )
+    _, check = simulation_check(points, truth, {"flatness_mm": 0.2})
+    assert check["n_matched_by_id"] == 0 and check["n_matched_by_position"] == 0
+    assert check["flatness_error_mm"] is None and "0 targets in common" in check["problem"]
+
+
+def test_plane_axes() -> None:
+    e1, e2, xl, yl = plane_axes(np.array([0.0, 0.05, 1.0]))
+    assert (xl, yl) == ("x [mm]", "y [mm]")
+    e1, e2, xl, _ = plane_axes(np.array([0.0, 1.0, 1.0]) / np.sqrt(2))
+    n = np.array([0.0, 1.0, 1.0]) / np.sqrt(2)
+    assert abs(e1 @ n) < 1e-12 and abs(e2 @ n) < 1e-12 and abs(e1 @ e2) < 1e-12
+    assert xl.startswith("along x")
