@@ -232,7 +232,10 @@ def weighted_refinement(
         g = j.T @ res
         d = sp.diags(1.0 / np.sqrt(np.maximum(n_mat.diagonal(), 1e-300)))
         step = np.zeros(net.n_params)
-        step[keep] = d @ spsolve((d @ n_mat @ d).tocsc(), d @ g)
+        # A relative 1e-10 damping bounds the step along a free scale (relative pose refined:
+        # one fixed frame leaves 7 - 6 = 1 direction free) and is nothing elsewhere.
+        scaled = (d @ n_mat @ d + 1e-10 * sp.identity(n_mat.shape[0])).tocsc()
+        step[keep] = d @ spsolve(scaled, d @ g)
         apply_step(net, step)
         if np.abs(step[net.point_col0 :]).max(initial=0.0) < 1e-7:
             return k + 1
