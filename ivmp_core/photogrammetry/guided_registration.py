@@ -135,7 +135,7 @@ def register_guided(
         ]
         per_cam = [set(views.code[rows[views.camera[rows] == c]].tolist()) for c in (0, 1)]
         common = np.array(sorted(per_cam[0] & per_cam[1]), dtype=np.int64)
-        local = triangulate_codes(
+        local, _, _ = triangulate_codes(
             views, rows[np.isin(views.code[rows], common)], rig, {s: np.eye(4)}, 0.0
         )
         ids = [int(c) for c in common if int(c) in local]

@@ -42,6 +42,7 @@ from ivmp_core.photogrammetry.rays import (
     match_projections,
     reprojection_px,
     triangulate,
+    triangulate_robust,
     world_rays,
 )
 from ivmp_core.photogrammetry.registration import Registration, outlier_limit_px
@@ -283,21 +284,14 @@ def _triangulate_tracks(
     """Points (T, 3) of the tracks that survive; rows with residuals above ``tol_px`` leave
     their track; tracks left with fewer than two stations' worth of rays vanish. Renumbers."""
     out = track.copy()
-    for _ in range(2):
-        rows = np.flatnonzero(out >= 0)
-        ids, grp = np.unique(out[rows], return_inverse=True)
-        centres, dirs = world_rays(views, rows, cfw)
-        pts, spread = triangulate(centres, dirs, grp, len(ids))
-        ok = np.isfinite(pts).all(axis=1) & (spread >= params.min_triangulation_angle_deg)
-        err = np.full(len(rows), np.inf)
-        good = ok[grp]
-        err[good] = np.linalg.norm(
-            reprojection_px(views, rows[good], pts[grp[good]], rig, cfw), axis=1
-        )
-        bad = ~(err <= tol_px)
-        for r, e in zip(rows[bad].tolist(), err[bad].tolist(), strict=True):
-            reason[r] = LogEntry(r, f"left its track: residual {e:.2f} px > {tol_px:.2f} px")
-        out[rows[bad]] = -1
+    rows = np.flatnonzero(out >= 0)
+    ids, grp = np.unique(out[rows], return_inverse=True)
+    angle = params.min_triangulation_angle_deg
+    tri = triangulate_robust(views, rows, grp, len(ids), rig, cfw, tol_px, angle)
+    gone = ~tri.kept | ~tri.ok[grp]
+    for r, e in zip(rows[gone].tolist(), tri.residual_px[gone].tolist(), strict=True):
+        reason[r] = LogEntry(r, f"left its track: residual {e:.2f} px > {tol_px:.2f} px")
+    out[rows[gone]] = -1
     rows = np.flatnonzero(out >= 0)
     ids, grp = np.unique(out[rows], return_inverse=True)
     n_img = np.bincount(grp, minlength=len(ids))

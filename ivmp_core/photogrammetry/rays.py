@@ -223,6 +223,55 @@ def triangulate(
     return points, 2.0 * spread
 
 
+@dataclass(frozen=True)
+class Triangulated:
+    """`triangulate_robust` result: ``points`` (G, 3) mm, ``ok`` (G,) bool (two or more rays
+    spanning the minimum angle), ``kept`` (M,) bool rows still in their group, ``residual_px``
+    (M,) float64 of every row against its group's final point (inf where not ok)."""
+
+    points: np.ndarray
+    ok: np.ndarray
+    kept: np.ndarray
+    residual_px: np.ndarray
+
+
+def triangulate_robust(
+    views: Views,
+    rows: np.ndarray,
+    group: np.ndarray,
+    n_groups: int,
+    rig: Rig,
+    cam_from_world: dict[int, np.ndarray],
+    limit_px: float,
+    min_angle_deg: float,
+) -> Triangulated:
+    """Triangulate rows grouped by point, dropping each group's worst row while it is above
+    ``limit_px`` (one per group per round): a single gross ray, a misread code, pulls a
+    midpoint far enough to push good rays over any limit, so rejecting all offenders at
+    once would throw the good ones out with it. Groups that cannot be triangulated keep
+    their rows."""
+    kept = np.ones(len(rows), dtype=bool)
+    for _ in range(len(rows) + 1):
+        idx = np.flatnonzero(kept)
+        centres, dirs = world_rays(views, rows[idx], cam_from_world)
+        pts, spread = triangulate(centres, dirs, group[idx], n_groups)
+        ok = np.isfinite(pts).all(axis=1) & (spread >= min_angle_deg)
+        err = np.full(len(rows), np.inf)
+        on = ok[group]
+        err[on] = np.linalg.norm(
+            reprojection_px(views, rows[on], pts[group[on]], rig, cam_from_world), axis=1
+        )
+        err[on & ~np.isfinite(err)] = np.inf
+        bad = kept & on & ~(err <= limit_px)
+        if not bad.any():
+            return Triangulated(pts, ok, kept, err)
+        worst = np.full(n_groups, -1.0)
+        np.maximum.at(worst, group[bad], np.where(np.isfinite(err[bad]), err[bad], 1e300))
+        drop = bad & (np.where(np.isfinite(err), err, 1e300) >= worst[group])
+        kept[drop] = False
+    return Triangulated(pts, ok, kept, err)
+
+
 def reprojection_px(
     views: Views,
     rows: np.ndarray,

@@ -31,11 +31,11 @@ from ivmp_core.photogrammetry.colmap_rig import (
 from ivmp_core.photogrammetry.rays import (
     UNCODED,
     Poses,
+    Triangulated,
     Views,
     cams_from_world,
     reprojection_px,
-    triangulate,
-    world_rays,
+    triangulate_robust,
 )
 
 if TYPE_CHECKING:
@@ -102,16 +102,21 @@ class PoseSolver:
 
 
 def triangulate_codes(
-    views: Views, rows: np.ndarray, rig: Rig, poses: Poses, min_angle_deg: float
-) -> dict[int, np.ndarray]:
-    """code -> point from the given coded rows (registered images only)."""
+    views: Views,
+    rows: np.ndarray,
+    rig: Rig,
+    poses: Poses,
+    min_angle_deg: float,
+    limit_px: float = np.inf,
+) -> tuple[dict[int, np.ndarray], Triangulated, np.ndarray]:
+    """code -> point from the given coded rows (registered images only; rows above
+    ``limit_px`` dropped one by one, see `triangulate_robust`), the triangulation and the
+    rows it used (M,)."""
     cfw = cams_from_world(views, rig, poses)
     rows = rows[np.isin(views.image[rows], list(cfw))]
     codes, group = np.unique(views.code[rows], return_inverse=True)
-    centres, dirs = world_rays(views, rows, cfw)
-    pts, spread = triangulate(centres, dirs, group, len(codes))
-    ok = np.isfinite(pts).all(axis=1) & (spread >= min_angle_deg)
-    return {int(c): pts[k] for k, c in enumerate(codes) if ok[k]}
+    tri = triangulate_robust(views, rows, group, len(codes), rig, cfw, limit_px, min_angle_deg)
+    return {int(c): tri.points[k] for k, c in enumerate(codes) if tri.ok[k]}, tri, rows
 
 
 def _rms(res: np.ndarray) -> float:
@@ -127,6 +132,11 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
     coded = np.flatnonzero(views.code != UNCODED)
     if len(coded) == 0:
         raise InputError("no coded targets in the observations: stations cannot be registered")
+    # A code read twice in one image (a doubled detection, a misread): no guess which is it.
+    key = views.image[coded] * (int(views.code.max()) + 1) + views.code[coded]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    twice = coded[counts[inv] > 1]
+    coded = coded[counts[inv] == 1]
     station = views.station
     both: dict[int, np.ndarray] = {}
     for s in views.stations.tolist():
@@ -141,7 +151,7 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
         )
     poses: Poses = {first: np.eye(4)}
     rows0 = coded[(station[coded] == first) & np.isin(views.code[coded], both[first])]
-    points = triangulate_codes(views, rows0, rig, poses, 0.0)
+    points, _, _ = triangulate_codes(views, rows0, rig, poses, 0.0)
     cfw = cams_from_world(views, rig, poses)
     res = reprojection_px(
         views, rows0, np.array([points[int(c)] for c in views.code[rows0]]), rig, cfw
@@ -167,6 +177,8 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
     )
     solver = PoseSolver(rig, params)
     excluded = np.zeros(len(views.code), dtype=bool)
+    excluded[twice] = True
+    reg.rejected.update({int(r): "code read twice in this image" for r in twice})
     while True:
         todo = [s for s in views.stations.tolist() if s not in poses and s not in reg.reasons]
         known = {
@@ -213,7 +225,10 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
         for r in rows[~inl].tolist():
             reg.rejected[r] = f"coded observation inconsistent with station {s}'s pose (RANSAC)"
         new = coded[~excluded[coded] & ~np.isin(views.code[coded], list(points))]
-        points.update(triangulate_codes(views, new, rig, poses, params.min_triangulation_angle_deg))
+        found, _, _ = triangulate_codes(
+            views, new, rig, poses, params.min_triangulation_angle_deg, params.ransac_max_error_px
+        )
+        points.update(found)
     refine_coded_points(views, rig, reg, params, excluded)
     for s in views.stations.tolist():
         if s not in poses and s not in reg.reasons:
@@ -242,22 +257,23 @@ def refine_coded_points(
     """Retriangulate every coded point from all registered rows, twice, rejecting rows whose
     residual exceeds the outlier limit (a misread code, a merged blob); updates ``reg``."""
     coded = np.flatnonzero((views.code != UNCODED) & ~excluded)
-    cfw = cams_from_world(views, rig, reg.poses)
-    coded = coded[np.isin(views.image[coded], list(cfw))]
-    for _ in range(2):
-        reg.coded_points = triangulate_codes(
-            views, coded, rig, reg.poses, params.min_triangulation_angle_deg
+    coded = coded[np.isin(views.station[coded], list(reg.poses))]
+    angle = params.min_triangulation_angle_deg
+    # Gross errors out first, then the limit from the residuals of what is left.
+    _, tri, rows = triangulate_codes(
+        views, coded, rig, reg.poses, angle, params.ransac_max_error_px
+    )
+    limit = outlier_limit_px(tri.residual_px[tri.kept], params)
+    reg.coded_points, tri, rows = triangulate_codes(
+        views, rows[tri.kept], rig, reg.poses, angle, limit
+    )
+    for r in coded[~np.isin(coded, rows)].tolist():
+        reg.rejected[r] = (
+            f"coded observation inconsistent: residual above {params.ransac_max_error_px:.2f} px"
         )
-        coded = coded[np.isin(views.code[coded], list(reg.coded_points))]
-        pts = np.array([reg.coded_points[int(c)] for c in views.code[coded]]).reshape(-1, 3)
-        err = np.linalg.norm(reprojection_px(views, coded, pts, rig, cfw), axis=1)
-        limit = outlier_limit_px(err, params)
-        bad = ~(err <= limit)
-        for r, e in zip(coded[bad].tolist(), err[bad].tolist(), strict=True):
-            reg.rejected[r] = (
-                f"coded observation inconsistent: residual {e:.2f} px > {limit:.2f} px"
-            )
-        coded = coded[~bad]
+    for r, e in zip(rows[~tri.kept].tolist(), tri.residual_px[~tri.kept].tolist(), strict=True):
+        reg.rejected[r] = f"coded observation inconsistent: residual {e:.2f} px > {limit:.2f} px"
+    coded = rows[tri.kept & np.isin(views.code[rows], list(reg.coded_points))]
     reg.coded_used[:] = False
     reg.coded_used[coded] = True
 

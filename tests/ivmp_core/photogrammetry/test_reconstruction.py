@@ -187,11 +187,18 @@ def test_misread_codes_are_rejected_and_logged() -> None:
     obs.loc[wrong, "code_id"] = [
         codes[(codes.index(int(obs.loc[r, "code_id"])) + 7) % len(codes)] for r in wrong
     ]
-    out = reconstruct(obs, sim.images, CALIBRATED, PARAMS)
+    # And one coded target detected twice in one image (0.3 px apart).
+    doubled = int(coded[100])
+    obs = pd.concat([obs, obs.iloc[[doubled]].assign(u_px=lambda d: d["u_px"] + 0.3)])
+    out = reconstruct(obs.reset_index(drop=True), sim.images, CALIBRATED, PARAMS)
     assert out.poses["registered"].all()
-    assert correspondence_errors(out.tracks, sim)["wrong_code"] == 0
-    logged = out.match_log.set_index("obs_index")
-    assert all(logged.loc[r, "reason"].startswith("coded observation inconsistent") for r in wrong)
+    errors = correspondence_errors(out.tracks, sim)
+    assert errors["wrong_code"] == 0 and errors["missing_targets"] == 0
+    logged = out.match_log.set_index("obs_index")["reason"]
+    why = ("coded observation inconsistent", "code read twice")
+    assert all(logged[r].startswith(why) for r in wrong)
+    assert logged[doubled] == logged[len(obs) - 1] == "code read twice in this image"
+    assert not np.isin(np.append(wrong, [doubled, len(obs) - 1]), out.tracks["obs_index"]).any()
 
 
 def test_model_is_a_colmap_reconstruction_that_round_trips(
