@@ -40,6 +40,8 @@ from ivmp_core.simulation.render import render_rig  # noqa: E402
 from ivmp_core.simulation.scene import SceneParams, build_scene  # noqa: E402
 from ivmp_core.targets.centre_bias import correct_centre_bias  # noqa: E402
 from ivmp_core.targets.detection import ExtractionParams, detect_targets  # noqa: E402
+from ivmp_core.targets.grey_image import grey_for_extraction  # noqa: E402
+from tasks.image_files import read_image  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 
@@ -282,12 +284,14 @@ def real_images(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     sheet = DATA / "coded_targets_tu_dresden"
     expected = {1, 3, 24, 43, 44, 49, 50, 70, 71, 91, 106, 107}
+    print("   default ExtractionParams; colour JPEGs as they are (luma)")
     for name in ("in.jpg", "test_data_example.jpg"):
-        img = cv2.imread(str(sheet / name), cv2.IMREAD_GRAYSCALE)
-        t, df = cpu_time(lambda img=img: detect_targets(img, ExtractionParams(code_bits=14)), 1)
+        colour = read_image(sheet / name)
+        t, df = cpu_time(lambda img=colour: detect_targets(img), 1)
         ids = sorted(int(c) for c in df.code_id.dropna())
+        img, how = grey_for_extraction(colour)
         annotate(img, df, out / f"{Path(name).stem}_annotated.png")
-        print(f"   {name}: {len(df)} targets, {len(ids)} coded, {1000 * t:.0f} ms")
+        print(f"   {name} ({how}): {len(df)} targets, {len(ids)} coded, {1000 * t:.0f} ms")
         if name == "in.jpg":
             print(
                 f"      IDs {ids}; expected (out.jpg) {sorted(expected)}; "
@@ -300,8 +304,8 @@ def real_images(out: Path) -> None:
     for pair, want in reference.items():
         for cam in (0, 1):
             path = dots / f"CalB-sys2-{pair}_{cam}.jpeg"
-            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-            df = detect_targets(img, ExtractionParams(max_diameter_px=150, code_bits=0))
+            img = read_image(path)
+            df = detect_targets(img)
             annotate(img, df, out / f"{path.stem}_annotated.png")
             print(
                 f"   dice {path.name}: {len(df)} dots (adaptive-threshold reference {want[cam]}), "

@@ -17,7 +17,12 @@ import pandas as pd
 from prefect import task
 
 from ivmp_core.errors import InputError
-from ivmp_core.targets.detection import ExtractionParams, detect_targets, empty_targets_table
+from ivmp_core.targets.detection import (
+    Extraction,
+    ExtractionParams,
+    empty_targets_table,
+    extract_targets,
+)
 from tasks.fan_out import map_items
 from tasks.image_files import read_image
 from tasks.progress import Progress
@@ -28,17 +33,23 @@ from tasks.store import StageRef, StageWriter, Store
 SPEC = StageSpec("extract", 1)
 
 
+def _extract(
+    path: Path | str, params: ExtractionParams
+) -> tuple[Extraction | None, str | None, float, float]:
+    t0, c0 = time.perf_counter(), time.thread_time()
+    try:
+        found, error = extract_targets(read_image(path), params), None
+    except InputError as exc:
+        found, error = None, str(exc)
+    return found, error, time.perf_counter() - t0, time.thread_time() - c0
+
+
 def extract_file(
     path: Path | str, params: ExtractionParams
 ) -> tuple[pd.DataFrame, str | None, float, float]:
     """(targets, error or None, wall s, CPU s) for one image; a bad file is an error, not a crash."""
-    t0, c0 = time.perf_counter(), time.thread_time()
-    try:
-        targets = detect_targets(read_image(path), params)
-        error = None
-    except InputError as exc:
-        targets, error = empty_targets_table(), str(exc)
-    return targets, error, time.perf_counter() - t0, time.thread_time() - c0
+    found, error, seconds, cpu_seconds = _extract(path, params)
+    return (found.targets if found else empty_targets_table()), error, seconds, cpu_seconds
 
 
 @task(name="extract-image", task_run_name="extract-{image[1]}")
@@ -47,11 +58,14 @@ def extract_image_task(
 ) -> tuple[pd.DataFrame, dict]:
     """One image (path, image_id): its targets (with image_id) and its status row."""
     path, image_id = image
-    targets, error, seconds, cpu_seconds = extract_file(path, params)
+    found, error, seconds, cpu_seconds = _extract(path, params)
+    targets = found.targets if found else empty_targets_table()
     status = {
         "image_id": image_id,
         "n_targets": len(targets),
         "n_coded": int(targets["code_id"].notna().sum()),
+        "grey_conversion": found.grey_conversion if found else None,
+        "n_too_large": found.n_too_large if found else 0,
         "error": error,
         "seconds": seconds,
         "cpu_seconds": cpu_seconds,

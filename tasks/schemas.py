@@ -285,11 +285,18 @@ OBSERVATIONS = TableSchema(
 
 EXTRACTION_STATUS = TableSchema(
     "extraction_status",
-    1,
+    2,
     (
         _c("image_id", STR, "image identifier"),
         _c("n_targets", I64, "targets found"),
         _c("n_coded", I64, "targets with a decoded code ID"),
+        _c(
+            "grey_conversion",
+            STR,
+            "how the image became grey: none, luma BT.601, or one colour channel",
+            nullable=True,
+        ),
+        _c("n_too_large", I64, "blobs and dots rejected by the extract.max_diameter_px cap"),
         _c("error", STR, "why the image could not be processed (null = processed)", nullable=True),
         _c("seconds", F64, "extraction wall time (images run concurrently)"),
         _c("cpu_seconds", F64, "extraction CPU time of the image's thread"),

@@ -94,14 +94,16 @@ def _full_scale(image: np.ndarray) -> float:
 
 
 def _suppress(targets: list[MeasuredTarget], ring: CodeRingGeometry) -> list[MeasuredTarget]:
-    """Drop blobs nested in a larger target, blobs on a ringed target's code ring, and marginal
-    blobs within a ring's reach of a larger target (segments of a code ring left unread)."""
+    """Drop blobs nested in a larger target (see below), blobs on a ringed target's code
+    ring, and marginal blobs within a ring's reach of a larger target (segments of a code
+    ring left unread)."""
     if not targets:
         return []
     centres = np.array([t.ellipse.centre for t in targets])
     minor = np.array([t.ellipse.semi_minor_px for t in targets])
     area = np.array([t.ellipse.semi_major_px * t.ellipse.semi_minor_px for t in targets])
     marginal = np.array([t.marginal for t in targets])
+    polarity = np.array([t.polarity for t in targets])
     tree = cKDTree(centres)
     dropped = np.zeros(len(targets), dtype=bool)
     reach = ring.outer_radius_ratio + 0.5
@@ -114,8 +116,10 @@ def _suppress(targets: list[MeasuredTarget], ring: CodeRingGeometry) -> list[Mea
         if near.size == 0:
             continue
         rho = t.ellipse.normalised_radius(centres[near])
-        # Also catches the same blob measured from two overlapping candidates.
-        nested = rho < 1.0
+        # Inside a hollow dot: its hole. Inside any target, a blob of its own polarity: the
+        # same blob measured from two overlapping candidates (or search passes). Targets of
+        # the other polarity on a large uniform disc (a round plate) stay.
+        nested = (rho < 1.0) & (t.is_donut | (polarity[near] == t.polarity))
         # A small coded target's ring is not read, so its segments are only caught here.
         nested |= marginal[near] & (rho < reach) & (area[near] < area[i])
         if t.ring.has_ring:

@@ -161,6 +161,23 @@ _FIT_MINOR_SHRINK = 0.8
 _DILATE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 
 
+def _edge_zone(blob: _Blob) -> np.ndarray:
+    """Where the blob's outline edges may lie: the blob dilated 2 px; for a large blob
+    (> 40 px across) without its holes and deep interior, so that what is printed on a large
+    disc (dots of the other polarity) does not feed the disc's ellipse fit."""
+    mask = blob.mask.astype(np.uint8)
+    near = cv2.dilate(mask, _DILATE)
+    side = min(blob.box[2], blob.box[3])
+    if side <= 40:
+        return near
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    filled = cv2.drawContours(np.zeros_like(mask), contours, -1, 1, -1)
+    k = int(0.1 * side) | 1
+    core = cv2.erode(filled, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    near[core > 0] = 0
+    return near
+
+
 def measure_candidate(
     cand: Candidate, ctx: MeasureContext, seen: list[tuple[float, ...]] | None = None
 ) -> list[MeasuredTarget | str]:
@@ -218,7 +235,7 @@ def _measure_blob(
 ) -> MeasuredTarget | str:
     img, p = ctx.image, ctx.params
     u0, v0 = origin
-    near = cv2.dilate(blob.mask.astype(np.uint8), _DILATE)
+    near = _edge_zone(blob)
     keep = near[pix[:, 1], pix[:, 0]] > 0
     edges = all_edges.select(keep)
     radial = edges.points - np.array([blob.u_px, blob.v_px])

@@ -412,3 +412,32 @@ def test_same_image_gives_bit_identical_observations(scenes):
     first = [detect_targets(image) for image in images]
     for j in [2, 0, 1, 1, 0, 2]:
         pd.testing.assert_frame_equal(detect_targets(images[j]), first[j], check_exact=True)
+
+
+def test_large_targets_are_found_and_keep_the_dots_printed_on_them():
+    """No size cap by default: a 440 px light disc (a round plate) and a 260 px dark dot are
+    measured, found by the coarser search passes; dark dots on the disc are not swallowed."""
+    k = 4  # drawn at 4x, area-averaged: anti-aliased edges
+    big = np.full((640 * k, 960 * k), 40, np.uint8)
+    cv2.circle(big, (300 * k, 320 * k), 220 * k, 200, -1)
+    dots = [(300 + dx, 320 + dy) for dx in (-100, 0, 100) for dy in (-100, 0, 100)]
+    for u, v in dots:
+        cv2.circle(big, (u * k, v * k), 10 * k, 60, -1)
+    cv2.circle(big, (780 * k, 320 * k), 130 * k, 5, -1)
+    img = cv2.resize(big, (960, 640), interpolation=cv2.INTER_AREA)
+    img = (img + np.random.default_rng(1).normal(0, 1.5, img.shape)).clip(0, 255).astype(np.uint8)
+    found = extract_targets(img)
+    df = found.targets
+    assert len(df) == 11 and found.n_too_large == 0
+    # Drawn centre c (4x pixels, centre of the first = 0) is (c + 0.5) / k - 0.5 here.
+    off = -(k - 1) / (2 * k)
+    disc = df.loc[df.semi_major_px > 200].iloc[0]
+    assert disc.polarity == "light" and abs(disc.semi_major_px - 220) < 1
+    assert abs(disc.u_px - 300 - off) < 0.05 and abs(disc.v_px - 320 - off) < 0.05
+    dark = df.loc[(df.semi_major_px > 100) & (df.semi_major_px < 200)].iloc[0]
+    assert abs(dark.semi_major_px - 130) < 1 and abs(dark.u_px - 780 - off) < 0.05
+    small = df.loc[df.semi_major_px < 20]
+    ok, _ = _match(small, np.array(dots, float) + off, tol=0.1)
+    assert ok.all() and (small.polarity == "dark").all()
+    capped = extract_targets(img, ExtractionParams(max_diameter_px=300))
+    assert len(capped.targets) == 10 and capped.n_too_large >= 1
