@@ -62,6 +62,12 @@ def client_env() -> dict[str, str]:
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
         "PREFECT_LOCAL_STORAGE_PATH": str(home / "storage"),
         "PREFECT_LOGGING_LEVEL": os.environ.get("PREFECT_LOGGING_LEVEL", "WARNING"),
+        # A stage that refuses its input fails its task; Prefect would print the traceback on
+        # the console, where the CLI's contract is one line (the run's logs in the API keep it).
+        "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL": os.environ.get(
+            "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL",
+            "DEBUG" if os.environ.get("IVMP_DEBUG") else "CRITICAL",
+        ),
         # Never a throwaway ephemeral server: a process without an API URL fails loudly instead
         # of recording its runs in a temporary database.
         "PREFECT_SERVER_EPHEMERAL_ENABLED": "false",
@@ -294,13 +300,21 @@ def use_server(progress: bool = True) -> ServerInfo:
     return info
 
 
+def _ui_note(api_url: str) -> str:
+    state = _read_state()
+    if state and state.get("api_url") == api_url and not state.get("ui", False):
+        return "UI off: `ivmp server stop`, then start without --no-ui"
+    return f"UI {api_url.rstrip('/').removesuffix('/api')}/v2"
+
+
 def server_command(args: argparse.Namespace) -> int:
     """`ivmp server start|stop|status`."""
     action = args.action
     if action == "start":
         info = start(ui=not getattr(args, "no_ui", False))
         print(
-            f"Prefect server running at {info.api_url} (pid {info.pid}, database {info.database})"
+            f"Prefect server running at {info.api_url} (pid {info.pid}, database {info.database});"
+            f" {_ui_note(info.api_url)}"
         )
     elif action == "stop":
         print(
@@ -313,5 +327,7 @@ def server_command(args: argparse.Namespace) -> int:
             print(f"no Prefect server of this home reachable{'; ' + note if note else ''}")
             return 1
         pid = f" (pid {info_or_none.pid})" if info_or_none.pid else ""
-        print(f"Prefect server reachable at {info_or_none.api_url}{pid}")
+        print(
+            f"Prefect server reachable at {info_or_none.api_url}{pid}; {_ui_note(info_or_none.api_url)}"
+        )
     return 0
