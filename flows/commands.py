@@ -115,6 +115,9 @@ def stage_summary(record: dict[str, Any], stage: str) -> dict[str, Any]:
     summary["run_dir"] = str(store.run_dir(record["run_id"]))
     if "report" in record["stages"]:
         summary["report"] = str(Path(store.ref_from_run(record, "report").dir) / "report.html")
+        verdict = json.loads((Path(summary["report"]).parent / "report.json").read_text())
+        summary["verdict"] = verdict["verdict"]["status"]
+    summary["prefect_flow_run_url"] = (record.get("prefect_flow_run") or {}).get("url")
     return summary
 
 

@@ -185,6 +185,8 @@ def test_quick_demo_report_in_chromium(
 def test_prefect_ui_shows_summary_and_report_link(points_run: dict[str, Any], browser: Any) -> None:
     link = points_run["run"]["prefect_flow_run"]
     assert link["id"] and link["url"].endswith(link["id"]), link
+    assert points_run["summary"]["prefect_flow_run_url"] == link["url"]
+    assert points_run["summary"]["verdict"] == "pass"
     report_uri = Path(points_run["summary"]["report"]).as_uri()
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     page.goto(f"{link['url']}?tab=Artifacts")
