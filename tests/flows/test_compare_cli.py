@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +12,7 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
+from flows.audit_recompute import recompute_problems
 from flows.compare import (
     RunPoints,
     _check_same_panel,
@@ -19,9 +22,13 @@ from flows.compare import (
 )
 from flows.nightly_config import NightlyConfig, NightlyTolerances
 from ivmp_core.errors import InputError
-from ivmp_core.flatness.evaluation import evaluate_flatness
+from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from ivmp_core.flatness.uncertainty import UncertaintyParams
+from tasks import flatness as flatness_stage
+from tasks import points as points_stage
+from tasks.point_files import source_params
 from tasks.schemas import POINTS3D
+from tasks.stage import run_stage
 from tasks.store import Store, sha256_file
 from tests.flows.test_cli import ivmp
 from tests.ivmp_core.flatness.flatness_cases import deformed_panel
@@ -57,25 +64,34 @@ def _json(env: dict[str, str], *args: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.server
-def test_compare_repeatability_reference_and_audit_recompute(
-    store_env: dict[str, str], tmp_path: Path
-) -> None:
+def _stored_points_run(store: Store, csv: Path) -> str:
+    """What `ivmp flatness CSV --store` stores (points + flatness stages), without Prefect."""
+    params = FlatnessParams(method="lsq", uncertainty={"draws": 50})
+    pts = run_stage(
+        store, points_stage.SPEC, source_params(csv), {}, points_stage._compute, path=str(csv)
+    )
+    flat = run_stage(
+        store, flatness_stage.SPEC, params, {"points": pts.ref}, flatness_stage._compute
+    )
+    run_id = store.new_run_id()
+    stages = {
+        r.ref.stage: {"key": r.ref.key, "dir": r.ref.dir, "cached": r.cached, "seconds": r.seconds}
+        for r in (pts, flat)
+    }
+    record = {"run_id": run_id, "pipeline": "points", "status": "complete", "stages": stages}
+    store.write_run(run_id, {**record, "config": {"flatness": params.model_dump(mode="json")}})
+    return run_id
+
+
+def test_compare_repeatability_reference_nightly_and_recompute(tmp_path: Path) -> None:
+    store = Store(tmp_path / "store")
+    env = {**os.environ, "IVMP_STORE": str(store.root)}
     truth = deformed_panel("waves", n=N, amplitude_mm=0.3, seed=7, noise_mm=0.02)
-    runs = [
-        _json(
-            store_env,
-            "flatness",
-            str(_inspection(truth, k, tmp_path / f"run{k}.csv")),
-            "--store",
-            "--set",
-            "flatness.uncertainty.draws=50",
-        )
-        for k in range(3)
+    ids = [
+        _stored_points_run(store, _inspection(truth, k, tmp_path / f"r{k}.csv")) for k in range(3)
     ]
-    ids = [r["run_id"] for r in runs]
-    rep = _json(store_env, "compare", *ids)
-    flat = np.array([r["flatness_mm"] for r in runs])
+    rep = _json(env, "compare", *ids)  # the CLI reads the store only: no server needed
+    flat = np.array([r["flatness_mm"] for r in rep["runs"]])
     assert [r["run_id"] for r in rep["runs"]] == ids
     assert rep["flatness_std_mm"] == pytest.approx(flat.std(ddof=1), abs=1e-12)
     assert rep["flatness_range_mm"] == pytest.approx(np.ptp(flat), abs=1e-12)
@@ -93,7 +109,7 @@ def test_compare_repeatability_reference_and_audit_recompute(
     pd.DataFrame(ref_pts, columns=["x_mm", "y_mm", "z_mm"]).assign(
         target_id=ref_ids, sx_mm=0.005, sy_mm=0.005, sz_mm=0.005
     ).to_csv(ref_path, index=False)
-    out = _json(store_env, "compare", ids[0], "--reference", str(ref_path), "--draws", "60")
+    out = _json(env, "compare", ids[0], "--reference", str(ref_path), "--draws", "60")
     assert out["n_common"] == N
     assert np.allclose(out["rmse_mm"], np.hypot(SIGMA, 0.005), rtol=0.3), out["rmse_mm"]
     assert out["reference_flatness_mm"] == pytest.approx(
@@ -106,7 +122,6 @@ def test_compare_repeatability_reference_and_audit_recompute(
         np.hypot(out["flatness_u_mm"], out["reference_flatness_u_mm"])
     )
 
-    store = Store(store_env["IVMP_STORE"])
     params = UncertaintyParams(draws=50)
     bad = pd.read_csv(ref_path, dtype={"target_id": str})
     cases = {
@@ -116,10 +131,12 @@ def test_compare_repeatability_reference_and_audit_recompute(
     }
     for words, frame in cases.items():
         frame.to_csv(tmp_path / "bad.csv", index=False)
-        with pytest.raises(InputError, match=words):
+        with pytest.raises(InputError, match=re.escape(words)):
             compare_reference(store, ids[0], tmp_path / "bad.csv", params)
     with pytest.raises(InputError, match="given twice"):
         compare_runs(store, [ids[0], ids[0]])
+    one_line = ivmp("compare", ids[0], "--reference", str(tmp_path / "bad.csv"), env=env)
+    assert one_line.returncode == 2 and len(one_line.stderr.strip().splitlines()) == 1
 
     # Nightly: a rerun compared with its parent; two inspections differ by ~SIGMA everywhere.
     tol = NightlyTolerances(flatness_mm=1e-4, coordinate_mm=1e-3)
@@ -130,12 +147,22 @@ def test_compare_repeatability_reference_and_audit_recompute(
     loose = NightlyTolerances(flatness_mm=1.0, coordinate_mm=100.0)
     assert changes_from_parent(store, ids[0], ids[1], loose) == []
 
-    # Contract 12: intact -> 0; points3d altered together with its manifest -> named, non-zero.
-    assert ivmp("audit", ids[0], "--recompute", env=store_env).returncode == 0
-    record = json.loads((Path(store_env["IVMP_STORE"]) / "runs" / ids[0] / "run.json").read_text())
-    stage_dir = Path(store.ref_from_run(record, "points").dir)
-    table = store.read_table(store.ref_from_run(record, "points"), POINTS3D)
-    table.loc[3, "z_mm"] += 0.05
+    # Contract 12: intact -> nothing; points3d altered (with its manifest) -> the figure named.
+    record = store.read_run(ids[0])
+    assert recompute_problems(store, record) == []
+    _alter_points(store, record)
+    problems = recompute_problems(store, record)
+    assert problems and all("points3d.parquet" in p for p in problems), problems
+    assert any("exact flatness of scope 'all' flatness_mm stored" in p for p in problems)
+
+
+def _alter_points(store: Store, record: dict) -> None:
+    """Move one target 50 um and write the new sha256 into the manifest, as a forger would."""
+    ref = store.ref_from_run(record, "points")
+    table = store.read_table(ref, POINTS3D)
+    k = int(np.argmax(table["z_mm"].to_numpy()))
+    table.loc[k, "z_mm"] += 0.05
+    stage_dir = Path(ref.dir)
     points_file = stage_dir / "points3d.parquet"
     points_file.chmod(0o644)
     POINTS3D_writer(table, points_file)
@@ -147,8 +174,20 @@ def test_compare_repeatability_reference_and_audit_recompute(
         "bytes": points_file.stat().st_size,
     }
     manifest_path.write_text(json.dumps(manifest))
-    assert ivmp("audit", ids[0], env=store_env).returncode == 0  # hashes cannot see it
-    audit = ivmp("audit", ids[0], "--recompute", env=store_env)
+
+
+@pytest.mark.server
+def test_audit_recompute_cli_on_a_stored_run(store_env: dict[str, str], tmp_path: Path) -> None:
+    truth = deformed_panel("bow", n=40, amplitude_mm=0.3, seed=8, noise_mm=0.02)
+    csv = _inspection(truth, 0, tmp_path / "p.csv")
+    run = _json(
+        store_env, "flatness", str(csv), "--store", "--set", "flatness.uncertainty.draws=50"
+    )
+    assert ivmp("audit", run["run_id"], "--recompute", env=store_env).returncode == 0
+    store = Store(store_env["IVMP_STORE"])
+    _alter_points(store, store.read_run(run["run_id"]))
+    assert ivmp("audit", run["run_id"], env=store_env).returncode == 0  # hashes cannot see it
+    audit = ivmp("audit", run["run_id"], "--recompute", env=store_env)
     assert audit.returncode != 0
     assert "points3d.parquet" in audit.stdout and "flatness_mm" in audit.stdout, audit.stdout
 
