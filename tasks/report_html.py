@@ -270,6 +270,10 @@ def _compare(c: ReportContent) -> str:
     if c.compare_summary:
         flat = {k: v for k, v in c.compare_summary.items() if not isinstance(v, dict | list)}
         out.append(_kv(list(flat.items())))
+        for k, v in c.compare_summary.items():  # lists of records (per run, per target)
+            if isinstance(v, list) and v and all(isinstance(r, dict) for r in v):
+                title = html.escape(k.replace("_", " "))
+                out.append(f"<h3>{title}</h3>{table(pd.DataFrame(v), max_rows=200)}")
     for name, df in c.compare.items():
         out.append(f"<h3>{html.escape(name.replace('_', ' '))}</h3>{table(df, max_rows=200)}")
     return "".join(out)

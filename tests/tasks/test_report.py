@@ -111,3 +111,39 @@ def test_plane_axes() -> None:
     n = np.array([0.0, 1.0, 1.0]) / np.sqrt(2)
     assert abs(e1 @ n) < 1e-12 and abs(e2 @ n) < 1e-12 and abs(e1 @ e2) < 1e-12
     assert xl.startswith("along x")
+
+
+def test_page_is_self_contained_and_names_what_is_missing() -> None:
+    from tasks.flatness import evaluate_points_table, flatness_tables
+    from tasks.report import figures
+    from tasks.report_content import ReportContent
+    from tasks.report_html import render_page
+
+    points = _panel(60).assign(sx_mm=np.nan, sy_mm=np.nan, sz_mm=np.nan, panel=None)
+    result = evaluate_points_table(points, FlatnessParams(method="exact"))
+    tables = flatness_tables(points, result)
+    summary = result.to_summary()
+    content = ReportContent(
+        title="t <&>",
+        run_id="r1",
+        tolerance_mm=None,
+        summary=summary,
+        points=points,
+        deviations=tables["deviations"],
+        flatness_table=tables["flatness_summary"],
+        convergence=tables["convergence"],
+        missing={"residuals": "no adjust stage here"},
+        compare_summary={"flatness_std_mm": 0.001, "runs": [{"run_id": "a", "flatness_mm": 0.2}]},
+        verdict=decide(summary["flatness_mm"], None, None, None, []),
+    )
+    figs = figures(content, 60)
+    assert set(figs) == {"deviation_map", "deviation_histogram"}  # no sigmas, no DE-PSO
+    page = render_page(content, figs, {"package": "0", "git_sha": "abc"}, 50)
+    assert "http" not in page and "<script" not in page and "<link" not in page
+    assert page.count("data:image/png;base64,") == 2
+    assert "t &lt;&amp;&gt;" in page and "NO TOLERANCE GIVEN" in page
+    assert "Not available: no adjust stage here." in page
+    assert "Not available: the points carry no per-axis sigmas" in page
+    assert "Not available: DE-PSO was not run" in page
+    assert "<h3>runs</h3>" in page and "flatness_std_mm" in page
+    assert 'id="simulation"' not in page  # not a simulated run
