@@ -14,6 +14,7 @@ does it), or every worker starts a server of its own. Entry points that use proc
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from typing import Any, Literal
 
@@ -29,13 +30,10 @@ def check_runner(runner: str, address: str | None) -> None:
         raise ConfigError(f"--runner {runner!r}: use one of {', '.join(RUNNERS)}")
     if runner != "dask" and address:
         raise ConfigError("--address needs --runner dask")
-    if runner == "dask":
-        try:
-            import prefect_dask  # noqa: F401
-        except ImportError:
-            raise ConfigError(
-                "--runner dask needs the dask extra: pip install 'ivmp[dask]'"
-            ) from None
+    # Looked up, not imported: importing prefect_dask imports Prefect, which must wait until
+    # `use_server` has pointed it at the server.
+    if runner == "dask" and importlib.util.find_spec("prefect_dask") is None:
+        raise ConfigError("--runner dask needs the dask extra: pip install 'ivmp[dask]'")
 
 
 def make_task_runner(runner: str = "threads", address: str | None = None) -> Any:

@@ -194,19 +194,31 @@ def _detect_circles(grey: np.ndarray, board: Board) -> BoardView | BoardNotFound
 def _plain_circle_grid(
     grey: np.ndarray, board: Board, uv: np.ndarray, diameter: float, polarity: str
 ) -> BoardView | BoardNotFound:
+    # The grid finder's graph thresholds are in pixels and its blob pass is slow on big frames:
+    # on a 29 Mpx image of a tilted plate it took ~9 s and lost the grid that it finds at
+    # 1600 px. Search on a copy of at most that size; the centres come from the full-resolution
+    # ellipse fits below.
+    g8 = to_uint8(grey)
+    scale = min(1.0, _SEARCH_MAX_SIDE_PX / max(g8.shape))
+    small = (
+        g8
+        if scale == 1.0
+        else cv2.resize(g8, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    )
+    d_small = diameter * scale
     p = cv2.SimpleBlobDetector.Params()
     p.filterByColor = True
     p.blobColor = 0 if polarity == "dark" else 255
     p.filterByArea = True
-    p.minArea = float(np.pi / 4 * (0.5 * diameter) ** 2)
-    p.maxArea = float(np.pi / 4 * (1.8 * diameter) ** 2)
+    p.minArea = float(np.pi / 4 * (0.5 * d_small) ** 2)
+    p.maxArea = float(np.pi / 4 * (1.8 * d_small) ** 2)
     p.filterByCircularity = False
     p.filterByConvexity = False
     p.filterByInertia = True
     p.minInertiaRatio = 0.2
-    p.minDistBetweenBlobs = float(0.5 * diameter)
+    p.minDistBetweenBlobs = float(0.5 * d_small)
     found, centres = cv2.findCirclesGrid(
-        to_uint8(grey),
+        small,
         (board.cols, board.rows),
         flags=cv2.CALIB_CB_SYMMETRIC_GRID,
         blobDetector=cv2.SimpleBlobDetector.create(p),
@@ -216,13 +228,15 @@ def _plain_circle_grid(
             f"no {board.cols} x {board.rows} circle grid found (no three marker dots in an L, "
             "and cv2.findCirclesGrid failed)"
         )
-    pts = centres.reshape(-1, 2).astype(np.float64)
-    # Blob centroids -> ellipse-fit centres where the detector measured the same dot.
+    # INTER_AREA maps pixel centres as u_small = (u + 0.5) * scale - 0.5.
+    pts = (centres.reshape(-1, 2).astype(np.float64) + 0.5) / scale - 0.5
+    # Blob centroids -> ellipse-fit centres where the detector measured the same dot; a grid
+    # point without one is left out (a centroid, found on the reduced copy, is not a measurement).
     dist, idx = cKDTree(uv).query(pts)
     close = dist < 0.25 * diameter
-    pts[close] = uv[idx[close]]
     jj, ii = np.divmod(np.arange(board.cols * board.rows), board.cols)
-    return BoardView(np.column_stack([ii, jj]).astype(np.int64), pts, "findCirclesGrid")
+    ij = np.column_stack([ii, jj]).astype(np.int64)
+    return BoardView(ij[close], uv[idx[close]], "findCirclesGrid")
 
 
 def _dot_size_and_polarity(grey: np.ndarray) -> tuple[float, Literal["dark", "light"]] | None:
