@@ -55,11 +55,12 @@ def _numeric_column(path: Path, raw: pd.DataFrame, col: str, typed: bool) -> pd.
     """
     series = raw[col]
     numeric = pd.api.types.is_numeric_dtype(series) and not pd.api.types.is_bool_dtype(series)
-    if not numeric and (typed or series.dtype != object):
+    text = series.dtype == object or pd.api.types.is_string_dtype(series)
+    if not numeric and (typed or not text):
         raise InputError(f"{path}: column {col!r} has type {series.dtype}, expected numbers (mm)")
     values = pd.to_numeric(series, errors="coerce")
-    if series.dtype == object:
-        # A column of Python objects: each must be a number (or a numeric string), not a bool.
+    if not numeric:
+        # Text (or Python objects): each must be a number (or a numeric string), not a bool.
         is_bool = series.map(lambda v: isinstance(v, bool | np.bool_)).to_numpy(dtype=bool)
         bad = (values.isna() & series.notna()).to_numpy(dtype=bool) | is_bool
         if bad.any():
