@@ -207,7 +207,9 @@ def residuals_per_image(residuals: pd.DataFrame, dpi: int) -> bytes:
             if any(_camera(i) == cam for i in per.index):
                 ax.bar([0], [0], color=colour, label=cam)
         ax.set_xlim(-1, len(per))
-        ax.set_xlabel(f"image ({len(per)} images, in image-id order)")
+        if len(per) <= 80:  # few enough to name: a bad image is found by its id
+            ax.set_xticks(np.arange(len(per)), list(per.index), rotation=90, fontsize=6)
+        ax.set_xlabel(f"image ({len(per)} images)")
         ax.set_ylabel("RMS residual [px]")
         ax.legend(fontsize=8)
         return _png(fig)
