@@ -17,13 +17,15 @@ Modes:
   correlated low-order bending of the depth coordinate (must matter).
 * `--mode adjust`: observation-level simulation (`simulate_observations`: truth projected into
   the planned images + 0.014 px of centre noise, the size extraction achieves), reconstruction
-  and bundle adjustment, whose covariance is then used. Needs the photogrammetry core.
+  and bundle adjustment (bench/accuracy.py's chain and 6 m x 2 m panel, 130 targets), whose
+  covariance is then used; F_true is that of the true targets the adjustment returned.
 
 Regimes (scene deformation): signal-dominated shapes (bow, waves: the extremes are a few points
 well apart from the rest) and a nearly flat panel where noise dominates the shape (many points
 compete for the extremes: the noise bias is largest and hardest to correct).
 
 Usage: .venv/bin/python bench/coverage.py [--reps 100] [--draws 200] [--mode covariance|adjust]
+       [--regimes bow,waves,flat]
 With 100 repetitions a true 95 % coverage shows as 90-99 % (binomial 2-sigma band).
 """
 
@@ -91,38 +93,78 @@ class Row:
     seconds: float
 
 
+class CovarianceMeasurement:
+    """The truth plus a draw from a known structured covariance (mode `covariance`)."""
+
+    def __init__(self, defo: DeformationParams, seed: int) -> None:
+        scene = build_scene(SceneParams(deformation=defo))
+        self.truth = scene.truth_targets()[["x_mm", "y_mm", "z_mm"]].to_numpy()
+        self.true_mm = minimum_zone(self.truth).flatness_mm
+        self.cov = structured_covariance(self.truth)
+        self.factor = np.linalg.cholesky(self.cov + 1e-15 * np.eye(len(self.cov)))
+        self.rng = np.random.default_rng(seed)
+
+    def measure(self, rep: int) -> tuple[np.ndarray, np.ndarray, float]:
+        delta = self.factor @ self.rng.standard_normal(len(self.cov))
+        return self.truth + delta.reshape(-1, 3), self.cov, self.true_mm
+
+
+class AdjustedMeasurement:
+    """Observation-level simulation + reconstruction + bundle adjustment (mode `adjust`):
+    bench/accuracy.py's chain (planned stations with platform positioning errors, 0.014 px
+    centre noise, calibrated rig, scale bars); the covariance is the adjustment's own."""
+
+    def __init__(self, defo: DeformationParams, seed: int) -> None:
+        from bench.accuracy import SECOND, simulate
+
+        self.truth = simulate(SECOND.model_copy(update={"deformation": defo}), seed, True)
+
+    def measure(self, rep: int) -> tuple[np.ndarray, np.ndarray, float]:
+        import pandas as pd
+
+        from bench.accuracy import noisy
+        from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
+        from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
+
+        t = self.truth
+        obs = noisy(t, 10_000 + rep)
+        rec = reconstruct(obs, t.images, t.rig, ReconstructParams())
+        r = adjust(obs, t.images, t.rig, rec.poses, rec.tracks, rec.points, t.bars, AdjustParams())
+        # Result labels -> true targets by their tracks' truth (majority), to score only.
+        truth_of = pd.Series(t.truth_id[rec.tracks["obs_index"].to_numpy()])
+        major = truth_of.groupby(rec.tracks["target_id"].astype(str).to_numpy()).agg(
+            lambda v: v.mode().iloc[0]
+        )
+        ids = major.loc[r.points3d["target_id"].astype(str)].to_numpy()
+        true = np.stack([t.xyz[int(i)] for i in ids])
+        measured = r.points3d[["x_mm", "y_mm", "z_mm"]].to_numpy()
+        return measured, r.covariance_mm2, float(minimum_zone(true).flatness_mm)
+
+
 def run_regime(
     name: str, defo: DeformationParams, reps: int, draws: int, mode: str, seed: int
 ) -> Row:
-    scene = build_scene(SceneParams(deformation=defo))
-    truth = scene.truth_targets()[["x_mm", "y_mm", "z_mm"]].to_numpy()
-    f_true = minimum_zone(truth).flatness_mm
-    cov = structured_covariance(truth)
-    factor = np.linalg.cholesky(cov + 1e-15 * np.eye(len(cov)))
-    rng = np.random.default_rng(seed)
-    est, bias, u, ours, base, width = [], [], [], [], [], []
+    source = (CovarianceMeasurement if mode == "covariance" else AdjustedMeasurement)(defo, seed)
+    est, bias, u, ours, base, width, truths = [], [], [], [], [], [], []
     t0 = time.perf_counter()
     for r in range(reps):
-        if mode == "covariance":
-            measured = truth + (factor @ rng.standard_normal(len(cov))).reshape(-1, 3)
-            used_cov = cov
-        else:
-            measured, used_cov = adjusted_measurement(scene, seed=seed + r)
+        measured, used_cov, f_true = source.measure(r)
         unc = flatness_uncertainty(
             measured, UncertaintyParams(draws=draws, seed=r), covariance_mm2=used_cov
         ).get()
-        est.append(unc.value_mm)
+        truths.append(f_true)
+        est.append(unc.value_mm - f_true)
         bias.append(unc.bias_mm)
         u.append(unc.u_mm)
         ours.append(unc.ci95_mm[0] <= f_true <= unc.ci95_mm[1])
         base.append(unc.mc_interval_mm[0] <= f_true <= unc.mc_interval_mm[1])
         width.append(unc.ci95_mm[1] - unc.ci95_mm[0])
-        if (r + 1) % 10 == 0:
+        if (r + 1) % 10 == 0 or mode == "adjust":
             print(f"  {name}: {r + 1}/{reps}", file=sys.stderr, flush=True)
     return Row(
         regime=name,
-        true_mm=f_true,
-        actual_bias_mm=float(np.mean(est)) - f_true,
+        true_mm=float(np.mean(truths)),
+        actual_bias_mm=float(np.mean(est)),
         estimated_bias_mm=float(np.mean(bias)),
         actual_sd_mm=float(np.std(est, ddof=1)),
         mean_u_mm=float(np.mean(u)),
@@ -133,28 +175,28 @@ def run_regime(
     )
 
 
-def adjusted_measurement(scene: object, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Points and covariance from observation-level simulation + bundle adjustment."""
-    raise SystemExit(
-        "--mode adjust needs the photogrammetry core's adjust(); not wired in this version"
-    )
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=100)
     ap.add_argument("--draws", type=int, default=200)
     ap.add_argument("--mode", choices=("covariance", "adjust"), default="covariance")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--regimes", default="", help="comma-separated substrings of regime names")
     args = ap.parse_args()
     print(
         f"coverage of the 95 % flatness interval: {args.reps} repetitions x {args.draws} draws,"
-        f" mode {args.mode}; sigmas x/depth/z {SIGMA_MM} mm + datum motion + bending"
-        f" {BENDING_MM} mm; 191 targets, 10 m x 2.5 m panel"
+        f" mode {args.mode}; "
+        + (
+            f"sigmas x/depth/z {SIGMA_MM} mm + datum motion + bending {BENDING_MM} mm;"
+            " 191 targets, 10 m x 2.5 m panel"
+            if args.mode == "covariance"
+            else "reconstruct + adjust of 0.014 px observations; 130 targets, 6 m x 2 m panel"
+        )
     )
     rows = [
         run_regime(name, defo, args.reps, args.draws, args.mode, args.seed)
         for name, defo in REGIMES
+        if not args.regimes or any(k in name for k in args.regimes.split(","))
     ]
     head = (
         f"{'regime':<32} {'F_true':>8} {'bias':>8} {'bias_est':>8} {'sd':>8} {'u':>8}"
