@@ -193,23 +193,22 @@ def main() -> None:
             else "reconstruct + adjust of 0.014 px observations; 130 targets, 6 m x 2 m panel"
         )
     )
-    rows = [
-        run_regime(name, defo, args.reps, args.draws, args.mode, args.seed)
-        for name, defo in REGIMES
-        if not args.regimes or any(k in name for k in args.regimes.split(","))
-    ]
     head = (
         f"{'regime':<32} {'F_true':>8} {'bias':>8} {'bias_est':>8} {'sd':>8} {'u':>8}"
         f" {'ours %':>7} {'GUM-S1 %':>8} {'ours/base':>9} {'width':>8} {'s':>6}"
     )
     print(head)
-    print("-" * len(head))
-    for r in rows:
+    print("-" * len(head), flush=True)
+    for name, defo in REGIMES:  # each row printed as soon as its regime is done
+        if args.regimes and not any(k in name for k in args.regimes.split(",")):
+            continue
+        r = run_regime(name, defo, args.reps, args.draws, args.mode, args.seed)
         ratio = r.ours_pct / r.baseline_pct if r.baseline_pct else float("inf")
         print(
             f"{r.regime:<32} {r.true_mm:8.4f} {r.actual_bias_mm:+8.4f} {r.estimated_bias_mm:+8.4f}"
             f" {r.actual_sd_mm:8.4f} {r.mean_u_mm:8.4f} {r.ours_pct:7.1f} {r.baseline_pct:8.1f}"
-            f" {ratio:9.2f} {r.ours_width_mm:8.4f} {r.seconds:6.0f}"
+            f" {ratio:9.2f} {r.ours_width_mm:8.4f} {r.seconds:6.0f}",
+            flush=True,
         )
     print(
         "bias = mean(F_measured) - F_true (actual); bias_est = mean of the Monte Carlo estimate;"
