@@ -97,7 +97,8 @@ def _outside_problems(
     problems = []
     for o in declared:
         got = recorded.get(o.label)
-        read = got.get("sha256") if isinstance(got, dict) else None
+        got = got if isinstance(got, dict) else {}
+        read = got.get("sha256")
         if read is None:
             problems.append(f"{path / MANIFEST}: outside input {o.label}: read-hash missing")
         elif read != o.sha256:

@@ -78,7 +78,7 @@ def _outside(params: AcquireParams, runtime: Any) -> list[OutsideInput]:
     ]
 
 
-SPEC = StageSpec("acquire", 1, outside=_outside)
+SPEC = StageSpec("acquire", 1, outside=_outside, volatile_files=("device_log.parquet",))
 
 
 def _station_seed(seed: int, station_id: int) -> int:

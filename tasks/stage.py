@@ -58,6 +58,9 @@ class StageSpec:
     name: str
     version: int
     outside: OutsideDeclaration | None = None
+    # Files that record how the work went (a device log), not what it produced: a recomputation
+    # under the same key may differ in them (see tasks.store on recomputation).
+    volatile_files: tuple[str, ...] = ()
 
     def outside_inputs(self, params: Params, runtime: Mapping[str, Any]) -> list[OutsideInput]:
         return list(self.outside(params, runtime)) if self.outside is not None else []
@@ -139,6 +142,7 @@ def run_stage(
             params=params.model_dump(mode="json"),
             inputs={name: r.key for name, r in sorted(inputs.items())},
             resumable=resumable,
+            volatile_files=spec.volatile_files,
         ) as writer:
             writer.expect_outside(spec.outside_inputs(params, runtime))
             compute(writer, params, dict(inputs), store, **runtime)

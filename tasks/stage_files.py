@@ -153,11 +153,15 @@ def _same_content(old: Path, new: Path) -> bool:
     return False
 
 
-def content_differences(old_dir: Path, new_dir: Path) -> list[str]:
+def content_differences(
+    old_dir: Path, new_dir: Path, volatile_files: tuple[str, ...] = ()
+) -> list[str]:
     """Files whose content differs between a stored stage and a recomputation of it.
 
     The stored side is judged by its manifest: a stored file that is damaged counts by the
     sha256 it was recorded with. Without a readable stored manifest nothing can be compared.
+    `volatile_files` (names relative to the stage directory) record how the work went (a device
+    log), not what it produced, and are not compared.
     """
     try:
         old_files: dict[str, Any] = json.loads((old_dir / MANIFEST).read_text())["files"]
@@ -165,7 +169,7 @@ def content_differences(old_dir: Path, new_dir: Path) -> list[str]:
     except (OSError, ValueError, KeyError, TypeError):
         return []
     out = []
-    for rel in sorted(set(old_files) | set(new_files)):
+    for rel in sorted((set(old_files) | set(new_files)) - set(volatile_files)):
         if rel not in new_files:
             out.append(f"{rel} not produced again")
         elif rel not in old_files:

@@ -21,7 +21,8 @@ A key must always name the same content:
   `tasks.stage`); the manifest keeps every read-hash under `outside_inputs` for `ivmp audit`.
 - When a stage is recomputed under a key that already has a directory (a forced refresh, or a
   damaged directory), the new files are compared with the stored ones: equal content (columns
-  and JSON keys that measure wall-clock time excepted) keeps the stored directory, a damaged one
+  and JSON keys that measure wall-clock time excepted, and the files a stage declares volatile
+  in `StageSpec.volatile_files`, such as a device log) keeps the stored directory, a damaged one
   is moved aside as `.damaged-*`; different content is refused (`StoreError`) and the new files
   are left in `.rejected-*` for inspection - non-determinism or a changed input, never silently
   a replacement.
@@ -246,6 +247,7 @@ class Store:
         inputs: Mapping[str, str],
         resumable: bool = False,
         extra: Mapping[str, Any] | None = None,
+        volatile_files: tuple[str, ...] = (),
     ) -> Iterator[StageWriter]:
         """Write a stage atomically: yield a writer on a private directory, then seal and rename.
 
@@ -296,19 +298,21 @@ class Store:
         # The manifest is written last: a directory without one never looks complete.
         write_json_atomic(work / MANIFEST, manifest)
         _fsync_dir(work)
-        if final.exists() and not self._replace_existing(stage, key, final, work):
+        if final.exists() and not self._replace_existing(stage, key, final, work, volatile_files):
             return  # the stored directory already holds this content: keep it
         os.rename(work, final)
         _fsync_dir(final.parent)
 
-    def _replace_existing(self, stage: str, key: str, final: Path, work: Path) -> bool:
+    def _replace_existing(
+        self, stage: str, key: str, final: Path, work: Path, volatile_files: tuple[str, ...]
+    ) -> bool:
         """A key recomputed over an existing directory: True to put `work` in place.
 
         Equal content keeps the stored directory (and drops `work`); a damaged directory is moved
         aside; different content is refused, `work` kept as `.rejected-*` for inspection.
         """
         stamp = f"{int(time.time())}-{secrets.token_hex(2)}"
-        differences = content_differences(final, work)
+        differences = content_differences(final, work, volatile_files)
         if differences:
             rejected = final.parent / f".rejected-{key}-{stamp}"
             os.rename(work, rejected)

@@ -303,7 +303,8 @@ def test_changed_point_file_cannot_poison_the_cache(
         )
     )
     assert rekeyed["stages"]["points"]["key"] != first_points_key(store, first["run_id"])
-    assert rekeyed["flatness_mm"] == pytest.approx(2 * first["flatness_mm"], rel=1e-9)
+    assert rekeyed["flatness_mm"] == pytest.approx(_flatness(src), abs=1e-12)
+    assert abs(rekeyed["flatness_mm"] - first["flatness_mm"]) > 0.1
 
     fresh = _json(ivmp("flatness", str(original), "--store", "--json", env=store_env))
     assert fresh["flatness_mm"] == pytest.approx(first["flatness_mm"], abs=1e-12)
@@ -326,6 +327,14 @@ def test_changed_point_file_cannot_poison_the_cache(
     mpath.write_text(json.dumps(manifest))
     audit = ivmp("audit", first["run_id"], env=store_env)
     assert audit.returncode == 3 and "outside input points_file" in audit.stdout, audit.stdout
+
+
+def _flatness(path: Path) -> float:
+    from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
+    from tasks.point_files import read_points_file
+
+    xyz = read_points_file(path)[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    return evaluate_flatness(xyz, FlatnessParams(method="exact")).flatness_mm
 
 
 def first_points_key(store: Path, run_id: str) -> str:
