@@ -104,7 +104,11 @@ def _markdown(report: dict[str, Any], path: Path) -> str:
         (
             "flatness, minimum zone",
             f"{s['flatness_mm']:.4f} mm"
-            + (f" ± {2 * u:.4f} mm (U, k = 2)" if u is not None else " (no uncertainty)"),
+            + (f", U = {2 * u:.4f} mm (k = 2)" if u is not None else " (no uncertainty)"),
+        ),
+        (
+            "95 % interval for the true flatness",
+            "-" if (ci := s.get("flatness_ci95_mm")) is None else f"[{ci[0]:.4f}, {ci[1]:.4f}] mm",
         ),
         ("tolerance", "no tolerance given" if tol is None else f"{tol:.4f} mm"),
         ("flatness, LSQ peak-to-valley", f"{s['lsq_flatness_mm']:.4f} mm"),
