@@ -15,8 +15,9 @@ Uncoded targets carry no ID, so correspondences come from geometry alone, in fou
 4. Accepted hypotheses and their supports are joined into tracks (connected components); an
    image contributing two observations to one track drops both (logged); each track is
    triangulated from all its rays, observations off by more than the projection tolerance
-   leave it, and a last projection pass adds observations of registered images that only
-   back-projection can find (mutually nearest, one to one).
+   leave it; tracks closer than ``merge_distance_mm`` are one target reached from two
+   disjoint groups of stations and are joined; a last projection pass adds observations of
+   registered images that only back-projection can find (mutually nearest, one to one).
 
 Tolerances come from the data: the epipolar one from the coded pairs' epipolar distances
 (this is where a calibration error shows), the projection one from the coded points'
@@ -32,10 +33,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.photogrammetry.rays import (
     UNCODED,
+    ProjectionMatches,
     Views,
     cams_from_world,
     epipolar_distance_px,
@@ -189,16 +192,16 @@ def match_uncoded(views: Views, rig: Rig, reg: Registration, params: Reconstruct
             )
 
     # 4. Tracks.
-    how = np.full(n, "", dtype=object)
-    sup_ok = accepted[sup.point_ids]
-    src = np.concatenate([hi[accepted], hi[sup.point_ids[sup_ok]]])
-    dst = np.concatenate([hj[accepted], sup.rows[sup_ok]])
-    how[sup.rows[sup_ok]] = "projection"
-    how[hi[accepted]] = "epipolar"
-    how[hj[accepted]] = "epipolar"
-    track = _components(src, dst, n)
-    track = _drop_image_conflicts(views, track, reason)
+    track, how = _cluster_tracks(views, hx, hi, hj, accepted, sup, params.merge_distance_mm, reason)
     points, track = _triangulate_tracks(views, rig, cfw, track, tol_p, params, reason)
+    pairs = cKDTree(points).query_pairs(params.merge_distance_mm, output_type="ndarray")
+    if len(pairs):  # one target reached by two disjoint groups of stations: one track
+        first = np.array([np.flatnonzero(track == t)[0] for t in range(len(points))])
+        rows = np.flatnonzero(track >= 0)
+        src = np.concatenate([rows, first[pairs[:, 0]]])
+        dst = np.concatenate([first[track[rows]], first[pairs[:, 1]]])
+        track = _drop_image_conflicts(views, _components(src, dst, n), reason)
+        points, track = _triangulate_tracks(views, rig, cfw, track, tol_p, params, reason)
     free = pool & (track < 0)
     late = match_projections(views, rig, cfw, free, points, tol_p)
     track[late.rows] = late.point_ids
@@ -235,6 +238,77 @@ def match_uncoded(views: Views, rig: Rig, reg: Registration, params: Reconstruct
         epipolar_tolerance_px=tol_e,
         projection_tolerance_px=tol_p,
     )
+
+
+def _cluster_tracks(
+    views: Views,
+    hx: np.ndarray,
+    hi: np.ndarray,
+    hj: np.ndarray,
+    accepted: np.ndarray,
+    sup: ProjectionMatches,
+    merge_mm: float,
+    reason: dict[int, LogEntry],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks from accepted hypotheses: hypotheses within ``merge_mm`` of each other in 3D are
+    one target (a cluster); each row goes to the cluster that claims it most often (its
+    epipolar pairs and supports), a tie is no guess; a cluster keeps one row per image, the
+    most claimed (a tie drops them). Joining rows instead of hypotheses would let one wrong
+    support chain two targets together and lose both. Returns track (N,) and how (N,)."""
+    n = len(views.code)
+    track = np.full(n, -1, dtype=np.int64)
+    how = np.full(n, "", dtype=object)
+    acc = np.flatnonzero(accepted)
+    if len(acc) == 0:
+        return track, how
+    pairs = cKDTree(hx[acc]).query_pairs(merge_mm, output_type="ndarray").reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(acc),) * 2)
+    n_cl, cl = connected_components(graph, directed=False)
+    cl_of = np.full(len(hi), -1, dtype=np.int64)
+    cl_of[acc] = cl
+    sup_ok = accepted[sup.point_ids]
+    rows = np.concatenate([hi[acc], hj[acc], sup.rows[sup_ok]])
+    clus = np.concatenate([cl, cl, cl_of[sup.point_ids[sup_ok]]])
+    epi = np.concatenate([np.ones(2 * len(acc), bool), np.zeros(int(sup_ok.sum()), bool)])
+    key, inv, count = np.unique(rows * n_cl + clus, return_inverse=True, return_counts=True)
+    by_epi = np.zeros(len(key), dtype=bool)
+    np.logical_or.at(by_epi, inv, epi)
+    k_row, k_cl = key // n_cl, key % n_cl
+    # Per row the most claiming cluster; a tie between two clusters is no guess.
+    order = np.lexsort((-count, k_row))
+    k_row, k_cl, count, by_epi = k_row[order], k_cl[order], count[order], by_epi[order]
+    first = np.r_[True, k_row[1:] != k_row[:-1]]
+    tie = first & np.r_[(k_row[1:] == k_row[:-1]) & (count[1:] == count[:-1]), False]
+    for r in k_row[tie].tolist():
+        reason[r] = LogEntry(r, "conflict: claimed equally by two candidate targets")
+    win = first & ~tie
+    track[k_row[win]] = k_cl[win]
+    how[k_row[win]] = np.where(by_epi[win], "epipolar", "projection")
+    # One row per image and cluster: the most claimed one.
+    w_row, w_cl, w_cnt = k_row[win], k_cl[win], count[win]
+    img = views.image[w_row]
+    order = np.lexsort((-w_cnt, img, w_cl))
+    w_row, w_cl, w_cnt, img = w_row[order], w_cl[order], w_cnt[order], img[order]
+    same = (w_cl[1:] == w_cl[:-1]) & (img[1:] == img[:-1])
+    head = np.r_[True, ~same]
+    dup = ~head  # every row after the first of its (cluster, image)
+    tied_head = head & np.r_[same & (w_cnt[1:] == w_cnt[:-1]), False]
+    for r, c in zip(w_row[dup | tied_head].tolist(), w_cl[dup | tied_head].tolist(), strict=True):
+        others = tuple(int(x) for x in w_row[(w_cl == c) & (img == views.image[r]) & (w_row != r)])
+        reason[r] = LogEntry(
+            r,
+            "conflict: another observation of this image joined the same track",
+            candidate_rows=others,
+        )
+    track[w_row[dup | tied_head]] = -1
+    how[track < 0] = ""
+    # Number the tracks in order of their smallest row (deterministic).
+    live = np.flatnonzero(track >= 0)
+    ids, first_row = np.unique(track[live], return_index=True)
+    rank = np.empty(len(ids), dtype=np.int64)
+    rank[np.argsort(live[first_row], kind="stable")] = np.arange(len(ids))
+    track[live] = rank[np.searchsorted(ids, track[live])]
+    return track, how
 
 
 def _components(src: np.ndarray, dst: np.ndarray, n: int) -> np.ndarray:
