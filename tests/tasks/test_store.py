@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from tasks.schemas import POINTS3D, SchemaError
-from tasks.store import Store, StoreError, stage_key, validate_run_id
+from tasks.store import RunRecordError, Store, StoreError, stage_key, validate_run_id
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -212,11 +212,25 @@ def test_bad_run_ids_are_rejected(bad: str) -> None:
 def test_run_records_round_trip_and_missing_run_is_named(tmp_path: Path) -> None:
     store = Store(tmp_path)
     run_id = store.new_run_id()
-    store.write_run(run_id, {"run_id": run_id, "stages": {}})
+    store.write_run(run_id, {"run_id": run_id, "pipeline": "points", "config": {}, "stages": {}})
     assert store.read_run(run_id)["run_id"] == run_id
     assert store.list_runs() == [run_id]
     with pytest.raises(StoreError, match="run nope not found"):
         store.read_run("nope")
+    # A record that is not a run record is named, never followed.
+    for bad, words in (
+        ([], "not a run record"),
+        ({"run_id": run_id, "pipeline": "points", "config": {}, "stages": []}, "stages is list"),
+        (
+            {"pipeline": "points", "config": {}, "stages": {"points": {"key": "../../../tmp"}}},
+            "invalid stage key",
+        ),
+    ):
+        (store.run_dir(run_id) / "run.json").write_text(json.dumps(bad))
+        with pytest.raises(RunRecordError, match=words):
+            store.read_run(run_id)
+    with pytest.raises(StoreError, match="invalid stage key"):
+        store.ref_from_run({"stages": {"points": {"key": "../../../tmp"}}}, "points")
 
 
 def test_schema_rejects_missing_extra_and_null_columns() -> None:
