@@ -43,6 +43,7 @@ from ivmp_core.simulation.calibration_views import (
 from ivmp_core.simulation.imaging import RenderParams
 from tasks.calibrate_params import CalibrateParams, CalibrateStageParams, SimulatedCampaign
 from tasks.fan_out import map_items
+from tasks.progress import Progress
 from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import OutsideInput, StageRef, StageWriter, Store, sha256_file
@@ -238,7 +239,12 @@ def _simulate(writer: StageWriter, params: CalibrateStageParams) -> None:
     campaign = params.campaign
     assert campaign is not None
     views = plate_views(campaign.cameras, campaign.plate, campaign.views)
-    found = map_items(_view_task, list(enumerate(views)), campaign)
+    found = map_items(
+        _view_task,
+        list(enumerate(views)),
+        campaign,
+        progress=Progress("calibrate", len(views), unit="plate view"),
+    )
     names = [f"view{k:02d}" for k in range(len(views))]
     sizes = [
         (campaign.cameras.intrinsics(c).width_px, campaign.cameras.intrinsics(c).height_px)
