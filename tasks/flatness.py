@@ -23,6 +23,7 @@ from tasks.flatness_uncertainty import (
     summary_with_uncertainty,
     uncertainty_table,
 )
+from tasks.progress import Progress
 from tasks.schemas import (
     CONVERGENCE,
     DEVIATIONS,
@@ -127,7 +128,9 @@ def _compute(
     tables = flatness_tables(points, result)
     has_cov = (Path(source.dir) / f"{POINTS3D_COVARIANCE.name}.parquet").is_file()
     cov = store.read_table(source, POINTS3D_COVARIANCE) if has_cov else None
-    unc = points_uncertainty(points, params, cov)
+    bar = Progress("flatness uncertainty", params.uncertainty.draws, unit="draw")
+    unc = points_uncertainty(points, params, cov, progress=lambda done, _total: bar.update(done))
+    bar.close()
     writer.write_table(DEVIATIONS, tables["deviations"])
     writer.write_table(FLATNESS_SUMMARY, tables["flatness_summary"])
     writer.write_table(CONVERGENCE, tables["convergence"])

@@ -8,6 +8,7 @@ columns when every point has all three, else none (a file without sigmas has no 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -41,19 +42,26 @@ def points_uncertainty(
     points: pd.DataFrame,
     params: FlatnessParams,
     covariance: pd.DataFrame | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> FlatnessUncertainty | None:
-    """Monte Carlo uncertainty from the covariance table, else the sigma columns, else None."""
+    """Monte Carlo uncertainty from the covariance table, else the sigma columns, else None.
+
+    `progress(done, total)` is called after each block of draws (the stage shows it)."""
     if not params.uncertainty.enabled:
         return None
     xyz = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=np.float64)
     panel = points["panel"].to_numpy() if points["panel"].notna().any() else None
     if covariance is not None:
         cov = covariance_from_table(covariance, points["target_id"].astype(str).tolist())
-        return flatness_uncertainty(xyz, params.uncertainty, covariance_mm2=cov, panel=panel)
+        return flatness_uncertainty(
+            xyz, params.uncertainty, covariance_mm2=cov, panel=panel, progress=progress
+        )
     sigmas = point_sigmas(points)
     if sigmas is None:
         return None
-    return flatness_uncertainty(xyz, params.uncertainty, sigmas_mm=sigmas, panel=panel)
+    return flatness_uncertainty(
+        xyz, params.uncertainty, sigmas_mm=sigmas, panel=panel, progress=progress
+    )
 
 
 def uncertainty_table(unc: FlatnessUncertainty | None) -> pd.DataFrame:
