@@ -73,7 +73,12 @@ def flatness_command(args: argparse.Namespace) -> int:
         xyz, panel = _points_arrays(points)
         result = evaluate_flatness(xyz, config.flatness, panel=panel)
         # sx_mm, sy_mm, sz_mm columns (contract 10) -> Monte Carlo uncertainty; none -> none.
-        summary = summary_with_uncertainty(result, points_uncertainty(points, config.flatness))
+        from tasks.progress import Progress
+
+        bar = Progress("uncertainty", config.flatness.uncertainty.draws, unit="draw")
+        unc = points_uncertainty(points, config.flatness, progress=lambda d, _t: bar.update(d))
+        bar.close()
+        summary = summary_with_uncertainty(result, unc)
     else:
         record = run_points_pipeline(
             Path(args.points), config, quiet=args.json, refresh=args.refresh
