@@ -358,8 +358,10 @@ def _pool(scores: list[Score]) -> dict[str, object]:
 
 
 def _mean(v: object) -> float:
+    """Mean over the runs that have the figure (the bias correction runs on the first few)."""
     a = np.asarray(v, dtype=float)
-    return float(np.mean(a)) if np.isfinite(a).all() and len(a) else float("nan")
+    a = a[np.isfinite(a)]
+    return float(np.mean(a)) if len(a) else float("nan")
 
 
 def _row(name: str, p: dict[str, object]) -> str:
@@ -451,6 +453,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer runs everywhere")
     ap.add_argument("--rendered", metavar="RUN_ID", help="score a stored full-resolution run")
     ap.add_argument("--store", default=None, help="store root for --rendered")
+    ap.add_argument(
+        "--section",
+        choices=("all", "default", "seeds", "second"),
+        default="all",
+        help="run one table only",
+    )
     a = ap.parse_args()
     if a.rendered:
         rendered(a.rendered, a.store)
@@ -462,6 +470,18 @@ def main() -> None:
         "Initial values from `reconstruct` (RECON), adjusted by `adjust`; rigid alignment of the "
         "truth onto the result; axes of the antenna datum (x along, y across, z normal).\n"
     )
+    if a.section in ("all", "default"):
+        default_scene(runs, few)
+    if a.section in ("all", "seeds"):
+        five_seeds(3 if a.quick else 5)
+    if a.section in ("all", "second"):
+        second_scene(few * 2)
+
+
+DISTORTION = AdjustParams(refine_distortion=True)
+
+
+def default_scene(runs: int, few: int) -> None:
     t = simulate(SceneParams(), 0, pose_errors=False)
     print("## Default scene (10 m x 2.5 m, 191 targets + 4 bar ends, 24 stations)\n")
     print(HEADER)
@@ -469,56 +489,23 @@ def main() -> None:
     print(_row("rig, calibrated exactly (truth rig)", _pool(base)))
     print(_row("independent poses, calibrated, bar scale", _pool(ind)))
     cal = calibration(t.rig, 0)
-    cal_line = calibration_errors(t.rig, cal)
-    print(
-        _row(
-            "rig, plate calibration (obs. level)",
-            _pool(monte_carlo(t, few, cal, AdjustParams(), 100)[0]),
-        )
-    )
-    selfcal = AdjustParams(
-        refine_focal_length=True, refine_principal_point=True, refine_distortion=True
-    )
-    print(
-        _row(
+    variants = (
+        ("rig, plate calibration (obs. level)", AdjustParams()),
+        (
             "rig, plate cal. + self-cal. f, c, k1..k3, p1 p2",
-            _pool(monte_carlo(t, few, cal, selfcal, 100)[0]),
-        )
-    )
-    distortion = AdjustParams(refine_distortion=True)
-    print(
-        _row(
-            "rig, plate cal. + self-cal. k1..k3, p1 p2",
-            _pool(monte_carlo(t, few, cal, distortion, 100)[0]),
-        )
-    )
-    refined = AdjustParams(refine_sensor_from_rig=True)
-    print(
-        _row(
+            AdjustParams(
+                refine_focal_length=True, refine_principal_point=True, refine_distortion=True
+            ),
+        ),
+        ("rig, plate cal. + self-cal. k1..k3, p1 p2", DISTORTION),
+        (
             "rig, plate cal., relative pose refined, bar scale",
-            _pool(monte_carlo(t, few, cal, refined, 100)[0]),
-        )
+            AdjustParams(refine_sensor_from_rig=True),
+        ),
     )
-    print(f"\nPlate calibration used above: {cal_line}")
-    print("\n## Five seeds (image noise, platform positioning, calibration errors)\n")
-    print(HEADER)
-    seeds = []
-    for seed in range(3 if a.quick else 5):
-        ts = simulate(SceneParams(), seed + 1, pose_errors=True)
-        s, _ = chain(ts, noisy(ts, 200 + seed), calibration(ts.rig, seed + 1), AdjustParams())
-        seeds.append(s)
-    p = _pool(seeds)
-    print(_row("five seeds, calibrated (with errors)", p))
-    print(f"\nflatness std over seeds: {np.std(p['flat']):.4f} mm (issue: <= 0.003 mm)")  # type: ignore[arg-type]
-    print("\n## Second scene (6 m x 2 m, 130 targets, waves 0.5 mm)\n")
-    print(HEADER)
-    t2 = simulate(SECOND, 3, pose_errors=True)
-    print(
-        _row(
-            "second scene, rig calibrated exactly",
-            _pool(monte_carlo(t2, few * 2, t2.rig, AdjustParams(), 300)[0]),
-        )
-    )
+    for name, prm in variants:
+        print(_row(name, _pool(monte_carlo(t, few, cal, prm, 100)[0])))
+    print(f"\nPlate calibration used above: {calibration_errors(t.rig, cal)}")
     zone_bias = [
         evaluate_flatness(
             np.stack([t.xyz[i] for i in t.panel_ids])
@@ -529,8 +516,41 @@ def main() -> None:
         for k in range(20)
     ]
     print(
-        f"\nminimum-zone bias of the true points + 0.005 mm iid noise per axis: {np.mean(zone_bias):+.4f} mm"
+        "\nminimum-zone bias of the true points + 0.005 mm iid noise per axis: "
+        f"{np.mean(zone_bias):+.4f} mm"
     )
+
+
+def five_seeds(n: int) -> None:
+    print("\n## Five seeds (image noise, platform positioning, plate calibration)\n")
+    print(HEADER)
+    seeds: dict[str, list[Score]] = {"calibrated": [], "self-calibrated k1..k3, p1 p2": []}
+    for seed in range(n):
+        ts = simulate(SceneParams(), seed + 1, pose_errors=True)
+        rig_s, obs_s = calibration(ts.rig, seed + 1), noisy(ts, 200 + seed)
+        print(f"  seed {seed + 1}: {calibration_errors(ts.rig, rig_s)}", file=sys.stderr)
+        for name, prm in zip(seeds, (AdjustParams(), DISTORTION), strict=True):
+            seeds[name].append(chain(ts, obs_s, rig_s, prm)[0])
+    for name, got in seeds.items():
+        print(_row(f"seeds, plate calibration, {name}", _pool(got)))
+    for name, got in seeds.items():
+        flat = [s.flat_err_mm for s in got]
+        corr = [s.flat_corr_err_mm for s in got]
+        print(
+            f"\nflatness std over seeds ({name}): {np.std(flat):.4f} mm raw, "
+            f"{np.std(corr):.4f} mm bias-corrected (issue: <= 0.003 mm)"
+        )
+
+
+def second_scene(runs: int) -> None:
+    print("\n## Second scene (6 m x 2 m, 130 targets, waves 0.5 mm)\n")
+    print(HEADER)
+    t2 = simulate(SECOND, 3, pose_errors=True)
+    got = monte_carlo(t2, runs, t2.rig, AdjustParams(), 300)[0]
+    print(_row("second scene, rig calibrated exactly", _pool(got)))
+    cal = calibration(t2.rig, 3)
+    got = monte_carlo(t2, 3, cal, DISTORTION, 400)[0]
+    print(_row("second scene, plate cal. + self-cal. k1..k3, p1 p2", _pool(got)))
 
 
 if __name__ == "__main__":
