@@ -23,7 +23,7 @@ import pandas as pd
 
 from flows.cli import _print_json
 from ivmp_core.errors import InputError
-from ivmp_core.flatness.comparison import match_targets, repeatability
+from ivmp_core.flatness.comparison import fit_rigid, match_targets, repeatability
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
 from tasks.covariance_table import covariance_from_table
@@ -177,8 +177,6 @@ def compare_reference(
         run.points[_XYZ].to_numpy(),
         what=f"run {run_id} vs {path.name}",
     )
-    from ivmp_core.flatness.comparison import fit_rigid
-
     ours = run.points.iloc[pi]
     theirs = ref.iloc[ri]
     fit = fit_rigid(ours[_XYZ].to_numpy(), theirs[_XYZ].to_numpy())
