@@ -63,7 +63,10 @@ def nightly_flow(store_root: str, settings: dict[str, Any], quiet: bool = False)
     for parent in select_runs(config):
         try:
             out = rerun_run(parent, config.from_stage, list(config.set), quiet=True)
-            changes = changes_from_parent(Store(), parent, out["run_id"], config.tolerances)
+            try:
+                changes = changes_from_parent(Store(), parent, out["run_id"], config.tolerances)
+            except Exception as exc:  # the rerun itself succeeded: say why it was not compared
+                changes = [f"not compared with the parent: {' '.join(str(exc).split())}"]
             rows.append(
                 {
                     "parent_run": parent,
