@@ -140,6 +140,10 @@ def register_guided(
         )
         ids = [int(c) for c in common if int(c) in local]
         if len(ids) < 2:
+            if len(rows):
+                reg.reasons[s] += (
+                    f"; {len(ids)} of them in both cameras, too few for a guided registration (2)"
+                )
             continue
         src = np.array([local[c] for c in ids])
         dst = np.array([reg.coded_points[c] for c in ids])

@@ -346,6 +346,31 @@ def _drop_image_conflicts(
     return out
 
 
+def _incoherent(
+    views: Views, rows: np.ndarray, res: np.ndarray, params: ReconstructParams, k: int = 6
+) -> np.ndarray:
+    """(M,) bool rows whose residual vector differs from the median of their ``k`` nearest
+    neighbours' in the same image by more than the tolerance factor times the robust spread
+    of such differences. A calibration error makes a smooth residual field, which the
+    projection tolerance must allow for (px, not tenths); a wrong detection that happens to
+    lie within it does not follow its neighbours."""
+    diff = np.full(len(rows), np.nan)
+    img = views.image[rows]
+    for i in np.unique(img):
+        sel = np.flatnonzero(img == i)
+        if len(sel) <= k:
+            continue
+        _, nn = cKDTree(views.uv_px[rows[sel]]).query(views.uv_px[rows[sel]], k=k + 1)
+        local = np.median(res[sel][nn[:, 1:]], axis=1)
+        diff[sel] = np.linalg.norm(res[sel] - local, axis=1)
+    good = diff[np.isfinite(diff)]
+    if len(good) == 0:
+        return np.zeros(len(rows), dtype=bool)
+    limit = params.tolerance_sigma_factor * float(np.median(good)) / 1.1774
+    limit = max(limit, params.epipolar_min_tolerance_px)
+    return np.isfinite(diff) & (diff > limit)
+
+
 def _triangulate_tracks(
     views: Views,
     rig: Rig,
@@ -366,6 +391,12 @@ def _triangulate_tracks(
     for r, e in zip(rows[gone].tolist(), tri.residual_px[gone].tolist(), strict=True):
         reason[r] = LogEntry(r, f"left its track: residual {e:.2f} px > {tol_px:.2f} px")
     out[rows[gone]] = -1
+    rows, grp = rows[~gone], grp[~gone]
+    res = reprojection_px(views, rows, tri.points[grp], rig, cfw)
+    odd = _incoherent(views, rows, res, params)
+    for r, e in zip(rows[odd].tolist(), np.linalg.norm(res[odd], axis=1).tolist(), strict=True):
+        reason[r] = LogEntry(r, f"left its track: residual {e:.2f} px unlike its neighbours'")
+    out[rows[odd]] = -1
     rows = np.flatnonzero(out >= 0)
     ids, grp = np.unique(out[rows], return_inverse=True)
     n_img = np.bincount(grp, minlength=len(ids))

@@ -123,15 +123,25 @@ def test_other_scenes(scene: str, perturb: bool) -> None:
     _check_complete_and_correct(_run(sim), sim)
 
 
-def test_missing_extra_and_doubled_detections_make_no_wrong_match() -> None:
+@pytest.mark.parametrize(
+    ("noise_px", "seed", "perturb", "rng_seed", "missing", "n"),
+    [
+        (0.03, 8, False, 0, 0.08, 12),
+        # A spurious blob 1.8 px from a missing target's projection, within the tolerance
+        # that the calibration error needs: caught only by its neighbours' residuals.
+        (0.05, 12, True, 12, 0.10, 20),
+    ],
+)
+def test_missing_extra_and_doubled_detections_make_no_wrong_match(
+    noise_px: float, seed: int, perturb: bool, rng_seed: int, missing: float, n: int
+) -> None:
     """Extraction misses targets, finds spurious blobs and splits a few (donuts)."""
-    sim = simulate("default", noise_px=0.03, seed=8)
-    rng = np.random.default_rng(0)
+    sim = simulate("default", noise_px=noise_px, seed=seed, perturb=perturb)
+    rng = np.random.default_rng(rng_seed)
     obs = sim.observations
-    keep = rng.random(len(obs)) > 0.08
+    keep = rng.random(len(obs)) > missing
     extra, doubled = [], []
     for iid in sim.images["image_id"]:
-        n = 12
         extra.append(
             pd.DataFrame(
                 {
