@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -110,10 +111,16 @@ def main() -> int:
     from flows.server import use_server
 
     use_server(progress=False)
+    from tasks.schemas import OBSERVATIONS
     from tasks.store import Store
 
     store = Store(store_dir)
     threads = _run(store, config, "threads", {}, ())
+    # The processes run recomputes the same keys (the threads stages are moved aside): keep
+    # the threads observations now.
+    threads_obs = pq.read_table(
+        Path(store.ref_from_run(threads, "extract").dir) / "observations.parquet"
+    ).to_pandas()
     upstream = {n: store.ref_from_run(threads, n) for n in ("plan", "acquire")}
     procs = _run(store, config, "processes", upstream, DOWNSTREAM)
 
@@ -132,13 +139,17 @@ def main() -> int:
     status = pd.read_parquet(ext[0] / "extraction_status.parquet")
     acquire_dir = Path(upstream["acquire"].dir)
     plain_s, plain_obs = _plain_pool(acquire_dir, config.extract)
-    obs = [pd.read_parquet(e / "observations.parquet") for e in ext]
+    obs = [threads_obs, pq.read_table(ext[1] / "observations.parquet").to_pandas()]
     print(
         f"\nextract, {len(status)} images, {status['cpu_seconds'].sum():.1f} s summed per-image "
         f"CPU: threads {threads['stages']['extract']['seconds']:.1f} s, Prefect processes "
         f"{procs['stages']['extract']['seconds']:.1f} s, plain process pool {plain_s:.1f} s"
     )
-    same = obs[0].equals(obs[1]) and obs[0].reset_index(drop=True).equals(plain_obs)
+    # Through the table schema, as the stage writes it, so only values are compared.
+    plain = OBSERVATIONS.to_arrow(plain_obs).to_pandas()
+    same = all(
+        o[OBSERVATIONS.column_names].equals(plain) for o in (obs[0].astype(plain.dtypes), obs[1])
+    )
     print(f"observations bit-identical across the three runners: {same}")
 
     cal = Path(store.ref_from_run(threads, "calibrate").dir)
