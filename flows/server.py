@@ -28,7 +28,7 @@ HOME_ENV = "IVMP_HOME"
 PORT_ENV = "IVMP_PREFECT_PORT"
 DEFAULT_PORT = 4217
 HOST = "127.0.0.1"
-START_TIMEOUT_S = 90.0
+START_TIMEOUT_S = 150.0  # a loaded 2-core machine took 70 s to bring SQLite Prefect up
 
 
 class ServerError(RuntimeError):
