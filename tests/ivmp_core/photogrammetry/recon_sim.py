@@ -136,3 +136,30 @@ def pose_errors(poses: pd.DataFrame, sim: Sim) -> tuple[np.ndarray, np.ndarray, 
         d = (re @ r.T) @ rt.T
         rot_err.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
     return centre_err, np.array(rot_err), s
+
+
+def degraded(
+    sim: Sim, rng_seed: int, missing: float, n_spurious: int
+) -> tuple[pd.DataFrame, np.ndarray, np.random.Generator]:
+    """What a poor extraction makes of ``sim``: a fraction ``missing`` of the rows lost and
+    ``n_spurious`` blobs per image anywhere (uncoded). Returns the observations, their truth
+    labels (None for blobs) and the generator, for more damage in the same sequence."""
+    rng = np.random.default_rng(rng_seed)
+    obs = sim.observations
+    keep = rng.random(len(obs)) > missing
+    extra = []
+    for iid in sim.images["image_id"]:
+        extra.append(
+            pd.DataFrame(
+                {
+                    "image_id": iid,
+                    "u_px": rng.uniform(20, 6556, n_spurious),
+                    "v_px": rng.uniform(20, 4364, n_spurious),
+                    "code_id": pd.array([pd.NA] * n_spurious, dtype="Int64"),
+                    "sigma_px": float(obs["sigma_px"].median()),
+                }
+            )
+        )
+    rows = pd.concat([obs[keep]] + extra, ignore_index=True)
+    labels = np.concatenate([sim.truth_label[keep], [None] * (len(rows) - int(keep.sum()))])
+    return rows, labels, rng

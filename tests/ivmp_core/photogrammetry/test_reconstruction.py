@@ -9,6 +9,7 @@ import pytest
 from recon_sim import (
     Sim,
     correspondence_errors,
+    degraded,
     pose_errors,
     similarity,
     simulate,
@@ -137,33 +138,13 @@ def test_missing_extra_and_doubled_detections_make_no_wrong_match(
 ) -> None:
     """Extraction misses targets, finds spurious blobs and splits a few (donuts)."""
     sim = simulate("default", noise_px=noise_px, seed=seed, perturb=perturb)
-    rng = np.random.default_rng(rng_seed)
-    obs = sim.observations
-    keep = rng.random(len(obs)) > missing
-    extra, doubled = [], []
-    for iid in sim.images["image_id"]:
-        extra.append(
-            pd.DataFrame(
-                {
-                    "image_id": iid,
-                    "u_px": rng.uniform(20, 6556, n),
-                    "v_px": rng.uniform(20, 4364, n),
-                    "code_id": pd.array([pd.NA] * n, dtype="Int64"),
-                    "sigma_px": 0.03,
-                }
-            )
-        )
-    uncoded = np.flatnonzero(keep & obs["code_id"].isna().to_numpy())
+    base, base_labels, rng = degraded(sim, rng_seed, missing, n)
+    uncoded = np.flatnonzero(base_labels.astype(str) != "None")
+    uncoded = uncoded[base["code_id"].isna().to_numpy()[uncoded]]
     twin = rng.choice(uncoded, 10, replace=False)
-    doubled.append(
-        obs.iloc[twin][["image_id", "u_px", "v_px", "code_id", "sigma_px"]].assign(
-            u_px=lambda d: d["u_px"] + 0.4
-        )
-    )
-    noisy = pd.concat([obs[keep]] + extra + doubled, ignore_index=True)
-    labels = np.concatenate(
-        [sim.truth_label[keep], [None] * sum(len(e) for e in extra), sim.truth_label[twin]]
-    )
+    doubled = base.iloc[twin].assign(u_px=lambda d: d["u_px"] + 0.4)
+    noisy = pd.concat([base, doubled], ignore_index=True)
+    labels = np.concatenate([base_labels, base_labels[twin]])
     out = reconstruct(noisy, sim.images, CALIBRATED, PARAMS)
     assert out.poses["registered"].all()
     t = out.tracks.assign(truth=labels[out.tracks["obs_index"]])
@@ -178,14 +159,34 @@ def test_missing_extra_and_doubled_detections_make_no_wrong_match(
     assert (t.groupby("truth")["target_id"].nunique() == 1).all()
     assert t["truth"].nunique() == len(sim.scene.target_id)
     # Each doubled detection: neither twin is guessed; both are logged as ambiguous.
-    n0 = int(keep.sum()) + sum(len(e) for e in extra)
-    twins = np.concatenate([np.searchsorted(np.flatnonzero(keep), twin), n0 + np.arange(len(twin))])
+    twins = np.concatenate([twin, len(base) + np.arange(len(twin))])
     logged = out.match_log.set_index("obs_index")["reason"]
     assert all(r in logged.index and logged[r].startswith(("ambiguous", "conflict")) for r in twins)
     assert not np.isin(twins, out.tracks["obs_index"]).any()
     # Every spurious row is accounted for in the log, with a reason.
-    spurious = np.arange(int(keep.sum()), n0)
-    assert np.isin(spurious, out.match_log["obs_index"]).all()
+    spurious = np.flatnonzero(base_labels.astype(str) == "None")
+    assert len(spurious) == 48 * n and np.isin(spurious, out.match_log["obs_index"]).all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["default", "folded_panels", "small_dent"])
+def test_poor_extraction_sweep_makes_no_wrong_correspondence(scene: str) -> None:
+    """Six seeds per scene, half with a perturbed calibration: 10 % of the detections lost,
+    20 spurious blobs per image. Stations may go unregistered (their reason says why);
+    correspondences must never be wrong and no registered target may be lost."""
+    for seed in range(10, 16):
+        sim = simulate(scene, noise_px=0.05, seed=seed, perturb=seed % 2 == 0)
+        rows, labels, _ = degraded(sim, seed, 0.10, 20)
+        out = reconstruct(rows, sim.images, CALIBRATED, PARAMS)
+        assert out.poses["reason"][~out.poses["registered"]].notna().all()
+        assert out.poses["registered"].sum() >= len(out.poses) - 1
+        t = out.tracks.assign(truth=labels[out.tracks["obs_index"]])
+        assert t["truth"].notna().all(), (scene, seed)
+        coded = ~t["target_id"].str.startswith("u")
+        assert (t["target_id"][coded] == t["truth"][coded]).all(), (scene, seed)
+        assert (t[~coded].groupby("target_id")["truth"].nunique() == 1).all(), (scene, seed)
+        assert (t.groupby("truth")["target_id"].nunique() == 1).all(), (scene, seed)
+        assert t["truth"].nunique() == len(sim.scene.target_id), (scene, seed)
 
 
 def test_misread_codes_are_rejected_and_logged() -> None:
