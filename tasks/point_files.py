@@ -17,7 +17,6 @@ from ivmp_core.errors import InputError
 from ivmp_core.flatness.evaluation import MAX_COORDINATE_MM
 from ivmp_core.params import Params
 from tasks.schemas import POINTS3D
-from tasks.stage_files import sha256_file
 
 _AXES = (("x", "x_mm"), ("y", "y_mm"), ("z", "z_mm"))
 _SIGMAS = ("sx_mm", "sy_mm", "sz_mm")
@@ -138,4 +137,8 @@ def source_params(path: Path | str) -> PointsSource:
         raise InputError(f"{path}: is a directory, not a point file")
     if not path.is_file():
         raise InputError(f"{path}: file not found")
+    # Here, not at the top: tasks.stage_files pulls in pyarrow.parquet (and its file systems),
+    # which `ivmp flatness` on a CSV never needs.
+    from tasks.stage_files import sha256_file
+
     return PointsSource(sha256=sha256_file(path), format=path.suffix.lower().lstrip("."))

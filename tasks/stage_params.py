@@ -4,22 +4,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
-
 from devices.camera import CameraConfig, CameraSettings
 from devices.config import DevicesConfig
 from devices.sim.cli import quick_config
 from ivmp_core.params import Params
 from ivmp_core.simulation.imaging import RenderParams
-
-
-class ReportParams(Params):
-    """`[report]`: the inspection report. Without `tolerance_mm` the verdict says so (never pass)."""
-
-    title: str = Field(default="IVMP flatness inspection", min_length=1, max_length=200)
-    tolerance_mm: float | None = Field(default=None, gt=0.0, le=1000.0, allow_inf_nan=False)
-    figure_dpi: int = Field(default=110, ge=50, le=300)
-    max_table_rows: int = Field(default=200, ge=10, le=100_000)  # long tables are cut on the page
+from tasks.report_params import ReportParams as ReportParams  # its own module: light import
 
 
 class ReplayFile(Params):
