@@ -105,6 +105,7 @@ def prepare_views(
     if not np.isfinite(uv).all():
         raise InputError("observations contain non-finite u_px/v_px")
     code = observations["code_id"].astype("Int64").fillna(UNCODED).to_numpy(dtype=np.int64)
+    code[code <= 0] = UNCODED  # codes start at 1; 0 is what some tools write for "no code"
     if "sigma_px" in observations.columns:
         sigma = observations["sigma_px"].to_numpy(dtype=float, na_value=np.nan)
         sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, default_sigma_px)

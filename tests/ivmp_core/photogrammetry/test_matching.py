@@ -115,3 +115,11 @@ def test_projection_support_rejects_epipolar_ghosts(sim: Sim) -> None:
     for r in several:
         assert m.track[r] >= 0
         assert len(set(truth[m.track == m.track[r]])) == 1
+
+
+def test_code_zero_or_missing_is_uncoded(sim: Sim) -> None:
+    obs = sim.observations.copy()
+    obs["code_id"] = obs["code_id"].fillna(0)
+    views = prepare_views(obs, sim.images, RIG, 0.05)
+    assert ((views.code < 0) == sim.observations["code_id"].isna().to_numpy()).all()
+    assert (views.code[views.code >= 0] >= 1).all()
