@@ -88,6 +88,19 @@ def _background(small: np.ndarray, window: float) -> np.ndarray:
     return cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
+def _block_means(image: np.ndarray, scale: int) -> np.ndarray:
+    """``image`` averaged over ``scale`` x ``scale`` blocks (shape (H // scale, W // scale)).
+
+    OpenCV's INTER_AREA takes a generic path ~8 x slower for factors above 16 (0.1 s on a
+    29 Mpx frame), so large factors go in two steps, the first a divisor up to 16."""
+    h, w = image.shape
+    first = next((f for f in (16, 8, 4, 2) if scale > 16 and scale % f == 0), scale)
+    out = cv2.resize(image, (w // first, h // first), interpolation=cv2.INTER_AREA)
+    if first != scale:
+        out = cv2.resize(out, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    return out
+
+
 def find_candidates(
     image: np.ndarray,
     scale: int,
@@ -97,7 +110,8 @@ def find_candidates(
     min_area_px: float,
     max_size_px: float,
     min_size_px: float = 0.0,
-) -> tuple[list[Candidate], int]:
+    reduced: tuple[int, np.ndarray] | None = None,
+) -> tuple[list[Candidate], int, tuple[int, np.ndarray]]:
     """Blobs of ``image`` (H, W) whose mean differs from the local mean by > ``threshold``.
 
     Args:
@@ -107,17 +121,23 @@ def find_candidates(
         polarities: any of ``"light"``, ``"dark"``.
         min_area_px, max_size_px: blob area / bounding-box side limits at full resolution.
         min_size_px: smallest bounding-box side (a coarser pass skips what a finer one saw).
+        reduced: (its scale, a block-mean copy of ``image``) from a finer pass, reduced
+            further instead of the full image when its scale divides ``scale``.
 
     Returns:
-        The candidates, and how many blobs were larger than ``max_size_px`` (each searched
-        for targets against its own level, see `_components`, but not a candidate itself).
+        The candidates; how many blobs were larger than ``max_size_px`` (each searched for
+        targets against its own level, see `_components`, but not a candidate itself); the
+        (scale, block-mean copy) searched, for the next pass's ``reduced``.
     """
     h, w = image.shape
     work = image if image.dtype in (np.uint8, np.uint16, np.float32) else image.astype(np.float32)
-    if scale > 1:
-        small = cv2.resize(work, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    if reduced is not None and scale % reduced[0] == 0:
+        # Block means of block means: (nearly, where W or H is not a multiple) the same as
+        # from the full image, and far cheaper.
+        factor = scale // reduced[0]
+        small = _block_means(reduced[1], factor) if factor > 1 else reduced[1]
     else:
-        small = work
+        small = _block_means(work, scale) if scale > 1 else work
     background = _background(small, window_px / scale)
     # Labelling costs ~7 ns per pixel: on big frames label a 2 x 2 max-pooled mask (blobs
     # closer than ~4 px may merge there; the full-resolution split in the extraction
@@ -152,7 +172,7 @@ def find_candidates(
             (w, h),
             oversize,
         )
-    return out, oversize[0]
+    return out, oversize[0], (scale, small)
 
 
 def _components(

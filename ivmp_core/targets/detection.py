@@ -231,13 +231,14 @@ def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -
     min_area = math.pi / 4 * (0.7 * params.min_diameter_px) ** 2
     candidates: list[Candidate] = []
     n_oversize, min_size = 0, 0.0
+    reduced: tuple[int, np.ndarray] | None = None
     for k, diameter in enumerate(_search_passes(params, img.shape)):
         # Each further pass looks for the blobs the last one found too large, on blocks
         # twice as coarse (the smallest of them still spans >= 8 blocks) and against a
         # background window 1.5 x its largest dot, which the dots cannot dominate.
         pass_scale = scale if k == 0 else max(scale, min(scale << k, int(min_size / 8)))
         max_size = diameter * 1.5 + 2 * pass_scale
-        found, n_oversize = find_candidates(
+        found, n_oversize, reduced = find_candidates(
             img,
             scale=pass_scale,
             window_px=int(max(1.5 * diameter, 31)),
@@ -248,6 +249,7 @@ def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -
             min_area_px=min_area,
             max_size_px=max_size,
             min_size_px=min_size,
+            reduced=reduced,
         )
         # Blobs of the full-resolution split below this pass's range are a finer pass's.
         candidates += found if k == 0 else [replace(c, min_blob_px=min_size) for c in found]
