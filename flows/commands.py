@@ -461,8 +461,16 @@ def extract_command(args: argparse.Namespace) -> int:
         )
         if not args.json:
             ids = sorted(r["code_id"] for r in rows if r["code_id"] is not None)
+            notes = (
+                []
+                if found is None or found.grey_conversion == "none"
+                else [f"grey = {found.grey_conversion}"]
+            )
+            if found is not None and found.n_too_large:
+                notes.append(f"{found.n_too_large} rejected as larger than max_diameter_px")
             print(
                 f"{path}: {len(rows)} targets, {len(ids)} coded {ids}"
+                + "".join(f"; {n}" for n in notes)
                 if error is None
                 else f"{path}: not processed"
             )
