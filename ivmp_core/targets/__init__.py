@@ -1,3 +1,4 @@
 """Target extraction: retro-reflective dot centres with sub-pixel ellipse fits and AICON-style code rings.
 
-Exposes `detection.detect_targets` (the entry point) and its parts: candidates, edges, ellipse fit, measurement, codes."""
+Exposes `detection.extract_targets` / `detect_targets` (the entry points; colour to grey in
+`grey_image`) and their parts: candidates, edges, ellipse fit, measurement, codes."""
