@@ -37,6 +37,11 @@ def _same(a: Any, b: Any) -> bool:
     return bool(a == b)
 
 
+def _show(v: Any) -> str:
+    """A stored value as the user reads it: 0.8727479556405375, not np.float64(0.87...)."""
+    return repr(v.item() if hasattr(v, "item") else v)
+
+
 def _flatness_problems(store: Store, run: dict[str, Any]) -> list[str]:
     ref = store.ref_from_run(run, "flatness")
     manifest = store.read_manifest(ref)
@@ -62,7 +67,7 @@ def _flatness_problems(store: Store, run: dict[str, Any]) -> list[str]:
             if not _same(old[col].iloc[0], new[col]):
                 problems.append(
                     f"{ref.dir}/flatness_summary.parquet: {label} {col} stored "
-                    f"{old[col].iloc[0]!r}, recomputes to {new[col]!r} {where}"
+                    f"{_show(old[col].iloc[0])}, recomputes to {_show(new[col])} {where}"
                 )
 
     stored_dev = store.read_table(ref, DEVIATIONS)
@@ -78,7 +83,7 @@ def _flatness_problems(store: Store, run: dict[str, Any]) -> list[str]:
                 problems.append(
                     f"{ref.dir}/deviations.parquet: {col} of {int((~same).sum())} target(s) "
                     f"does not reproduce (first {stored_dev.target_id.iloc[k]!r}: stored "
-                    f"{a[k]!r}, recomputed {b[k]!r}) {where}"
+                    f"{_show(a[k])}, recomputed {_show(b[k])}) {where}"
                 )
 
     summary = json.loads((Path(ref.dir) / "summary.json").read_text())
@@ -87,8 +92,8 @@ def _flatness_problems(store: Store, run: dict[str, Any]) -> list[str]:
         for key in _SUMMARY_KEYS:
             if key in old_s and not _same(old_s[key], new_s[key]):
                 problems.append(
-                    f"{ref.dir}/summary.json: {key} of scope {scope!r} stored {old_s[key]!r}, "
-                    f"recomputes to {new_s[key]!r} {where}"
+                    f"{ref.dir}/summary.json: {key} of scope {scope!r} stored {_show(old_s[key])}, "
+                    f"recomputes to {_show(new_s[key])} {where}"
                 )
     return problems
 
