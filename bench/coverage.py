@@ -42,7 +42,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ivmp_core.flatness.minimum_zone import minimum_zone  # noqa: E402
-from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty  # noqa: E402
+from ivmp_core.flatness.uncertainty import (  # noqa: E402
+    FigureUncertainty,
+    UncertaintyParams,
+    flatness_uncertainty,
+)
 from ivmp_core.simulation.deformation import DeformationParams  # noqa: E402
 from ivmp_core.simulation.scene import SceneParams, build_scene  # noqa: E402
 
@@ -90,6 +94,7 @@ class Row:
     ours_pct: float
     baseline_pct: float
     ours_width_mm: float
+    alt_pct: float
     seconds: float
 
 
@@ -141,11 +146,25 @@ class AdjustedMeasurement:
         return measured, r.covariance_mm2, float(minimum_zone(true).flatness_mm)
 
 
+# Alternative rule scored beside ours: u_bias = bias / ALT_U_BIAS (ours: sqrt(3), rectangular
+# over [0, 2 bias]; the alternative 2 sqrt(3): rectangular over [bias / 2, 3 bias / 2]).
+ALT_U_BIAS = 2.0 * np.sqrt(3.0)
+
+
+def _covered_with(unc: FigureUncertainty, f_true: float, divisor: float) -> bool:
+    lo, hi = unc.mc_interval_mm
+    u_b = unc.bias_mm / divisor
+    corrected = unc.value_mm - unc.bias_mm
+    below = float(np.hypot(hi - unc.mc_mean_mm, 1.96 * u_b))
+    above = float(np.hypot(unc.mc_mean_mm - lo, 1.96 * u_b))
+    return max(0.0, corrected - below) <= f_true <= corrected + above
+
+
 def run_regime(
     name: str, defo: DeformationParams, reps: int, draws: int, mode: str, seed: int
 ) -> Row:
     source = (CovarianceMeasurement if mode == "covariance" else AdjustedMeasurement)(defo, seed)
-    est, bias, u, ours, base, width, truths = [], [], [], [], [], [], []
+    est, bias, u, ours, base, width, truths, alt = [], [], [], [], [], [], [], []
     t0 = time.perf_counter()
     for r in range(reps):
         measured, used_cov, f_true = source.measure(r)
@@ -157,6 +176,7 @@ def run_regime(
         bias.append(unc.bias_mm)
         u.append(unc.u_mm)
         ours.append(unc.ci95_mm[0] <= f_true <= unc.ci95_mm[1])
+        alt.append(_covered_with(unc, f_true, ALT_U_BIAS))
         base.append(unc.mc_interval_mm[0] <= f_true <= unc.mc_interval_mm[1])
         width.append(unc.ci95_mm[1] - unc.ci95_mm[0])
         if (r + 1) % 10 == 0 or mode == "adjust":
@@ -171,6 +191,7 @@ def run_regime(
         ours_pct=100.0 * float(np.mean(ours)),
         baseline_pct=100.0 * float(np.mean(base)),
         ours_width_mm=float(np.mean(width)),
+        alt_pct=100.0 * float(np.mean(alt)),
         seconds=time.perf_counter() - t0,
     )
 
@@ -195,7 +216,7 @@ def main() -> None:
     )
     head = (
         f"{'regime':<32} {'F_true':>8} {'bias':>8} {'bias_est':>8} {'sd':>8} {'u':>8}"
-        f" {'ours %':>7} {'GUM-S1 %':>8} {'ours/base':>9} {'width':>8} {'s':>6}"
+        f" {'ours %':>7} {'GUM-S1 %':>8} {'ours/base':>9} {'width':>8} {'alt %':>6} {'s':>6}"
     )
     print(head)
     print("-" * len(head), flush=True)
@@ -207,13 +228,14 @@ def main() -> None:
         print(
             f"{r.regime:<32} {r.true_mm:8.4f} {r.actual_bias_mm:+8.4f} {r.estimated_bias_mm:+8.4f}"
             f" {r.actual_sd_mm:8.4f} {r.mean_u_mm:8.4f} {r.ours_pct:7.1f} {r.baseline_pct:8.1f}"
-            f" {ratio:9.2f} {r.ours_width_mm:8.4f} {r.seconds:6.0f}",
+            f" {ratio:9.2f} {r.ours_width_mm:8.4f} {r.alt_pct:6.1f} {r.seconds:6.0f}",
             flush=True,
         )
     print(
         "bias = mean(F_measured) - F_true (actual); bias_est = mean of the Monte Carlo estimate;"
         " sd = spread of F_measured; u = mean reported standard uncertainty; ours = bias-"
-        "corrected interval, GUM-S1 = plain interval of the draws (baseline); mm"
+        "corrected interval, GUM-S1 = plain interval of the draws (baseline); alt = ours with"
+        " u_bias = bias / (2 sqrt 3); mm"
     )
 
 
