@@ -178,7 +178,7 @@ def _alter_points(store: Store, record: dict) -> None:
 
 @pytest.mark.server
 def test_audit_recompute_cli_on_a_stored_run(store_env: dict[str, str], tmp_path: Path) -> None:
-    truth = deformed_panel("bow", n=40, amplitude_mm=0.3, seed=8, noise_mm=0.02)
+    truth = deformed_panel("bow", n=N, amplitude_mm=0.3, seed=8, noise_mm=0.02)
     csv = _inspection(truth, 0, tmp_path / "p.csv")
     run = _json(
         store_env, "flatness", str(csv), "--store", "--set", "flatness.uncertainty.draws=50"
