@@ -374,6 +374,9 @@ class Store:
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise RunRecordError(f"{path}: run record unreadable (not JSON)") from None
         problems = self.run_record_problems(run_id, record, strict=False)
+        if not problems and record.get("run_id") != run_id:
+            # A record in another run's folder is never that run (a rerun would mix the two).
+            problems = [f"run_id {record.get('run_id')!r} is not the run's own id {run_id!r}"]
         if problems:
             raise RunRecordError(f"{path}: {problems[0]}")
         return dict(record)

@@ -344,7 +344,7 @@ def test_extract_cli_real_coded_sheet(tmp_path: Path) -> None:
         pytest.skip(f"shared data {sheet} not present")
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"not an image")
-    out = ivmp("extract", str(sheet), str(bad), "--to-grey", "--code-bits", "14", "--json")
+    out = ivmp("extract", str(sheet), str(bad), "--code-bits", "14", "--json")
     assert out.returncode == 2  # one image failed, the other was processed
     res = json.loads(out.stdout)
     ids = {t["code_id"] for t in res[0]["targets"] if t["code_id"] is not None}
@@ -356,5 +356,8 @@ def test_extract_cli_real_coded_sheet(tmp_path: Path) -> None:
     )
     assert all({"u_px", "v_px", "code_id", "sigma_px"} <= set(t) for t in res[0]["targets"])
     assert res[1]["error"] and res[1]["targets"] == [] and "not a readable image" in out.stderr
-    colour = ivmp("extract", str(sheet), "--json")
-    assert colour.returncode == 2 and "colour image" in colour.stderr
+    colour = ivmp("extract", str(sheet), "--code-bits", "14", "--json")
+    # Colour photos are converted by default (issue 8): the JSON names the conversion.
+    assert colour.returncode == 0, colour.stderr
+    assert json.loads(colour.stdout)[0]["grey_conversion"].startswith("luma BT.601")
+    assert json.loads(colour.stdout)[0]["n_targets"] == res[0]["n_targets"]
