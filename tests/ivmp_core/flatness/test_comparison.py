@@ -46,7 +46,7 @@ def test_repeatability_spread_matches_the_simulated_noise() -> None:
     rng = np.random.default_rng(5)
     sigma = np.array([0.005, 0.02, 0.008])
     runs = []
-    for k in range(8):
+    for _ in range(8):
         rot = Rotation.from_euler("xyz", rng.normal(0, 0.01, 3), degrees=True).as_matrix()
         pts = (truth + rng.normal(0, 1, truth.shape) * sigma) @ rot.T + rng.normal(0, 1, 3)
         perm = np.concatenate([np.arange(30), 30 + rng.permutation(90)])
