@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 from prefect import task
 
-from ivmp_core.errors import InputError
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
@@ -41,7 +40,7 @@ from tasks.schemas import (
     SCALE_BARS,
     TRACKS,
 )
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
 SPEC = StageSpec("adjust", 1)
@@ -119,7 +118,6 @@ def adjust_task(
     inputs: dict[str, StageRef],
     refresh: bool = False,
 ) -> StageResult:
-    try:
-        return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
-    except InputError as exc:  # the CLI's one line names the stage that refused the input
-        raise InputError(f"stage {SPEC.name}: {exc}") from None
+    return run_stage_naming_errors(
+        Store(store_root), SPEC, params, inputs, _compute, refresh=refresh
+    )

@@ -45,7 +45,7 @@ from tasks.calibrate_params import CalibrateParams, CalibrateStageParams, Simula
 from tasks.fan_out import map_items
 from tasks.progress import Progress
 from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import OutsideInput, StageRef, StageWriter, Store, sha256_file
 
 RIG_FILE = "rig.json"
@@ -335,7 +335,6 @@ def calibrate_task(
     inputs: dict[str, StageRef],
     refresh: bool = False,
 ) -> StageResult:
-    try:
-        return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
-    except InputError as exc:  # the CLI's one line names the stage that refused the input
-        raise InputError(f"stage {SPEC.name}: {exc}") from None
+    return run_stage_naming_errors(
+        Store(store_root), SPEC, params, inputs, _compute, refresh=refresh
+    )

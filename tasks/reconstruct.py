@@ -19,11 +19,10 @@ from typing import Any
 import pandas as pd
 from prefect import task
 
-from ivmp_core.errors import InputError
 from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
 from tasks.calibrate import read_rig
 from tasks.schemas import IMAGES, MATCH_LOG, OBSERVATIONS, RECON_POINTS, RECON_POSES, TRACKS
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
 SPEC = StageSpec("reconstruct", 1)
@@ -84,7 +83,6 @@ def reconstruct_task(
     inputs: dict[str, StageRef],
     refresh: bool = False,
 ) -> StageResult:
-    try:
-        return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
-    except InputError as exc:  # the CLI's one line names the stage that refused the input
-        raise InputError(f"stage {SPEC.name}: {exc}") from None
+    return run_stage_naming_errors(
+        Store(store_root), SPEC, params, inputs, _compute, refresh=refresh
+    )

@@ -155,6 +155,24 @@ def run_stage(
     return StageResult(ref, cached=False, seconds=time.perf_counter() - t0)
 
 
+def run_stage_naming_errors(
+    store: Store,
+    spec: StageSpec,
+    params: Params,
+    inputs: Mapping[str, StageRef],
+    compute: Compute,
+    *,
+    refresh: bool = False,
+) -> StageResult:
+    """`run_stage`, with an InputError's one line prefixed by the stage's name, so that the CLI
+    says which stage refused its input (the photogrammetry stages, whose errors come from deep in
+    the core, use this)."""
+    try:
+        return run_stage(store, spec, params, inputs, compute, refresh=refresh)
+    except InputError as exc:
+        raise InputError(f"stage {spec.name}: {exc}") from None
+
+
 @dataclass
 class StageCachePolicy(CachePolicy):
     """Prefect cache policy keyed by the stage key (plus the store root), valid only while intact."""
