@@ -109,7 +109,7 @@ def simulate(scene_p: SceneParams, seed: int, pose_errors: bool) -> Truth:
         rig,
         sim.observations,
         sim.images,
-        sim.truth[["u_px", "v_px"]].to_numpy(),
+        sim.truth[["measured_u_px", "measured_v_px"]].to_numpy(),
         sim.truth["target_id"].to_numpy(),
         dict(zip(scene.target_id.tolist(), scene.centre_mm, strict=True)),
         scene.target_id[panel].tolist(),

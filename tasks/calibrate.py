@@ -83,7 +83,7 @@ def _outside(params: CalibrateStageParams, runtime: Mapping[str, Any]) -> list[O
     return [OutsideInput("rig_file", params.rig_file, params.rig_file_sha256)]
 
 
-SPEC = StageSpec("calibrate", 1, outside=_outside)
+SPEC = StageSpec("calibrate", 2, outside=_outside)
 
 
 # -- the calibration JSON ------------------------------------------------------------------------

@@ -561,7 +561,7 @@ SCALE_BARS = TableSchema(
 
 RESIDUALS = TableSchema(
     "residuals",
-    1,
+    2,
     (
         _c("obs_index", I64, "observation row"),
         _c("image_id", STR, "image"),
@@ -571,6 +571,12 @@ RESIDUALS = TableSchema(
         _c("residual_px", F64, "residual length"),
         _c("sigma_px", F64, "a-priori 1-sigma of the observation"),
         _c("used", BOOL, "the observation is in the final adjustment"),
+        _c(
+            "eccentricity_du_px",
+            F64,
+            "perspective eccentricity subtracted from the measured u (NaN: rejected)",
+        ),
+        _c("eccentricity_dv_px", F64, "the same for v"),
     ),
     "per-observation residuals of the final bundle adjustment",
     allow_extra=True,

@@ -62,11 +62,15 @@ class BoardView:
         physical point in every view of the same board.
     image_px: (n, 2) float64 (u, v) image positions, px.
     method: which detector found it.
+    semi_major_px: (n,) float64 measured semi-major axis of each dot's ellipse, px (circle
+        boards; None for chessboards) -- the calibration's eccentricity correction sizes the
+        dots from it.
     """
 
     board_ij: np.ndarray
     image_px: np.ndarray
     method: str
+    semi_major_px: np.ndarray | None = None
 
     def object_points_mm(self, board: Board) -> np.ndarray:
         """(n, 3) float64 board-frame coordinates of the points, mm (z = 0)."""
@@ -177,6 +181,7 @@ def _detect_circles(grey: np.ndarray, board: Board) -> BoardView | BoardNotFound
     if len(dots) < 5:
         return BoardNotFound(f"only {len(dots)} dots measured")
     uv = dots[["u_px", "v_px"]].to_numpy(np.float64)
+    semi_major = dots["semi_major_px"].to_numpy(np.float64)
     lattice = order_dot_lattice(uv)
     frame = find_marker_frame(lattice, dots["is_donut"].to_numpy(bool), uv)
     if frame is not None:
@@ -187,12 +192,19 @@ def _detect_circles(grey: np.ndarray, board: Board) -> BoardView | BoardNotFound
                 f"only {int(keep.sum())} dots on the marker plate's lattice (need {least}, "
                 f"half of {board.cols} x {board.rows})"
             )
-        return BoardView(frame.board_ij(lattice[keep]), uv[keep], "marker lattice")
-    return _plain_circle_grid(grey, board, uv, diameter, polarity)
+        return BoardView(
+            frame.board_ij(lattice[keep]), uv[keep], "marker lattice", semi_major[keep]
+        )
+    return _plain_circle_grid(grey, board, uv, semi_major, diameter, polarity)
 
 
 def _plain_circle_grid(
-    grey: np.ndarray, board: Board, uv: np.ndarray, diameter: float, polarity: str
+    grey: np.ndarray,
+    board: Board,
+    uv: np.ndarray,
+    semi_major: np.ndarray,
+    diameter: float,
+    polarity: str,
 ) -> BoardView | BoardNotFound:
     # The grid finder's graph thresholds are in pixels and its blob pass is slow on big frames:
     # on a 29 Mpx image of a tilted plate it took ~9 s and lost the grid that it finds at
@@ -236,7 +248,7 @@ def _plain_circle_grid(
     close = dist < 0.25 * diameter
     jj, ii = np.divmod(np.arange(board.cols * board.rows), board.cols)
     ij = np.column_stack([ii, jj]).astype(np.int64)
-    return BoardView(ij[close], uv[idx[close]], "findCirclesGrid")
+    return BoardView(ij[close], uv[idx[close]], "findCirclesGrid", semi_major[idx[close]])
 
 
 def _dot_size_and_polarity(grey: np.ndarray) -> tuple[float, Literal["dark", "light"]] | None:

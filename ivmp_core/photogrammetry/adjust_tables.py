@@ -32,6 +32,8 @@ RESIDUAL_COLUMNS = (
     "residual_px",
     "sigma_px",
     "used",
+    "eccentricity_du_px",
+    "eccentricity_dv_px",
 )
 REJECTED_COLUMNS = (
     "obs_index",
@@ -71,10 +73,15 @@ def residual_table(
     targets: list[str],
     stations: list[int],
     images: pd.DataFrame,
+    eccentricity_px: np.ndarray | None = None,
 ) -> pd.DataFrame:
     """RESIDUAL_COLUMNS for every used observation and every rejected one whose target and
-    station are in the final network (residual at the final state; NaN otherwise)."""
+    station are in the final network (residual at the final state; NaN otherwise).
+
+    ``eccentricity_px``: (n, 2) correction subtracted from each used observation (None: none);
+    a rejected observation's residual is of its point as measured."""
     r = residuals_px(net)
+    ecc = np.zeros((len(r), 2)) if eccentricity_px is None else eccentricity_px
     used = pd.DataFrame(
         {
             "obs_index": model_obs["obs_index"].to_numpy(dtype=np.int64),
@@ -84,6 +91,8 @@ def residual_table(
             "dv_px": r[:, 1],
             "sigma_px": net.sigma,
             "used": True,
+            "eccentricity_du_px": ecc[:, 0],
+            "eccentricity_dv_px": ecc[:, 1],
         }
     )
     ex = np.array(sorted(excluded), dtype=np.int64)
@@ -99,6 +108,8 @@ def residual_table(
             "dv_px": np.nan,
             "sigma_px": rows["sigma_px"].to_numpy(dtype=float),
             "used": False,
+            "eccentricity_du_px": np.nan,
+            "eccentricity_dv_px": np.nan,
         }
     )
     point_of = {t: i for i, t in enumerate(targets)}

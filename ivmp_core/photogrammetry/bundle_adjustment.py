@@ -52,6 +52,7 @@ from ivmp_core.photogrammetry.covariance import (
     network_covariance,
 )
 from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
+from ivmp_core.photogrammetry.eccentricity import Eccentricity, network_eccentricity
 from ivmp_core.photogrammetry.network import Network, residuals_px, weighted_refinement
 from ivmp_core.photogrammetry.scale_bars import (
     ScaleBarGateParams,
@@ -88,6 +89,10 @@ class AdjustParams(Params):
     fixed_station: int | None = Field(default=None, ge=0)
     min_rays: int = Field(default=2, ge=2, le=100)
     compute_covariance: bool = True
+    eccentricity_passes: int = Field(default=2, ge=0, le=10)
+    """Correct the image points for perspective eccentricity (`eccentricity`) and step the
+    weighted adjustment again, this many times; 0 = adjust the ellipse centres as measured."""
+    eccentricity_neighbours: int = Field(default=8, ge=3, le=100)
     # QA gates
     sigma0_min: float = Field(default=0.5, gt=0.0, le=100.0, allow_inf_nan=False)
     sigma0_max: float = Field(default=2.0, gt=0.0, le=100.0, allow_inf_nan=False)
@@ -228,6 +233,23 @@ def _reject(
     return out, s0
 
 
+def _eccentricity_summary(ecc: Eccentricity | None, passes: int) -> dict[str, Any]:
+    if ecc is None:
+        return {"applied": False, "passes": passes}
+    length = np.linalg.norm(ecc.bias_px, axis=1)
+    return {
+        "applied": True,
+        "passes": passes,
+        "n_targets_corrected": int(ecc.corrected.sum()),
+        "n_targets_not_planar": int((~ecc.corrected).sum()),
+        "bias_px_median": float(np.median(length)),
+        "bias_px_max": float(length.max(initial=0.0)),
+        "target_diameter_mm_median": float(np.nanmedian(2.0 * ecc.radius_mm))
+        if ecc.corrected.any()
+        else None,
+    }
+
+
 def adjust(
     observations: pd.DataFrame,
     images: pd.DataFrame,
@@ -300,6 +322,13 @@ def adjust(
     # Distortion is only refined here, from pycolmap's optimum: allow steps to convergence.
     n_steps = max(params.weighted_steps, 20) if params.refine_distortion else params.weighted_steps
     steps = weighted_refinement(net, used, fixed_index, n_steps)
+    measured_uv = net.uv.copy()
+    semi_major = observations["semi_major_px"].to_numpy(dtype=float)[model.obs["obs_index"]]
+    ecc = None
+    for _ in range(params.eccentricity_passes):
+        ecc = network_eccentricity(net, semi_major, params.eccentricity_neighbours)
+        net.uv = measured_uv - ecc.bias_px
+        steps += weighted_refinement(net, used, fixed_index, max(n_steps, 3))
 
     bar_ids = bar_target_ids(bars)
     n_img = {str(k): int(v) for k, v in model.obs["target_id"].value_counts().items()}
@@ -379,7 +408,15 @@ def adjust(
     seen = _images_seeing(tracks, observations, excluded, img_station, set(stations))
     bars_df = evaluate_bars(bars, ends_mm, params.bar_gate, seen)
     residuals = residual_table(
-        net, model.obs, observations, tracks, excluded, targets, stations, images
+        net,
+        model.obs,
+        observations,
+        tracks,
+        excluded,
+        targets,
+        stations,
+        images,
+        None if ecc is None else ecc.bias_px,
     )
     rejected = rejected_table(observations, excluded, residuals)
     seconds = time.perf_counter() - t0
@@ -399,6 +436,7 @@ def adjust(
         "antenna_from_adjustment": a_from_w.tolist(),
         "rig_used": "self-calibrated" if free else "calibrated",
         "refine_sensor_from_rig": params.refine_sensor_from_rig,
+        "eccentricity": _eccentricity_summary(ecc, params.eccentricity_passes),
         "seconds": seconds,
     }
     qa = qa_table(params, summary, net, residuals, bars_df, points3d, poses, points, rig, final_rig)

@@ -1,7 +1,7 @@
 """Observation-level simulation: the scene's targets projected into given rig poses, plus noise.
 
 No rendering: each target that a camera sees well enough to be measured becomes one observation
-row at the image of its 3D centre plus Gaussian noise of a chosen size (the size extraction
+row at the centroid of its image (or, on request, the image of its 3D centre) plus Gaussian noise of a chosen size (the size extraction
 achieves, see `bench/extract.py`). Fast enough for Monte Carlo studies of the bundle adjustment
 and of the flatness uncertainty (hundreds of repetitions), and for unit tests of the
 photogrammetry without images. Truth comes back separately and must never reach a processing
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -32,6 +33,10 @@ class ObservationNoise(Params):
     border_px: float = 10.0
     max_incidence_deg: float = 75.0
     seed: int = 0
+    centres: Literal["image", "projected"] = "image"
+    """"image": the centroid of the dot's (distorted) image, which extraction measures, so the
+    observations carry the perspective eccentricity the adjustment corrects; "projected": the
+    image of the 3D centre (an idealised extractor with nothing to correct)."""
 
 
 @dataclass(frozen=True)
@@ -39,7 +44,9 @@ class SimulatedObservations:
     """``observations``: the OBSERVATIONS columns (image_id, u_px, v_px, ellipse axes, code_id
     (Int64, NA = uncoded), sigma_px, covariances, quality columns); ``images``: image_id,
     station_id, camera, width_px, height_px; ``truth``: image_id, target_id (int64), u_px, v_px
-    (the noise-free image of the 3D centre) in the same row order as ``observations``."""
+    (the noise-free image of the 3D centre) and measured_u_px, measured_v_px (the noise-free
+    observation: the image centroid, or u_px, v_px with ``centres="projected"``) in the same
+    row order as ``observations``."""
 
     observations: pd.DataFrame
     images: pd.DataFrame
@@ -103,13 +110,14 @@ def simulate_observations(
             g = geo[seen.to_numpy()]
             n = len(g)
             duv = rng.normal(0.0, noise.noise_px, size=(n, 2))
+            col_u, col_v = ("uc_px", "vc_px") if noise.centres == "image" else ("u_px", "v_px")
             code = np.array([code_of[int(t)] for t in g["target_id"]], dtype=np.int64)
             obs.append(
                 pd.DataFrame(
                     {
                         "image_id": image_id,
-                        "u_px": g["u_px"].to_numpy() + duv[:, 0],
-                        "v_px": g["v_px"].to_numpy() + duv[:, 1],
+                        "u_px": g[col_u].to_numpy() + duv[:, 0],
+                        "v_px": g[col_v].to_numpy() + duv[:, 1],
                         "semi_major_px": g["major_px"].to_numpy(),
                         "semi_minor_px": g["minor_px"].to_numpy(),
                         "angle_deg": np.mod(g["angle_deg"].to_numpy(), 180.0),
@@ -141,6 +149,8 @@ def simulate_observations(
                         "target_id": g["target_id"].to_numpy(dtype=np.int64),
                         "u_px": g["u_px"].to_numpy(),
                         "v_px": g["v_px"].to_numpy(),
+                        "measured_u_px": g[col_u].to_numpy(),
+                        "measured_v_px": g[col_v].to_numpy(),
                     }
                 )
             )

@@ -6,7 +6,9 @@ R, the homography plane -> pixels is H = K [e1 e2 X0]; the circle's dual conic d
 maps to H diag(1, 1, -1/R^2) H^T, and the ellipse centre is that dual conic applied to the line
 at infinity (0, 0, 1). The projected centre is K X0. Their difference is the bias; subtracting it
 from a measured ellipse centre gives the projected centre, which is what the bundle adjustment
-models. Lens distortion is left out: it moves both points almost equally over a target's size.
+models. With the lens's distortion given, `centre_bias_px` takes the area centroid of the
+distorted image instead (`distorted_centroids_px`): distortion's curvature over the target adds
+a shift that grows with the target's image size.
 
 For IVMP (f = 24 mm / 5.5 um = 4364 px, 2.5 m standoff, target plane tilted 45 deg to the
 optical axis) the bias on the optical axis is 0.009 px for a 10 mm diameter target and 0.035 px
@@ -20,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ivmp_core.errors import InputError
+from ivmp_core.geometry.camera_model import distort
 
 
 def _plane_bases(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -113,16 +116,66 @@ def projected_centres_px(camera_matrix: np.ndarray, centres_cam_mm: np.ndarray) 
     return p[:, :2] / p[:, 2:3]
 
 
+def distorted_centroids_px(
+    camera_matrix: np.ndarray,
+    dist: np.ndarray | tuple[float, ...],
+    centres_cam_mm: np.ndarray,
+    normals_cam: np.ndarray,
+    radius_mm: float | np.ndarray,
+    n_vertices: int = 64,
+) -> np.ndarray:
+    """Area centroids (N, 2) px of the images of circles through a lens with Brown distortion.
+
+    The circle's rim is sampled at ``n_vertices`` points, projected and distorted, and the
+    polygon's area centroid taken (shoelace formula). Distortion bends the ellipse: its
+    curvature over the target moves the centroid by about ``k1 a^2 x`` (normalised units, a =
+    image radius), 0.005 px towards the centre at 3000 px from it for a 50 px dot under
+    IVMP's k1 = -0.045 -- a size-dependent shift a calibration with large plate dots would
+    otherwise absorb into its intrinsics and hand to the smaller panel targets.
+    """
+    k, x, n, r = _check(camera_matrix, centres_cam_mm, normals_cam, radius_mm)
+    e1, e2 = _plane_bases(n)
+    theta = 2.0 * np.pi * np.arange(n_vertices) / n_vertices
+    rim = x[:, None, :] + r[:, None, None] * (
+        np.cos(theta)[None, :, None] * e1[:, None, :]
+        + np.sin(theta)[None, :, None] * e2[:, None, :]
+    )
+    xy = distort((rim[..., :2] / rim[..., 2:3]).reshape(-1, 2), dist).reshape(len(x), -1, 2)
+    uv = xy * np.array([k[0, 0], k[1, 1]]) + k[:2, 2]
+    u, v = uv[..., 0], uv[..., 1]
+    u1, v1 = np.roll(u, -1, axis=1), np.roll(v, -1, axis=1)
+    cross = u * v1 - u1 * v
+    area = cross.sum(axis=1) / 2.0
+    cu = ((u + u1) * cross).sum(axis=1) / (6.0 * area)
+    cv = ((v + v1) * cross).sum(axis=1) / (6.0 * area)
+    return np.stack([cu, cv], axis=1)
+
+
 def centre_bias_px(
     camera_matrix: np.ndarray,
     centres_cam_mm: np.ndarray,
     normals_cam: np.ndarray,
     radius_mm: float | np.ndarray,
+    dist: np.ndarray | tuple[float, ...] | None = None,
 ) -> np.ndarray:
-    """Perspective bias (N, 2) px: ellipse centre minus projected circle centre (u, v)."""
-    return ellipse_centres_px(camera_matrix, centres_cam_mm, normals_cam, radius_mm) - (
-        projected_centres_px(camera_matrix, centres_cam_mm)
-    )
+    """Bias (N, 2) px of a measured circle centre: its image centre minus the projected centre.
+
+    Without ``dist`` (a pinhole camera) the image centre is the ellipse's centre (exact
+    conic, perspective eccentricity only). With ``dist`` (k1, k2, p1, p2, k3: the measured
+    centres are distorted pixels) it is the area centroid of the distorted image
+    (`distorted_centroids_px`), which an ellipse fit to the dot's edges follows to within a
+    few thousandths of a pixel, and the projected centre is distorted too.
+    """
+    if dist is None:
+        return ellipse_centres_px(camera_matrix, centres_cam_mm, normals_cam, radius_mm) - (
+            projected_centres_px(camera_matrix, centres_cam_mm)
+        )
+    k = np.asarray(camera_matrix, dtype=np.float64)
+    d = np.asarray(dist, dtype=np.float64)
+    image = distorted_centroids_px(k, d, centres_cam_mm, normals_cam, radius_mm)
+    x = np.atleast_2d(np.asarray(centres_cam_mm, dtype=np.float64))
+    centre = distort(x[:, :2] / x[:, 2:3], d) * np.array([k[0, 0], k[1, 1]]) + k[:2, 2]
+    return image - centre
 
 
 def correct_centre_bias(

@@ -12,6 +12,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from known_rig import D_ASSI, D_MAIN, K_ASSI, K_MAIN, R_RIG, SIZE, T_RIG
 
 from ivmp_core.calibration.binocular import (
     CalibrationParams,
@@ -22,13 +23,6 @@ from ivmp_core.calibration.binocular import (
 from ivmp_core.calibration.board import Board, BoardNotFound, BoardView
 from ivmp_core.errors import InputError
 
-SIZE = (1280, 960)
-K_MAIN = np.array([[1500.0, 0, 643.2], [0, 1498.0, 478.9], [0, 0, 1]])
-D_MAIN = np.array([-0.12, 0.08, 4e-4, -3e-4, 0.0])
-K_ASSI = np.array([[1520.0, 0, 631.7], [0, 1523.0, 485.1], [0, 0, 1]])
-D_ASSI = np.array([-0.09, 0.05, -2e-4, 5e-4, 0.0])
-R_RIG = cv2.Rodrigues(np.array([0.01, -0.12, 0.005]))[0]
-T_RIG = np.array([-200.0, 1.5, 12.0])
 BOARD = Board(kind="chessboard", cols=9, rows=6, spacing_mm=30.0)
 
 

@@ -76,7 +76,7 @@ def make_case(scene: SceneParams = SMALL, noise_px: float = 0.015) -> Case:
     return Case(
         rig,
         sim.observations,
-        sim.truth[["u_px", "v_px"]].to_numpy(),
+        sim.truth[["measured_u_px", "measured_v_px"]].to_numpy(),
         sim.images,
         tracks,
         truth,

@@ -64,7 +64,9 @@ def _check_complete_and_correct(out: InitialReconstruction, sim: Sim) -> None:
     }
     assert len(out.points) == len(sim.scene.target_id)
     centre_mm, rot_deg, scale = pose_errors(out.poses, sim)
-    assert centre_mm.max() < 2.0 and rot_deg.max() < 0.06
+    # The observations carry the targets' perspective eccentricity (up to ~0.08 px), which
+    # registration does not model (the adjustment corrects it): 2.2 mm on the weakest station.
+    assert centre_mm.max() < 3.0 and rot_deg.max() < 0.06
     assert abs(scale - 1.0) < 1e-3  # metric through the calibrated baseline
     err = _point_errors(out, sim)
     assert np.sqrt(np.mean(err**2)) < 0.4 and err.max() < 1.0

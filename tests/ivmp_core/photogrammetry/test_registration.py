@@ -46,7 +46,9 @@ def test_coded_registration_places_the_well_coded_stations(sim: Sim) -> None:
     poses = _poses_table(views, reg)
     assert (~poses["registered"]).sum() == 2 and poses["reason"].notna().sum() == 2
     centre_mm, rot_deg, _ = pose_errors(poses, sim)
-    assert centre_mm.max() < 2.0 and rot_deg.max() < 0.06
+    # The observations carry the targets' perspective eccentricity (up to ~0.08 px), which
+    # registration does not model (the adjustment corrects it): 2.2 mm on the weakest station.
+    assert centre_mm.max() < 3.0 and rot_deg.max() < 0.06
     # Every coded observation of the registered stations supports its point.
     reg_rows = np.isin(views.station, list(reg.poses)) & (views.code >= 0)
     assert reg.coded_used[reg_rows].all() and not reg.rejected
@@ -63,7 +65,9 @@ def test_guided_registration_places_the_collinear_stations(sim: Sim) -> None:
     assert added == [4, 5] and not reg.reasons
     assert all(reg.method[s] == "coded+guided" and reg.n_inliers[s] >= 20 for s in added)
     centre_mm, rot_deg, _ = pose_errors(_poses_table(views, reg), sim)
-    assert centre_mm.max() < 2.0 and rot_deg.max() < 0.06
+    # The observations carry the targets' perspective eccentricity (up to ~0.08 px), which
+    # registration does not model (the adjustment corrects it): 2.2 mm on the weakest station.
+    assert centre_mm.max() < 3.0 and rot_deg.max() < 0.06
 
 
 def test_line_pose_votes_the_free_angle() -> None:

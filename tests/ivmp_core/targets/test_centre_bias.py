@@ -94,3 +94,35 @@ def test_bad_input_raises():
         centre_bias_px(K, [[0, 0, 1000.0]], [[0, 0, 0.0]], 5.0)
     with pytest.raises(InputError):
         correct_centre_bias(np.zeros((2, 2)), K, [[0, 0, 1000.0]], [[0, 0, -1.0]], 5.0)
+
+
+def test_distorted_centroid_matches_the_renderers_truth_and_grows_with_size() -> None:
+    """With the lens's distortion the bias is the distorted image's area centroid: equal to the
+    renderer's own (independent, 512-vertex) `uc_px` truth, and the part distortion adds
+    grows with the square of the target's size (a 28 mm dot vs an 11 mm one)."""
+    from ivmp_core.geometry.camera_model import default_rig, project
+    from ivmp_core.simulation.render import ellipse_truth
+    from ivmp_core.simulation.scene import SceneParams, TargetParams, build_scene
+
+    rig = default_rig()
+    cam = rig.intrinsics("main")
+    world_from_cam = np.eye(4)
+    world_from_cam[:3, 3] = [5000.0, -2500.0, 1250.0]
+    world_from_cam[:3, :3] = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    cam_from_world = np.linalg.inv(world_from_cam)
+    extra = []
+    for diameter in (11.0, 28.0):
+        scene = build_scene(SceneParams(targets=TargetParams(diameter_mm=diameter)))
+        truth = ellipse_truth(scene, cam, cam_from_world)
+        idx = [list(scene.target_id).index(t) for t in truth["target_id"]]
+        c = scene.centre_mm[idx] @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        n = scene.normal[idx] @ cam_from_world[:3, :3].T
+        bias = centre_bias_px(cam.matrix, c, n, scene.radius_mm[idx], cam.dist)
+        uv, _ = project(scene.centre_mm[idx], cam_from_world, cam)
+        got = uv + bias
+        want = truth[["uc_px", "vc_px"]].to_numpy()
+        assert len(want) > 50
+        assert np.abs(got - want).max() < 2e-4
+        pinhole = centre_bias_px(cam.matrix, c, n, scene.radius_mm[idx])
+        extra.append(np.median(np.linalg.norm(bias - pinhole, axis=1)))
+    assert extra[1] > 4.0 * extra[0]  # (28 / 11)^2 = 6.5, less the first-order part
