@@ -37,6 +37,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
 from ivmp_core.simulation.calibration_views import (
     CalibrationView,
+    campaign_exposure,
     plate_views,
     render_plate_view,
 )
@@ -239,6 +240,10 @@ def _simulate(writer: StageWriter, params: CalibrateStageParams) -> None:
     campaign = params.campaign
     assert campaign is not None
     views = plate_views(campaign.cameras, campaign.plate, campaign.views)
+    exposed = campaign_exposure(
+        campaign.cameras, campaign.plate, views, campaign.render, campaign.views.max_dot_fill
+    )
+    campaign = campaign.model_copy(update={"render": exposed})
     found = map_items(
         _view_task,
         list(enumerate(views)),

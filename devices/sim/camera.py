@@ -18,12 +18,11 @@ import numpy as np
 from devices.camera import Camera, CameraError, CameraSettings, Frame
 from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.geometry.kinematics import invert
-from ivmp_core.simulation.imaging import RenderParams
+from ivmp_core.simulation.imaging import RenderParams, with_exposure
 from ivmp_core.simulation.render import render_view
 from ivmp_core.simulation.scene import Scene
 
 REFERENCE_EXPOSURE_US = 10000.0
-_LIGHT_FIELDS = ("retro_e", "panel_e", "mask_e", "bar_e", "floor_e", "far_e")
 
 
 class SimulatedCamera(Camera):
@@ -56,9 +55,8 @@ class SimulatedCamera(Camera):
     def _configure_backend(self, settings: CameraSettings) -> None:
         light = settings.exposure_us / REFERENCE_EXPOSURE_US
         gain = 10.0 ** (settings.gain_db / 20.0)
-        update: dict[str, float] = {f: getattr(self._base, f) * light for f in _LIGHT_FIELDS}
-        update["full_well_e"] = self._base.full_well_e / gain
-        self._render = self._base.model_copy(update=update)
+        exposed = with_exposure(self._base, light)
+        self._render = exposed.model_copy(update={"full_well_e": self._base.full_well_e / gain})
 
     def _trigger_backend(self, frame_id: int, timestamp_ns: int) -> None:
         if self._world_from_rig is None:

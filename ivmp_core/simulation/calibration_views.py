@@ -28,7 +28,7 @@ from ivmp_core.geometry.camera_model import CAMERAS, Rig, project
 from ivmp_core.geometry.kinematics import invert, rot_x, rot_y, rot_z, transform
 from ivmp_core.params import Params
 from ivmp_core.simulation.deformation import DeformationParams, build_deformation
-from ivmp_core.simulation.imaging import RenderParams
+from ivmp_core.simulation.imaging import RenderParams, with_exposure
 from ivmp_core.simulation.render import render_rig
 from ivmp_core.simulation.scene import AntennaParams, Scene, SceneParams, TargetParams
 
@@ -66,6 +66,12 @@ class ViewParams(Params):
     field_fraction: float = Field(default=0.8, gt=0.0, le=1.0, allow_inf_nan=False)
     margin_px: float = Field(default=12.0, ge=0.0, le=500.0, allow_inf_nan=False)
     seed: int = Field(default=0, ge=0)
+    max_dot_fill: float = Field(default=0.8, gt=0.0, le=1.0, allow_inf_nan=False)
+    """The campaign's exposure is set, as an operator sets it, so that the brightest dot (the
+    nearest, square-on) fills at most this fraction of the full well; the panel's exposure is
+    kept when it already does. 28 mm dots at 2.2 m under the panel's exposure clip, and a
+    clipped dot under vignetting and blur measures 0.002-0.005 px off-centre, pulling the
+    focal lengths by ~0.04 px."""
 
 
 @dataclass(frozen=True)
@@ -241,3 +247,21 @@ def render_plate_view(
     """Both cameras' images (camera name -> (H, W) uint8/uint16) of the plate at ``view``."""
     shots = render_rig(plate_scene(plate), rig, view.world_from_rig, render, seed)
     return {cam: shots[cam].image for cam in CAMERAS}
+
+
+def campaign_exposure(
+    rig: Rig, plate: PlateParams, views: list[CalibrationView], render: RenderParams, fill: float
+) -> RenderParams:
+    """``render`` exposed for the campaign: the brightest dot return (square-on, at the
+    nearest dot-to-camera range over all views and both cameras) at most ``fill`` x full well.
+    """
+    scene = plate_scene(plate)
+    nearest = np.inf
+    for view in views:
+        rig_from_world = invert(view.world_from_rig)
+        for cam in CAMERAS:
+            cam_from_world = rig.cam_from_rig(cam) @ rig_from_world
+            pts = scene.centre_mm @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+            nearest = min(nearest, float(np.linalg.norm(pts, axis=1).min()))
+    peak_e = render.retro_e * (render.reference_range_mm / nearest) ** 2
+    return with_exposure(render, min(1.0, fill * render.full_well_e / max(peak_e, 1e-300)))

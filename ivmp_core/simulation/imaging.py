@@ -23,6 +23,8 @@ from ivmp_core.geometry.camera_model import CameraIntrinsics
 from ivmp_core.params import Params
 
 WAVELENGTH_MM = 550e-6
+# The light levels that an exposure time scales (all of them: everything is lit by the flash).
+LIGHT_FIELDS = ("retro_e", "panel_e", "mask_e", "bar_e", "floor_e", "far_e")
 
 
 class RenderParams(Params):
@@ -68,6 +70,11 @@ class RenderParams(Params):
 
 _NORMAL_LUT = ndtri((np.arange(65536) + 0.5) / 65536.0)
 _NORMAL_LUT = ((_NORMAL_LUT - _NORMAL_LUT.mean()) / _NORMAL_LUT.std()).astype(np.float32)
+
+
+def with_exposure(p: RenderParams, factor: float) -> RenderParams:
+    """``p`` with every light level scaled by ``factor`` (an exposure time relative to p's)."""
+    return p.model_copy(update={f: getattr(p, f) * float(factor) for f in LIGHT_FIELDS})
 
 
 def retro_gain(cos_inc: np.ndarray, p: RenderParams) -> np.ndarray:

@@ -16,7 +16,13 @@ import pytest
 
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import default_rig
-from ivmp_core.simulation.calibration_views import PlateParams, ViewParams, plate_views
+from ivmp_core.simulation.calibration_views import (
+    PlateParams,
+    ViewParams,
+    campaign_exposure,
+    plate_views,
+    render_plate_view,
+)
 from ivmp_core.simulation.imaging import RenderParams
 from tasks import calibrate
 from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
@@ -48,6 +54,27 @@ def test_views_are_tilted_spread_and_seen_whole() -> None:
     # Spread over the field: the plate centres' directions differ by more than 20 deg.
     dirs = np.array([np.linalg.inv(v.world_from_rig)[:3, 3] for v in views])
     assert len({tuple(np.round(d, 6)) for d in dirs}) == 16
+
+
+def test_campaign_is_exposed_so_that_no_dot_clips() -> None:
+    """The panel's exposure clips the plate's nearest square-on dots; the campaign's exposure
+    (an operator's choice, `campaign_exposure`) brings the brightest pixel under the full well
+    without making the plate dim, and a campaign that does not clip keeps its exposure."""
+    rig = default_rig("full")
+    plate = PlateParams()
+    views = plate_views(rig, plate, ViewParams(n_views=16))
+    near = min(range(16), key=lambda k: views[k].distance_mm)
+    panel = RenderParams(noise=False)
+    clipped = render_plate_view(rig, plate, views[near], panel, 0)["main"]
+    assert (clipped == 255).sum() > 1000
+    exposed = campaign_exposure(rig, plate, views, panel, 0.8)
+    assert exposed.retro_e < panel.retro_e and exposed.panel_e / exposed.retro_e == pytest.approx(
+        panel.panel_e / panel.retro_e
+    )
+    image = render_plate_view(rig, plate, views[near], exposed, 0)["main"]
+    assert (image == 255).sum() == 0 and image.max() > 0.5 * 255
+    dim = panel.model_copy(update={"retro_e": 1000.0})
+    assert campaign_exposure(rig, plate, views, dim, 0.8) == dim
 
 
 def test_simulated_campaign_recovers_the_cameras(simulated: tuple[Store, Path]) -> None:

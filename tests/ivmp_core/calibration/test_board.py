@@ -176,13 +176,20 @@ def test_marker_plate_cut_by_the_frame_keeps_the_same_indices() -> None:
     assert np.array_equal(view.board_ij, np.column_stack([ab[idx, 0] - 2, 5 - ab[idx, 1]]))
 
 
-def test_plain_circle_grid_goes_through_find_circles_grid() -> None:
+@pytest.mark.parametrize("exposure", [1.0, 0.2])
+def test_plain_circle_grid_goes_through_find_circles_grid(exposure: float) -> None:
+    """Also under-exposed (the plate's light level at 20 %: below the blob detector's fixed
+    grey-level thresholds unless the search copy is stretched)."""
     image, truth, _ = dot_plate_image(size=(800, 600), grid=(7, 5), donuts=False, fill=0.7)
+    image = (image.astype(np.float32) * exposure).round().astype(image.dtype)
     view = detect_board(image, Board(kind="circles", cols=7, rows=5, spacing_mm=10))
     assert isinstance(view, BoardView) and view.method == "findCirclesGrid"
     dist, idx = _match(view.image_px, truth)
     assert len(set(idx.tolist())) == 35
-    assert np.sqrt(np.mean(dist**2)) < 0.03  # ellipse-fit centres, not blob centroids
+    assert np.sqrt(np.mean(dist**2)) < 0.03 / exposure  # ellipse-fit centres, not centroids
+    # Each dot's measured size travels with it (the calibration's eccentricity correction).
+    assert view.semi_major_px is not None and len(view.semi_major_px) == 35
+    assert np.all(view.semi_major_px > 0.6 * view.semi_major_px.max())  # tilted plate
     assert sorted(map(tuple, view.board_ij.tolist())) == [
         (i, j) for i in range(7) for j in range(5)
     ]
