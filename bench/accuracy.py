@@ -127,15 +127,16 @@ def noisy(t: Truth, seed: int) -> pd.DataFrame:
     return obs
 
 
-def calibration(rig: Rig, seed: int | None) -> Rig:
-    """The rig a plate campaign gives (None: the true rig, "calibrated exactly").
+def calibration(rig: Rig, seed: int | None) -> tuple[Rig, np.ndarray | None]:
+    """The rig a plate campaign gives and its (24, 24) covariance (None: the true rig,
+    "calibrated exactly", no covariance).
 
     Observation level, like the rest of this bench: the calibrate stage's plate presentations
     (`plate_views`, 16 views of the 13 x 9 dot plate at 2.2-3.2 m), the dot centres projected with
     the true cameras plus `CAL_NOISE_PX` noise, then `calibrate_rig_from_views` as the stage runs
     it (OpenCV mono + stereo, k3 estimated)."""
     if seed is None:
-        return rig
+        return rig, None
     from ivmp_core.calibration.binocular import calibrate_rig_from_views
     from ivmp_core.calibration.board import BoardView
     from ivmp_core.geometry.camera_model import project
@@ -172,12 +173,13 @@ def calibration(rig: Rig, seed: int | None) -> Rig:
                 "dist": tuple(float(v) for v in c.dist),
             }
         )
-    return Rig(
+    out = Rig(
         main=cams["main"],
         assistant=cams["assistant"],
         R=tuple(tuple(float(v) for v in r) for r in cal.rotation),  # type: ignore[arg-type]
         t_mm=tuple(float(v) for v in cal.t_mm),  # type: ignore[arg-type]
     )
+    return out, cal.covariance
 
 
 def calibration_errors(true: Rig, cal: Rig) -> str:
@@ -259,13 +261,18 @@ def score(
 
 
 def chain(
-    t: Truth, obs: pd.DataFrame, rig: Rig, params: AdjustParams, bias: bool = True
+    t: Truth,
+    obs: pd.DataFrame,
+    rig: Rig,
+    params: AdjustParams,
+    bias: bool = True,
+    rig_cov: np.ndarray | None = None,
 ) -> tuple[Score, object]:
     """reconstruct + adjust, scored; ``bias``: also the flatness stage's bias correction
     (Monte Carlo from the covariance, ~10 s: only for the first runs of a case)."""
     t0 = time.perf_counter()
     rec = reconstruct(obs, t.images, rig, ReconstructParams())
-    r = adjust(obs, t.images, rig, rec.poses, rec.tracks, rec.points, t.bars, params)
+    r = adjust(obs, t.images, rig, rec.poses, rec.tracks, rec.points, t.bars, params, rig_cov)
     sec = time.perf_counter() - t0
     ok = bool(r.scale_bars["passed"].all())
     cov = r.covariance_mm2 if bias else None
@@ -386,12 +393,17 @@ HEADER = (
 
 
 def monte_carlo(
-    t: Truth, runs: int, rig: Rig, params: AdjustParams, seed0: int = 0
+    t: Truth,
+    runs: int,
+    rig: Rig,
+    params: AdjustParams,
+    seed0: int = 0,
+    rig_cov: np.ndarray | None = None,
 ) -> tuple[list[Score], list[Score]]:
     out, ind = [], []
     for k in range(runs):
         obs = noisy(t, seed0 + k)
-        s, (rec, _) = chain(t, obs, rig, params, bias=k < 5)
+        s, (rec, _) = chain(t, obs, rig, params, k < 5, rig_cov)
         out.append(s)
         if params == AdjustParams() and k < 5:
             ind.append(independent_ba(t, obs, rig, rec))
@@ -488,7 +500,7 @@ def default_scene(runs: int, few: int) -> None:
     base, ind = monte_carlo(t, runs, t.rig, AdjustParams())
     print(_row("rig, calibrated exactly (truth rig)", _pool(base)))
     print(_row("independent poses, calibrated, bar scale", _pool(ind)))
-    cal = calibration(t.rig, 0)
+    cal, cal_cov = calibration(t.rig, 0)
     variants = (
         ("rig, plate calibration (obs. level)", AdjustParams()),
         (
@@ -504,7 +516,7 @@ def default_scene(runs: int, few: int) -> None:
         ),
     )
     for name, prm in variants:
-        print(_row(name, _pool(monte_carlo(t, few, cal, prm, 100)[0])))
+        print(_row(name, _pool(monte_carlo(t, few, cal, prm, 100, cal_cov)[0])))
     print(f"\nPlate calibration used above: {calibration_errors(t.rig, cal)}")
     zone_bias = [
         evaluate_flatness(
@@ -527,10 +539,10 @@ def five_seeds(n: int) -> None:
     seeds: dict[str, list[Score]] = {"calibrated": [], "self-calibrated k1..k3, p1 p2": []}
     for seed in range(n):
         ts = simulate(SceneParams(), seed + 1, pose_errors=True)
-        rig_s, obs_s = calibration(ts.rig, seed + 1), noisy(ts, 200 + seed)
+        (rig_s, cov_s), obs_s = calibration(ts.rig, seed + 1), noisy(ts, 200 + seed)
         print(f"  seed {seed + 1}: {calibration_errors(ts.rig, rig_s)}", file=sys.stderr)
         for name, prm in zip(seeds, (AdjustParams(), DISTORTION), strict=True):
-            seeds[name].append(chain(ts, obs_s, rig_s, prm)[0])
+            seeds[name].append(chain(ts, obs_s, rig_s, prm, rig_cov=cov_s)[0])
     for name, got in seeds.items():
         print(_row(f"seeds, plate calibration, {name}", _pool(got)))
     for name, got in seeds.items():
@@ -548,8 +560,8 @@ def second_scene(runs: int) -> None:
     t2 = simulate(SECOND, 3, pose_errors=True)
     got = monte_carlo(t2, runs, t2.rig, AdjustParams(), 300)[0]
     print(_row("second scene, rig calibrated exactly", _pool(got)))
-    cal = calibration(t2.rig, 3)
-    got = monte_carlo(t2, 3, cal, DISTORTION, 400)[0]
+    cal, cal_cov = calibration(t2.rig, 3)
+    got = monte_carlo(t2, 3, cal, DISTORTION, 400, cal_cov)[0]
     print(_row("second scene, plate cal. + self-cal. k1..k3, p1 p2", _pool(got)))
 
 

@@ -25,7 +25,7 @@ from prefect import task
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
-from tasks.calibrate import read_rig
+from tasks.calibrate import read_rig, read_rig_covariance
 from tasks.covariance_table import covariance_to_table
 from tasks.reconstruct import stage_inputs
 from tasks.schemas import (
@@ -72,6 +72,7 @@ def _compute(
 ) -> None:
     observations, images = stage_inputs(store, inputs)
     rig = read_rig(inputs["calibrate"].dir)
+    rig_covariance = read_rig_covariance(inputs["calibrate"].dir)
     recon = inputs["reconstruct"]
     result = adjust(
         observations,
@@ -82,6 +83,7 @@ def _compute(
         store.read_table(recon, RECON_POINTS),
         params.scale_bars,
         params.adjust,
+        rig_covariance,
     )
     points = result.points3d.assign(panel=None)
     writer.write_table(POINTS3D, points[POINTS3D.column_names])

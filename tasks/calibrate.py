@@ -33,6 +33,7 @@ from ivmp_core.calibration.binocular import (
     calibrate_rig_from_views,
 )
 from ivmp_core.calibration.board import BoardNotFound, BoardView, detect_board
+from ivmp_core.calibration.rig_quality import COVARIANCE_PARAMETERS
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
 from ivmp_core.simulation.calibration_views import (
@@ -139,6 +140,17 @@ def rig_from_calibration(obj: Any, where: str) -> Rig:
         raise InputError(
             f"{where}: assistant_from_main needs R (3 x 3 rotation) and t_mm (3 values)"
         ) from None
+
+
+def read_rig_covariance(stage_dir: str | Path) -> np.ndarray | None:
+    """The calibration's (24, 24) covariance (`rig_quality.COVARIANCE_PARAMETERS`) from a
+    calibrate stage directory, or None when the calibration has none (an older file)."""
+    obj = json.loads((Path(stage_dir) / RIG_FILE).read_text())
+    cov = obj.get("covariance")
+    if not isinstance(cov, dict) or list(cov.get("parameters", [])) != list(COVARIANCE_PARAMETERS):
+        return None
+    matrix = np.asarray(cov.get("matrix"), dtype=np.float64)
+    return matrix if matrix.shape == (24, 24) and np.all(np.isfinite(matrix)) else None
 
 
 def read_rig(stage_dir: str | Path) -> Rig:

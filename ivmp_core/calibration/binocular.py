@@ -49,6 +49,7 @@ from pydantic import Field
 from ivmp_core.calibration.board import Board, BoardNotFound, BoardView, detect_board
 from ivmp_core.calibration.eccentricity import debias_views
 from ivmp_core.calibration.rig_quality import (
+    COVARIANCE_PARAMETERS,
     angle_deg,
     epipolar_rms_px,
     medoid_pose,
@@ -161,6 +162,7 @@ class RigCalibration:
     refinement: str
     rejected: tuple[tuple[str, str], ...] = field(default=())
     eccentricity: dict[str, Any] = field(default_factory=dict)
+    covariance: np.ndarray | None = None  # (24, 24), `rig_quality.COVARIANCE_PARAMETERS`
 
     @property
     def baseline_mm(self) -> float:
@@ -196,6 +198,12 @@ class RigCalibration:
             },
             "pairs_rejected": [{"pair": p, "reason": r} for p, r in self.rejected],
             "eccentricity_correction": self.eccentricity,
+            "covariance": None
+            if self.covariance is None
+            else {
+                "parameters": list(COVARIANCE_PARAMETERS),
+                "matrix": self.covariance.tolist(),
+            },
             "pixel_convention": PIXEL_CONVENTION,
             "distortion_model": "OpenCV k1, k2, p1, p2, k3",
         }
@@ -416,6 +424,7 @@ def _calibrate_once(
         board=board,
         refinement=refinement,
         rejected=tuple((names[k], rejected[k]) for k in sorted(rejected)),
+        covariance=std.covariance,
     )
 
 

@@ -20,6 +20,19 @@ import cv2
 import numpy as np
 
 _N_INTRINSICS = 9  # fx, fy, cx, cy, k1, k2, p1, p2, k3
+_INTRINSICS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+# Order of `RigStd.covariance`: each camera's intrinsics, then assistant_from_main's rotation
+# vector (rad) and t (mm), as OpenCV's stereoCalibrate parametrises them.
+COVARIANCE_PARAMETERS = (
+    *(f"main.{n}" for n in _INTRINSICS),
+    *(f"assistant.{n}" for n in _INTRINSICS),
+    "rotation_vector_x_rad",
+    "rotation_vector_y_rad",
+    "rotation_vector_z_rad",
+    "t_x_mm",
+    "t_y_mm",
+    "t_z_mm",
+)
 
 
 @dataclass(frozen=True)
@@ -29,6 +42,8 @@ class RigStd:
     main, assistant: (9,) fx, fy, cx, cy (px), k1, k2, p1, p2, k3 (0 where held fixed).
     rotation_vector_rad: (3,) of assistant_from_main's rotation vector; t_mm: (3,).
     sigma_px: a-posteriori residual standard deviation (per coordinate), px.
+    covariance: (24, 24) joint covariance of `COVARIANCE_PARAMETERS` (zero row and column
+        for a parameter held fixed): what the adjustment needs to propagate the calibration.
     """
 
     main: np.ndarray
@@ -36,6 +51,7 @@ class RigStd:
     rotation_vector_rad: np.ndarray
     t_mm: np.ndarray
     sigma_px: float
+    covariance: np.ndarray
 
 
 def rig_std(
@@ -118,12 +134,17 @@ def rig_std(
         out[keep] = std[cam * ni : (cam + 1) * ni]
         return out
 
+    rows = np.r_[np.flatnonzero(keep), _N_INTRINSICS + np.flatnonzero(keep), 18 + np.arange(6)]
+    joint = np.zeros((len(COVARIANCE_PARAMETERS),) * 2)
+    joint[np.ix_(rows, rows)] = cov[: 2 * ni + 6, : 2 * ni + 6]
+
     return RigStd(
         main=intrinsics(0),
         assistant=intrinsics(1),
         rotation_vector_rad=std[2 * ni : 2 * ni + 3],
         t_mm=std[2 * ni + 3 : 2 * ni + 6],
         sigma_px=float(np.sqrt(s2)),
+        covariance=0.5 * (joint + joint.T),
     )
 
 

@@ -93,6 +93,8 @@ class AdjustParams(Params):
     """Correct the image points for perspective eccentricity (`eccentricity`) and step the
     weighted adjustment again, this many times; 0 = adjust the ellipse centres as measured."""
     eccentricity_neighbours: int = Field(default=8, ge=3, le=100)
+    propagate_calibration: bool = True
+    """Add the calibration's covariance (when it has one) to the points' covariance."""
     # QA gates
     sigma0_min: float = Field(default=0.5, gt=0.0, le=100.0, allow_inf_nan=False)
     sigma0_max: float = Field(default=2.0, gt=0.0, le=100.0, allow_inf_nan=False)
@@ -259,6 +261,7 @@ def adjust(
     points: pd.DataFrame,
     bars: Sequence[ScaleBarSpec],
     params: AdjustParams,
+    rig_covariance: np.ndarray | None = None,
 ) -> AdjustResult:
     """Adjust the reconstruction; see the module docstring and `AdjustResult`.
 
@@ -269,6 +272,8 @@ def adjust(
         rig: the calibration (never the simulator's truth).
         poses, tracks, points: RECON's tables (`reconstruction.InitialReconstruction`).
         bars: scale-bar certificates; their end targets are excluded from points3d.
+        rig_covariance: (24, 24) covariance of the calibration (`rig_quality`'s order), added
+            to the points' covariance (`covariance`); None: the calibration counts as exact.
     """
     t0 = time.perf_counter()
     check_bar_specs(bars)
@@ -356,10 +361,11 @@ def adjust(
     apply_network(model, net, targets, stations)
 
     cov_panel = np.full((3 * len(panel),) * 2, np.nan)
-    sigma0 = float("nan")
+    sigma0, calibration_share = float("nan"), float("nan")
     if params.compute_covariance:
-        cov = network_covariance(net, used, panel, params.refine_sensor_from_rig)
-        sigma0 = cov.sigma0
+        cal_cov = rig_covariance if params.propagate_calibration else None
+        cov = network_covariance(net, used, panel, params.refine_sensor_from_rig, cal_cov)
+        sigma0, calibration_share = cov.sigma0, cov.calibration_share
         rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
         bar_rows = [
             (
@@ -437,6 +443,14 @@ def adjust(
         "rig_used": "self-calibrated" if free else "calibrated",
         "refine_sensor_from_rig": params.refine_sensor_from_rig,
         "eccentricity": _eccentricity_summary(ecc, params.eccentricity_passes),
+        "calibration_uncertainty": (
+            "propagated"
+            if rig_covariance is not None and params.propagate_calibration
+            else "not propagated (the calibration carries no covariance)"
+            if rig_covariance is None
+            else "not propagated (adjust.propagate_calibration = false)"
+        ),
+        "calibration_share_of_variance": calibration_share,
         "seconds": seconds,
     }
     qa = qa_table(params, summary, net, residuals, bars_df, points3d, poses, points, rig, final_rig)

@@ -15,18 +15,24 @@ the points after a least-squares rigid alignment of the datum points to the trut
 the accuracy bench measures errors. ``C`` has 6 columns (translation, rotation) with a calibrated
 rig, whose baseline fixes scale; 7 (plus scale) when the rig's relative pose is refined, where
 scale comes from the bars and `add_bar_scale_uncertainty` adds its variance. Everything is
-multiplied by ``sigma0^2`` (a-posteriori). Calibrated intrinsics and baseline are treated as
-exact: their errors are systematic and not in this covariance.
+multiplied by ``sigma0^2`` (a-posteriori).
+
+The calibrated intrinsics and rig offset are held in the adjustment, but they are estimates
+with their own covariance ``C`` (the calibration's, `rig_quality.COVARIANCE_PARAMETERS`). Given
+it, their effect is added as *consider* parameters: the estimate's sensitivity to them is
+``S = -N_xx^- N_xc`` (same inner-constrained inverse, so the same datum) and the points'
+covariance becomes ``sigma0^2 N_xx^- + S C S^T``. Without it they are treated as exact.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ivmp_core.errors import InputError
-from ivmp_core.photogrammetry.network import Network, jacobian
+from ivmp_core.photogrammetry.network import INTRINSIC_NAMES, Network, jacobian
 
 
 @dataclass(frozen=True)
@@ -34,12 +40,100 @@ class NetworkCovariance:
     """``points_mm2`` (3P, 3P) float64 covariance of every point of the network (x, y, z per
     point, network order), datum as in the module docstring, scaled by ``sigma0**2``;
     ``sigma0`` a posteriori (unitless, 1 = the stated sigma_px); ``redundancy`` = residuals minus
-    unknowns plus datum defect; ``datum_defect`` 6 or 7."""
+    unknowns plus datum defect; ``datum_defect`` 6 or 7; ``calibration_share``: fraction of
+    the points' total variance that comes from the calibration (0 without its covariance)."""
 
     points_mm2: np.ndarray
     sigma0: float
     redundancy: int
     datum_defect: int
+    calibration_share: float = 0.0
+
+
+def network_calibration_covariance(
+    calibration_cov: np.ndarray, assistant_from_main: np.ndarray
+) -> np.ndarray:
+    """The calibration's (24, 24) covariance in the network's parameters.
+
+    Intrinsics are the same numbers in both (OpenCV's pixel convention is ours); the rig
+    offset goes from OpenCV's (rotation vector r, t) to the network's left perturbation
+    (dtheta, dt) of ``assistant_from_main``: ``dtheta = A dr`` with A the left Jacobian of
+    the rotation at r, ``dt = d t_cv + [t]x dtheta``.
+    """
+    cov = np.asarray(calibration_cov, dtype=np.float64)
+    if cov.shape != (24, 24) or not np.all(np.isfinite(cov)):
+        raise InputError(
+            f"the calibration covariance must be a finite 24 x 24 matrix, got {cov.shape}"
+        )
+    rot = np.asarray(assistant_from_main, dtype=np.float64)[:3, :3]
+    t = np.asarray(assistant_from_main, dtype=np.float64)[:3, 3]
+    # Not cv2.Rodrigues on a near-identity difference: it returns 0 below 1e-5 rad.
+    phi = Rotation.from_matrix(rot).as_rotvec()
+    theta = float(np.linalg.norm(phi))
+    wx = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    if theta < 1e-8:
+        a = np.eye(3) + 0.5 * wx
+    else:  # the left Jacobian of SO(3): exp(r + dr) = exp(A dr) exp(r)
+        a = (
+            np.eye(3)
+            + (1.0 - np.cos(theta)) / theta**2 * wx
+            + (theta - np.sin(theta)) / theta**3 * wx @ wx
+        )
+    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    m = np.eye(24)
+    m[18:21, 18:21] = a
+    m[21:24, 18:21] = skew @ a
+    return m @ cov @ m.T
+
+
+def _column_labels(net: Network) -> list[tuple[object, ...]]:
+    labels: list[tuple[object, ...]] = [
+        ("frame", f, k) for f in range(len(net.R)) for k in range(6)
+    ]
+    if net.refine_sensor:
+        labels += [("sensor", k) for k in range(6)]
+    labels += [("intrinsic", c, n) for c, names in enumerate(net.free_intrinsics) for n in names]
+    labels += [("point", p, k) for p in range(len(net.X)) for k in range(3)]
+    return labels
+
+
+def _consider_covariance(
+    net: Network, used: np.ndarray, inverse_xx: np.ndarray, calibration_cov: np.ndarray
+) -> np.ndarray:
+    """``S C S^T`` on the points (3P, 3P) for the calibration parameters not being estimated."""
+    cal = network_calibration_covariance(calibration_cov, net.assistant_from_main)
+    var = np.diag(cal)
+    # Intrinsics the calibration determined (a held k3 has zero variance), or free here.
+    names = [
+        tuple(
+            n
+            for i, n in enumerate(INTRINSIC_NAMES)
+            if var[9 * c + i] > 0 or n in net.free_intrinsics[c]
+        )
+        for c in (0, 1)
+    ]
+    full = replace(net, free_intrinsics=(names[0], names[1]), refine_sensor=True)
+    jac, _ = jacobian(full, used)
+    labels = _column_labels(full)
+    where = {lab: i for i, lab in enumerate(labels)}
+    x_cols = np.array([where[lab] for lab in _column_labels(net)])
+    consider: list[int] = []  # rows of `cal` (network order: intrinsics main, assistant, sensor)
+    c_cols: list[int] = []
+    for c in (0, 1):
+        for n in names[c]:
+            if n not in net.free_intrinsics[c]:
+                consider.append(9 * c + INTRINSIC_NAMES.index(n))
+                c_cols.append(where[("intrinsic", c, n)])
+    if not net.refine_sensor:
+        consider += list(range(18, 24))
+        c_cols += [where[("sensor", k)] for k in range(6)]
+    if not consider:
+        return np.zeros((3 * len(net.X),) * 2)
+    n_xc = (jac[:, x_cols].T @ jac[:, c_cols]).toarray()
+    pts = slice(net.point_col0, len(x_cols))
+    sens = -inverse_xx[pts] @ n_xc  # (3P, n_consider)
+    c_mat = cal[np.ix_(consider, consider)]
+    return sens @ c_mat @ sens.T
 
 
 def datum_basis(X: np.ndarray, scale: bool) -> np.ndarray:
@@ -62,7 +156,11 @@ def datum_basis(X: np.ndarray, scale: bool) -> np.ndarray:
 
 
 def network_covariance(
-    net: Network, used: np.ndarray, datum_points: np.ndarray, scale_free: bool
+    net: Network,
+    used: np.ndarray,
+    datum_points: np.ndarray,
+    scale_free: bool,
+    calibration_cov: np.ndarray | None = None,
 ) -> NetworkCovariance:
     """Covariance of all points of ``net`` from the observations ``used`` (indices).
 
@@ -71,6 +169,8 @@ def network_covariance(
         used: observation indices that took part in the adjustment (not rejected).
         datum_points: point indices whose coordinates carry the inner constraints (the panel).
         scale_free: True when the rig's relative pose was refined (datum defect 7).
+        calibration_cov: (24, 24) covariance of the calibration (`rig_quality`'s order), or
+            None to treat the calibration as exact.
     """
     jac, res = jacobian(net, used)
     n_mat = (jac.T @ jac).toarray()
@@ -105,11 +205,16 @@ def network_covariance(
             "the network is not determined beyond its datum: disconnected images, "
             "or a point or frame with too few observations"
         )
-    q_scaled = inverse[:m, :m]
+    inverse_xx = inverse[:m, :m] * d[:, None] * d[None, :]
     pc = slice(net.point_col0, m)
-    q_pts = q_scaled[pc, pc] * d[pc][:, None] * d[pc][None, :]
+    q_pts = inverse_xx[pc, pc] * sigma0**2
+    share = 0.0
+    if calibration_cov is not None:
+        extra = _consider_covariance(net, used, inverse_xx, calibration_cov)
+        share = float(np.trace(extra) / max(np.trace(extra) + np.trace(q_pts), 1e-300))
+        q_pts = q_pts + extra
     q_pts = 0.5 * (q_pts + q_pts.T)
-    return NetworkCovariance(q_pts * sigma0**2, sigma0, int(redundancy), defect)
+    return NetworkCovariance(q_pts, sigma0, int(redundancy), defect, share)
 
 
 def add_bar_scale_uncertainty(

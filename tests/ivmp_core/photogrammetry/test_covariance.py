@@ -123,3 +123,76 @@ def test_sigmas_match_monte_carlo_errors(case: Case) -> None:
     sigma = np.sqrt((first.points3d[["sx_mm", "sy_mm", "sz_mm"]] ** 2).mean().to_numpy())
     ratio = sigma / rmse
     assert np.all((ratio > 0.8) & (ratio < 1.25)), (sigma, rmse)
+
+
+# The calibration's uncertainty (consider parameters): a covariance in OpenCV's parameters.
+_CAL_STD = np.r_[
+    np.tile([0.03, 0.03, 0.04, 0.03, 2e-5, 8e-5, 2e-6, 2e-6, 1e-4], 2), [5e-6] * 3, [5e-3] * 3
+]
+
+
+def _calibration_error(net: Network, e: np.ndarray) -> Network:
+    """``net`` with the calibration moved by ``e`` (OpenCV order: intrinsics, rvec, t)."""
+    from scipy.spatial.transform import Rotation
+
+    n2 = copy.deepcopy(net)
+    n2.intrinsics = n2.intrinsics + e[:18].reshape(2, 9)
+    s = n2.assistant_from_main.copy()
+    rvec = Rotation.from_matrix(s[:3, :3]).as_rotvec()
+    s[:3, :3] = Rotation.from_rotvec(rvec + e[18:21]).as_matrix()
+    s[:3, 3] = s[:3, 3] + e[21:24]
+    n2.assistant_from_main = s
+    return n2
+
+
+def test_calibration_covariance_maps_opencv_parameters_exactly() -> None:
+    """A rank-one covariance e e^T maps to d d^T with d the exact network perturbation of the
+    same calibration change, also for a rotation change below cv2.Rodrigues' 1e-5 rad floor."""
+    from scipy.spatial.transform import Rotation
+
+    from ivmp_core.photogrammetry.covariance import network_calibration_covariance
+
+    s = np.eye(4)
+    s[:3, :3] = Rotation.from_rotvec([0.02, 0.28, -0.01]).as_matrix()
+    s[:3, 3] = [-990.0, 3.0, 139.0]
+    e = np.zeros(24)
+    e[[0, 11, 18, 19, 20, 21, 23]] = [0.03, -0.02, 2e-6, -3e-6, 1e-6, 0.004, -0.006]
+    rvec = Rotation.from_matrix(s[:3, :3]).as_rotvec()
+    moved = Rotation.from_rotvec(rvec + e[18:21]).as_matrix()
+    dtheta = Rotation.from_matrix(moved @ s[:3, :3].T).as_rotvec()
+    dt = (s[:3, 3] + e[21:24]) - Rotation.from_rotvec(dtheta).as_matrix() @ s[:3, 3]
+    want = np.r_[e[:18], dtheta, dt]
+    got = network_calibration_covariance(np.outer(e, e), s)
+    assert np.allclose(got, np.outer(want, want), rtol=1e-5, atol=1e-18)
+
+
+def test_calibration_uncertainty_is_added_and_matches_monte_carlo(case: Case) -> None:
+    """The consider term ``S C S^T`` against re-adjustments under calibration errors drawn
+    from C: per-axis RMS within 0.75-1.33 of the predicted sigma (25 draws)."""
+    from ivmp_core.photogrammetry.network import weighted_refinement
+
+    net = _network(case)
+    used = np.arange(len(net.uv))
+    weighted_refinement(net, used, 0, 10)
+    bar_ends = {t for b in case.bars for t in (b.target_id_a, b.target_id_b)}
+    targets = sorted(set(case.tracks["target_id"]))
+    panel = np.array([i for i, t in enumerate(targets) if t not in bar_ends])
+    cal = np.diag(_CAL_STD**2)
+    plain = network_covariance(net, used, panel, scale_free=False)
+    full = network_covariance(net, used, panel, scale_free=False, calibration_cov=cal)
+    rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
+    extra = (full.points_mm2 - plain.points_mm2)[np.ix_(rows, rows)]
+    assert np.linalg.eigvalsh(extra).min() > -1e-12 * np.trace(extra)
+    # Independent errors (no correlations, unlike a real calibration) dominate the budget.
+    assert 0.5 < full.calibration_share < 1.0 and plain.calibration_share == 0.0
+    predicted = np.sqrt(np.diag(extra).reshape(-1, 3).mean(axis=0))
+    basis, _ = np.linalg.qr(datum_basis(net.X[panel], scale=False))
+    rng = np.random.default_rng(8)
+    moves = []
+    for _ in range(25):
+        moved = _calibration_error(net, rng.normal(0.0, _CAL_STD))
+        weighted_refinement(moved, used, 0, 10)
+        d = (moved.X - net.X)[panel].reshape(-1)
+        moves.append((d - basis @ (basis.T @ d)).reshape(-1, 3))
+    actual = np.sqrt((np.array(moves) ** 2).mean(axis=(0, 1)))
+    assert np.all((actual / predicted > 0.75) & (actual / predicted < 1.33)), (actual, predicted)
