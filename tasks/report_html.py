@@ -185,6 +185,9 @@ def _photogrammetry(c: ReportContent, figures: dict[str, bytes], max_rows: int) 
     if "residuals" in c.adjust:
         if c.adjust_summary:
             keep = {k: v for k, v in c.adjust_summary.items() if not isinstance(v, dict | list)}
+            ecc = c.adjust_summary.get("eccentricity")
+            if isinstance(ecc, dict):  # what the perspective eccentricity correction did
+                keep.update({f"eccentricity {k}": v for k, v in ecc.items()})
             out.append(
                 "<details><summary>adjustment summary: sigma0 "
                 f"{_fmt(keep.get('sigma0'), 4)}, {_fmt(keep.get('n_observations'))} observations,"
