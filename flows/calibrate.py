@@ -89,6 +89,16 @@ def _print_table(r: dict[str, Any]) -> None:
         f"pairs                {r['pairs_used']} used, {len(r['pairs_rejected'])} rejected; "
         f"refinement {r['refinement']}"
     )
+    ecc = r.get("eccentricity_correction") or {}
+    if ecc.get("applied"):
+        m = ecc["main"]
+        print(
+            f"eccentricity         corrected ({ecc['passes']} passes): dot diameter "
+            f"{m['dot_diameter_mm']:.2f} mm measured, bias median {m['bias_px_median']:.3f} px, "
+            f"max {m['bias_px_max']:.3f} px (main)"
+        )
+    else:
+        print(f"eccentricity         not corrected: {ecc.get('reason', 'unknown')}")
     for cam in ("main", "assistant"):
         c, s = r[cam], r[cam]["std"]
         print(
