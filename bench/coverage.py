@@ -95,6 +95,7 @@ class Row:
     baseline_pct: float
     ours_width_mm: float
     alt_pct: float
+    bias_rsd: float
     seconds: float
 
 
@@ -146,9 +147,9 @@ class AdjustedMeasurement:
         return measured, r.covariance_mm2, float(minimum_zone(true).flatness_mm)
 
 
-# Alternative rule scored beside ours: u_bias = bias / ALT_U_BIAS (ours: sqrt(3), rectangular
-# over [0, 2 bias]; the alternative 2 sqrt(3): rectangular over [bias / 2, 3 bias / 2]).
-ALT_U_BIAS = 2.0 * np.sqrt(3.0)
+# Alternative rule scored beside ours: u_bias = bias / ALT_U_BIAS (ours: 0.4 bias, the bias
+# estimate's measured relative spread; the alternative sqrt(3): rectangular over [0, 2 bias]).
+ALT_U_BIAS = float(np.sqrt(3.0))
 
 
 def _covered_with(unc: FigureUncertainty, f_true: float, divisor: float) -> bool:
@@ -192,6 +193,7 @@ def run_regime(
         baseline_pct=100.0 * float(np.mean(base)),
         ours_width_mm=float(np.mean(width)),
         alt_pct=100.0 * float(np.mean(alt)),
+        bias_rsd=float(np.std(bias, ddof=1) / max(np.mean(bias), 1e-300)),
         seconds=time.perf_counter() - t0,
     )
 
@@ -216,7 +218,8 @@ def main() -> None:
     )
     head = (
         f"{'regime':<32} {'F_true':>8} {'bias':>8} {'bias_est':>8} {'sd':>8} {'u':>8}"
-        f" {'ours %':>7} {'GUM-S1 %':>8} {'ours/base':>9} {'width':>8} {'alt %':>6} {'s':>6}"
+        f" {'ours %':>7} {'GUM-S1 %':>8} {'ours/base':>9} {'width':>8} {'alt %':>6}"
+        f" {'est rsd':>7} {'s':>6}"
     )
     print(head)
     print("-" * len(head), flush=True)
@@ -228,14 +231,16 @@ def main() -> None:
         print(
             f"{r.regime:<32} {r.true_mm:8.4f} {r.actual_bias_mm:+8.4f} {r.estimated_bias_mm:+8.4f}"
             f" {r.actual_sd_mm:8.4f} {r.mean_u_mm:8.4f} {r.ours_pct:7.1f} {r.baseline_pct:8.1f}"
-            f" {ratio:9.2f} {r.ours_width_mm:8.4f} {r.alt_pct:6.1f} {r.seconds:6.0f}",
+            f" {ratio:9.2f} {r.ours_width_mm:8.4f} {r.alt_pct:6.1f} {r.bias_rsd:7.2f}"
+            f" {r.seconds:6.0f}",
             flush=True,
         )
     print(
         "bias = mean(F_measured) - F_true (actual); bias_est = mean of the Monte Carlo estimate;"
         " sd = spread of F_measured; u = mean reported standard uncertainty; ours = bias-"
         "corrected interval, GUM-S1 = plain interval of the draws (baseline); alt = ours with"
-        " u_bias = bias / (2 sqrt 3); mm"
+        " u_bias = bias / sqrt 3 (rectangular over [0, 2 bias]); est rsd = relative spread of"
+        " the bias estimate over the repetitions (ours takes u_bias = 0.4 bias); mm"
     )
 
 

@@ -18,8 +18,10 @@ see noise variance 2 sigma^2 against the measurement's sigma^2, so b_mc = (sqrt(
 where the extremes are well separated b_mc and bias are both ~0. (Using b_mc itself, the
 plain bootstrap correction, leaves ~60 % of the bias in: bench/coverage.py.) The corrected
 estimate is F - bias. The bias estimate varies from one measurement to the next by about 40 %
-of itself (it depends on which points happen to compete), so the correction carries a standard
-uncertainty u_bias = bias / sqrt(3) (rectangular over [0, 2 bias]). The standard uncertainty
+of itself (it depends on which points happen to compete; bench/coverage.py prints the measured
+relative spread), so the correction carries a standard uncertainty u_bias = 0.4 bias
+(`U_BIAS_FRACTION`). (A rectangular [0, 2 bias], bias / sqrt(3), over-covered: 99-100 % in
+three of six regimes of the coverage bench.) The standard uncertainty
 `u_mm` combines the spread of the draws `u_mc_mm` with u_bias; the 95 % interval is the
 reflected (basic bootstrap) interval about the corrected estimate, each side widened in
 quadrature by 1.96 u_bias. GUM S1's plain probabilistically symmetric interval [q2.5, q97.5]
@@ -56,6 +58,8 @@ _BLOCK = 256
 _METHODS: tuple[Method, Method] = ("exact", "lsq")
 # bias / b_mc when the bias grows like the noise's standard deviation (module docstring).
 BIAS_SCALE = 1.0 / (np.sqrt(2.0) - 1.0)
+# u_bias / bias: the measured relative spread of the bias estimate (module docstring).
+U_BIAS_FRACTION = 0.4
 
 
 class UncertaintyParams(Params):
@@ -85,7 +89,7 @@ class FigureUncertainty:
         value_mm: the figure of the measured points, mm.
         u_mm: standard uncertainty of the corrected estimate: u_mc_mm and u_bias_mm combined, mm.
         u_mc_mm: standard deviation of the draws (GUM S1's standard uncertainty), mm.
-        u_bias_mm: standard uncertainty of the bias correction, bias_mm / sqrt(3), mm.
+        u_bias_mm: standard uncertainty of the bias correction, U_BIAS_FRACTION x bias_mm, mm.
         mc_mean_mm: mean of the draws, mm.
         mc_bias_mm: mc_mean_mm - value_mm, mm.
         bias_mm: estimated noise bias of value_mm: max(0, mc_bias_mm) / (sqrt(2) - 1), mm.
@@ -203,7 +207,7 @@ def _summarise(scope: str, method: Method, value: float, draws: FloatArray) -> F
     mean = float(draws.mean())
     mc_bias = mean - value
     bias = max(0.0, mc_bias) * BIAS_SCALE
-    u_bias = bias / np.sqrt(3.0)
+    u_bias = U_BIAS_FRACTION * bias
     u_mc = float(draws.std(ddof=1))
     corrected = value - bias
     below = float(np.hypot(hi - mean, 1.96 * u_bias))
