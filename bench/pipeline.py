@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
+from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -72,7 +73,6 @@ def _plain_pool(acquire_dir: Path, params: Any) -> tuple[float, pd.DataFrame]:
 
 
 def _calibration_errors(rig_json: Path, truth: Any) -> list[tuple[str, float, float]]:
-    import cv2
 
     cal = json.loads(rig_json.read_text())
     rows = []
@@ -88,8 +88,10 @@ def _calibration_errors(rig_json: Path, truth: Any) -> list[tuple[str, float, fl
         rows.append((f"t{axis} mm", float(dt[k]), x["t_mm_std"][k]))
     base = float(np.linalg.norm(x["t_mm"]) - np.linalg.norm(truth.t_mm))
     rows.append(("baseline mm", base, cal["baseline_mm_std"]))
-    dr = cv2.Rodrigues(np.asarray(x["R"]) @ np.asarray(truth.R).T)[0].ravel()
-    rows.append(("rotation deg", float(np.degrees(np.linalg.norm(dr))), float("nan")))
+    # Not cv2.Rodrigues: it returns 0 for rotations below 1e-5 rad (2 arcsec), i.e. here.
+    dr = Rotation.from_matrix(np.asarray(x["R"]) @ np.asarray(truth.R).T).as_rotvec()
+    sigma = float(np.linalg.norm(x["rotation_vector_std_deg"]))
+    rows.append(("rotation deg", float(np.degrees(np.linalg.norm(dr))), sigma))
     return rows
 
 

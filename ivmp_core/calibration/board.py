@@ -217,9 +217,11 @@ def _plain_circle_grid(
         if scale == 1.0
         else cv2.resize(g8, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     )
-    # The blob detector thresholds at fixed grey levels (50-220): stretch a dim (under-exposed
-    # or 8-bit-but-dark) plate to the full range first, or its dots fall below them.
-    small = cv2.normalize(small, None, 0, 255, cv2.NORM_MINMAX)
+    # The blob detector thresholds at fixed grey levels (50-220): stretch a dim (under-exposed)
+    # plate to the full range first, on a square-root scale so that dots a tilted plate returns
+    # at a quarter of the brightest one's level still reach half of it, or they fall below.
+    root = np.sqrt(small.astype(np.float32))
+    small = cv2.normalize(root, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     d_small = diameter * scale
     p = cv2.SimpleBlobDetector.Params()
     p.filterByColor = True

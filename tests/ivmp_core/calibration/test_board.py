@@ -176,11 +176,20 @@ def test_marker_plate_cut_by_the_frame_keeps_the_same_indices() -> None:
     assert np.array_equal(view.board_ij, np.column_stack([ab[idx, 0] - 2, 5 - ab[idx, 1]]))
 
 
-@pytest.mark.parametrize("exposure", [1.0, 0.2])
-def test_plain_circle_grid_goes_through_find_circles_grid(exposure: float) -> None:
+@pytest.mark.parametrize(
+    ("exposure", "falloff"), [(1.0, 1.0), (0.2, 1.0), (1.0, 0.15)], ids=["plain", "dim", "falloff"]
+)
+def test_plain_circle_grid_goes_through_find_circles_grid(exposure: float, falloff: float) -> None:
     """Also under-exposed (the plate's light level at 20 %: below the blob detector's fixed
-    grey-level thresholds unless the search copy is stretched)."""
+    grey-level thresholds unless the search copy is stretched), and as retro-reflective dots
+    on a tilted plate come: light dots whose return falls to ``falloff`` of the brightest's
+    across the plate."""
     image, truth, _ = dot_plate_image(size=(800, 600), grid=(7, 5), donuts=False, fill=0.7)
+    if falloff < 1.0:  # light dots on a dark plate, dimmer to the left
+        u = np.arange(image.shape[1], dtype=np.float32)
+        across = np.clip((u - truth[:, 0].min()) / np.ptp(truth[:, 0]), 0.0, 1.0)
+        ramp = (falloff + (1.0 - falloff) * across)[None, :]
+        image = ((255.0 - image.astype(np.float32)) * ramp).round().astype(image.dtype)
     image = (image.astype(np.float32) * exposure).round().astype(image.dtype)
     view = detect_board(image, Board(kind="circles", cols=7, rows=5, spacing_mm=10))
     assert isinstance(view, BoardView) and view.method == "findCirclesGrid"
