@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ivmp_core.photogrammetry.network import Network
+from ivmp_core.photogrammetry.network import Network, camera_points
 from ivmp_core.targets.centre_bias import centre_bias_px, ellipse_axes_px
 
 
@@ -80,10 +80,8 @@ def network_eccentricity(
         neighbours, max_plane_rms_fraction: the local-plane normal (module docstring).
     """
     normal, planar = local_normals(net.X, neighbours, max_plane_rms_fraction)
-    pr = np.einsum("nij,nj->ni", net.R[net.frame], net.X[net.point]) + net.t[net.frame]
-    sensor = np.stack([np.eye(4), net.assistant_from_main])[net.camera]
-    pc = np.einsum("nij,nj->ni", sensor[:, :3, :3], pr) + sensor[:, :3, 3]
-    rot = np.einsum("nij,njk->nik", sensor[:, :3, :3], net.R[net.frame])
+    _, pc, sensor_r = camera_points(net)
+    rot = np.einsum("nij,njk->nik", sensor_r, net.R[net.frame])
     nc = np.einsum("nij,nj->ni", rot, normal[net.point])
     unit = np.zeros(len(pc))
     cams = []

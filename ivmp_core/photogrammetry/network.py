@@ -80,7 +80,7 @@ def _skew_rows(v: np.ndarray) -> np.ndarray:
     )
 
 
-def _camera_points(net: Network) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def camera_points(net: Network) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rig-frame and camera-frame coordinates (n, 3) of every observation and its sensor R."""
     pr = np.einsum("nij,nj->ni", net.R[net.frame], net.X[net.point]) + net.t[net.frame]
     sensor = np.stack([np.eye(4), net.assistant_from_main])[net.camera]
@@ -104,7 +104,7 @@ def _project(net: Network, pc: np.ndarray) -> tuple[np.ndarray, dict[str, np.nda
 
 def residuals_px(net: Network) -> np.ndarray:
     """(n, 2) observed minus predicted image coordinates, px (unweighted)."""
-    _, pc, _ = _camera_points(net)
+    _, pc, _ = camera_points(net)
     uv, _ = _project(net, pc)
     return net.uv - uv
 
@@ -130,7 +130,7 @@ def jacobian(net: Network, rows: np.ndarray | None = None) -> tuple[sp.csr_matri
         net.free_intrinsics,
         net.refine_sensor,
     )
-    pr, pc, rs = _camera_points(sub)
+    pr, pc, rs = camera_points(sub)
     uv, q = _project(sub, pc)
     x, y, r2, radial = q["x"], q["y"], q["r2"], q["radial"]
     k1, k2, k3, p1, p2, fx, fy = q["k1"], q["k2"], q["k3"], q["p1"], q["p2"], q["fx"], q["fy"]

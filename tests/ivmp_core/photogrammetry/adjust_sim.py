@@ -42,6 +42,7 @@ class Case:
     truth_points: pd.DataFrame  # target_id, x_mm, y_mm, z_mm, coded, kind
     truth_poses: dict[int, np.ndarray]  # rig_from_world
     bars: tuple[ScaleBarSpec, ...]
+    projected_uv: np.ndarray  # (n, 2) images of the 3D centres (truth_uv minus eccentricity)
 
 
 @lru_cache(maxsize=4)
@@ -82,6 +83,7 @@ def make_case(scene: SceneParams = SMALL, noise_px: float = 0.015) -> Case:
         truth,
         {s: invert(w) for s, w in world_from_rig.items()},
         bars,
+        sim.truth[["u_px", "v_px"]].to_numpy(),
     )
 
 
