@@ -14,6 +14,8 @@ from devices.camera import Camera, CameraConfig
 from ivmp_core.errors import InputError
 
 if TYPE_CHECKING:
+    from concurrent.futures import Executor
+
     from ivmp_core.geometry.camera_model import Rig
     from ivmp_core.simulation.imaging import RenderParams
     from ivmp_core.simulation.scene import Scene
@@ -26,18 +28,20 @@ def make_camera(
     scene: Scene | None = None,
     rig: Rig | None = None,
     render: RenderParams | None = None,
+    executor: Executor | None = None,
 ) -> Camera:
     """Build the configured backend for camera ``name`` ('main' or 'assistant' for the rig).
 
     The simulated backend needs ``scene`` and ``rig`` (and optionally ``render``); the replay
     backend reads ``replay_folder/replay_pattern`` (the pattern may contain ``{camera}``).
+    ``executor``: where the simulated backend renders (`SimulatedCamera`); the others ignore it.
     """
     if config.backend == "sim":
         if scene is None or rig is None:
             raise InputError("the simulated camera needs the scene and the rig")
         from devices.sim.camera import SimulatedCamera
 
-        return SimulatedCamera(scene, rig, name, render=render, seed=config.seed)
+        return SimulatedCamera(scene, rig, name, render=render, seed=config.seed, executor=executor)
     if config.backend == "replay":
         if config.replay_folder is None:
             raise InputError("camera.replay_folder is required for the replay backend")

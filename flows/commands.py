@@ -339,17 +339,24 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     from flows.task_runners import check_runner
 
     check_runner(args.runner, args.address)  # bad input fails before a server is started
-    config = demo_config(args)
-    from flows.server import use_server
+    from flows.server import use_server_soon
 
-    use_server(progress=not args.json)
+    # The server starts while the config is built and the pipeline imported (~5 s of a
+    # demo's ~10 s server start); a config error leaves it running for the next command.
+    server = use_server_soon(progress=not args.json)
+    config = demo_config(args)
     from flows.pipeline import stage_names
     from tasks.store import Store
 
     store = Store()
     run_id = store.new_run_id()
     redo = tuple(stage_names("inspection")) if args.refresh else ()
-    record = _flow_with_runner(args)(
+    flow = _flow_with_runner(args)
+    from tasks import compute_pool
+
+    compute_pool.warm_up()  # the workers import while the server finishes its start
+    server.wait()
+    record = flow(
         str(store.root),
         run_id,
         "inspection",

@@ -1,17 +1,21 @@
 """Pipelines as lists of steps, and the Prefect flow that runs one into a run directory.
 
-A pipeline reads as one line per stage. `execute` runs the steps in order against the store;
-a step whose reference is handed in (`reuse`, from a parent run) is not executed but recorded as
+A pipeline reads as one line per stage. `run_flow` runs the steps in order against the store
+(a step that needs nothing still to come starts early, `run_concurrently`); a step whose
+reference is handed in (`reuse`, from a parent run) is not executed but recorded as
 cached. run.json is rewritten after every stage, so an interrupted run shows how far it got.
 """
 
 from __future__ import annotations
 
+import contextvars
 import os
 import socket
 import sys
+import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future, wait
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -130,45 +134,53 @@ def run_flow(
     store.write_run(run_id, record)
     if not quiet:
         _progress(f"Prefect flow run {run_id}: {record['prefect_flow_run']['url']}")
-    refs: dict[str, StageRef] = {}
-    try:
-        steps = pipeline_steps(pipeline)
-        for i, step in enumerate(steps, 1):
-            inputs = {name: refs[name] for name in step.inputs}
-            t0 = time.perf_counter()
-            if step.name in reuse:
-                ref = reuse[step.name]
-                if store.lookup(ref.stage, ref.key) is None:
-                    raise StoreError(
-                        f"stage {step.name} ({ref.key}) of run {record.get('parent_run')} is missing or"
-                        " damaged; run `ivmp audit` on it"
-                    )
-                result = StageResult(ref, cached=True, seconds=time.perf_counter() - t0)
-            else:
-                # The run id reaches the parameters (the report names its run), not run.json.
-                params = step.params(config, {**source, "run_id": run_id})
-                state = step.task(
-                    store_root,
-                    params,
-                    inputs,
-                    refresh=step.name in refresh,
-                    return_state=True,
-                    **step.runtime(source),
+    steps = pipeline_steps(pipeline)
+    lock = threading.Lock()
+
+    def run_step(step: Step, inputs: dict[str, StageRef]) -> StageRef:
+        t0 = time.perf_counter()
+        if step.name in reuse:
+            ref = reuse[step.name]
+            if store.lookup(ref.stage, ref.key) is None:
+                raise StoreError(
+                    f"stage {step.name} ({ref.key}) of run {record.get('parent_run')} is missing or"
+                    " damaged; run `ivmp audit` on it"
                 )
-                result = state.result()
-                if state.name == "Cached":
-                    result = StageResult(result.ref, cached=True, seconds=time.perf_counter() - t0)
-            refs[step.name] = result.ref
+            result = StageResult(ref, cached=True, seconds=time.perf_counter() - t0)
+        else:
+            # The run id reaches the parameters (the report names its run), not run.json.
+            params = step.params(config, {**source, "run_id": run_id})
+            state = step.task(
+                store_root,
+                params,
+                inputs,
+                refresh=step.name in refresh,
+                return_state=True,
+                **step.runtime(source),
+            )
+            result = state.result()
+            if state.name == "Cached":
+                result = StageResult(result.ref, cached=True, seconds=time.perf_counter() - t0)
+        with lock:
             record["stages"][step.name] = {
                 "key": result.ref.key,
                 "dir": result.ref.dir,
                 "cached": result.cached,
                 "seconds": round(result.seconds, 4),
             }
+            # In pipeline order, whichever of two concurrent stages finished first.
+            record["stages"] = {
+                s.name: record["stages"][s.name] for s in steps if s.name in record["stages"]
+            }
             store.write_run(run_id, record)
-            if not quiet:
-                tag = "cached" if result.cached else f"{result.seconds:.2f} s"
-                _progress(f"[{i}/{len(steps)}] {step.name:<12} {result.ref.key}  {tag}")
+        if not quiet:
+            tag = "cached" if result.cached else f"{result.seconds:.2f} s"
+            i = steps.index(step) + 1
+            _progress(f"[{i}/{len(steps)}] {step.name:<12} {result.ref.key}  {tag}")
+        return result.ref
+
+    try:
+        run_concurrently(steps, run_step)
     except BaseException as exc:
         record["status"] = "failed"
         record["error"] = f"{type(exc).__name__}: {exc}"
@@ -178,6 +190,59 @@ def run_flow(
     record["finished_utc"] = datetime.now(UTC).isoformat()
     store.write_run(run_id, record)
     return record
+
+
+def run_concurrently(
+    steps: tuple[Step, ...], run_step: Callable[[Step, dict[str, StageRef]], StageRef]
+) -> dict[str, StageRef]:
+    """Run the steps in pipeline order, each later step whose inputs are ready started early.
+
+    A step that reads nothing still to come (the calibration, while the platform acquires)
+    starts in a thread of this flow run (Prefect's context copied into it, so its task runs
+    are the flow's) and is waited for where the pipeline reaches it; its CPU work goes to the
+    task runner / compute pool like the rest. The steps themselves run here, so Ctrl-C stops
+    the run at once (the early threads are daemons). A failed early step stops the run before
+    the next step starts; a failure here waits for the early steps, whose stored stages stay
+    reusable, then raises.
+    """
+    refs: dict[str, StageRef] = {}
+    early: dict[str, Future[StageRef]] = {}
+
+    def failed_early() -> None:
+        for future in early.values():
+            if future.done() and future.exception() is not None:
+                raise future.exception()  # type: ignore[misc]
+
+    try:
+        for i, step in enumerate(steps):
+            for later in steps[i + 1 :]:
+                if later.name not in early and all(n in refs for n in later.inputs):
+                    early[later.name] = _start_thread(
+                        run_step, later, {n: refs[n] for n in later.inputs}
+                    )
+            failed_early()
+            if step.name in early:
+                refs[step.name] = early[step.name].result()
+            else:
+                refs[step.name] = run_step(step, {n: refs[n] for n in step.inputs})
+    except Exception:
+        wait(list(early.values()))
+        raise
+    return refs
+
+
+def _start_thread(fn: Callable[..., StageRef], *args: Any) -> Future[StageRef]:
+    future: Future[StageRef] = Future()
+    context = contextvars.copy_context()
+
+    def target() -> None:
+        try:
+            future.set_result(context.run(fn, *args))
+        except BaseException as exc:
+            future.set_exception(exc)
+
+    threading.Thread(target=target, name="early-stage", daemon=True).start()
+    return future
 
 
 def check_outside(

@@ -19,6 +19,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,8 +140,21 @@ def start(progress: bool = True, ui: bool = True) -> ServerInfo:
     With `ui` the server also serves the Prefect web UI (on 127.0.0.1 like the API): where
     nightly runs, sweeps and the report artifacts are watched.
     """
+    return launch(progress, ui).wait()
+
+
+@dataclass(frozen=True)
+class PendingServer:
+    """A server being started: its API URL is known at once, `wait()` returns when it answers."""
+
+    api_url: str
+    wait: Callable[[], ServerInfo]
+
+
+def launch(progress: bool = True, ui: bool = True) -> PendingServer:
+    """Like `start`, but return as soon as the server process is started (see `PendingServer`)."""
     if (info := status()) is not None:
-        return info
+        return PendingServer(info.api_url, lambda: info)
     if os.environ.get("PREFECT_API_URL"):
         raise ServerError(f"PREFECT_API_URL={os.environ['PREFECT_API_URL']} is not reachable")
     if (note := foreign_server_note()) is not None:
@@ -182,6 +196,13 @@ def start(progress: bool = True, ui: bool = True) -> ServerInfo:
         print(
             f"starting Prefect server on {url} (state in {home}) ...", file=sys.stderr, flush=True
         )
+    return PendingServer(url, lambda: _wait_started(proc, url, home, database, ui))
+
+
+def _wait_started(
+    proc: subprocess.Popen[bytes], url: str, home: Path, database: str, ui: bool
+) -> ServerInfo:
+    port = _port()
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -291,13 +312,20 @@ def use_server(progress: bool = True) -> ServerInfo:
 
     Must run before Prefect is imported: Prefect reads its settings from the environment.
     """
-    info = start(progress=progress)
+    return use_server_soon(progress).wait()
+
+
+def use_server_soon(progress: bool = True) -> PendingServer:
+    """`use_server` without the wait: the server starts and this process points at its URL at
+    once; call `.wait()` before the first flow. What runs between the two (imports, config,
+    about 5 s of a demo's start) overlaps the server's own start (~10 s)."""
+    pending = launch(progress=progress)
     # Prefect creates its home without parents and only warns when it cannot (a fresh
     # checkout with an external or already running server has no .ivmp yet).
     prefect_home().mkdir(parents=True, exist_ok=True)
     os.environ.update(client_env())
-    os.environ["PREFECT_API_URL"] = info.api_url
-    return info
+    os.environ["PREFECT_API_URL"] = pending.api_url
+    return pending
 
 
 def _ui_note(api_url: str) -> str:

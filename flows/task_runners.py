@@ -1,7 +1,10 @@
 """Where a flow's per-item tasks run: `--runner threads|processes|dask [--address tcp://...]`.
 
-- ``threads`` (default): Prefect's thread pool. Extraction and rendering hold the GIL for much
-  of their time, so threads use about one core.
+- ``threads`` (default): Prefect's thread pool runs the tasks (one task run per image, recorded
+  as usual); their CPU-bound bodies (render, extract, find the plate) go to `tasks.compute_pool`,
+  one spawned process per core, because rendering and extraction hold the GIL for much of their
+  time and on threads alone would use one core. ``IVMP_WORKERS=N`` sets the number of
+  workers (and threads); ``IVMP_WORKERS=1`` runs everything in the CLI's process.
 - ``processes``: Prefect's `ProcessPoolTaskRunner`, one worker per core (spawned: each imports
   Prefect and OpenCV again, ~1 s, paid once per run); every core works on the images.
 - ``dask``: `prefect_dask.DaskTaskRunner` on the scheduler at ``--address`` (workers there need
@@ -26,6 +29,7 @@ RUNNERS: tuple[str, ...] = ("threads", "processes", "dask")
 
 def check_runner(runner: str, address: str | None) -> None:
     """One-line errors for an unusable choice, before anything is started."""
+    worker_count()  # a bad IVMP_WORKERS
     if runner not in RUNNERS:
         raise ConfigError(f"--runner {runner!r}: use one of {', '.join(RUNNERS)}")
     if runner != "dask" and address:
@@ -36,10 +40,30 @@ def check_runner(runner: str, address: str | None) -> None:
         raise ConfigError("--runner dask needs the dask extra: pip install 'ivmp[dask]'")
 
 
+WORKERS_ENV = "IVMP_WORKERS"
+
+
+def worker_count() -> int:
+    """Cores to use: ``$IVMP_WORKERS`` if set (1 = no compute pool: everything in this process),
+    else every core this process may run on."""
+    raw = os.environ.get(WORKERS_ENV)
+    if raw:
+        try:
+            n = int(raw)
+        except ValueError:
+            raise ConfigError(
+                f"{WORKERS_ENV}={raw!r} is not a number of worker processes"
+            ) from None
+        if n < 1:
+            raise ConfigError(f"{WORKERS_ENV}={raw!r}: need at least 1")
+        return n
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+
+
 def make_task_runner(runner: str = "threads", address: str | None = None) -> Any:
     """The Prefect task runner for ``runner`` (see the module docstring)."""
     check_runner(runner, address)
-    workers = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    workers = worker_count()
     if runner == "processes":
         from prefect.task_runners import ProcessPoolTaskRunner
 
@@ -58,4 +82,7 @@ def make_task_runner(runner: str = "threads", address: str | None = None) -> Any
         )
     from prefect.task_runners import ThreadPoolTaskRunner
 
+    from tasks import compute_pool
+
+    compute_pool.enable(workers)
     return ThreadPoolTaskRunner(max_workers=workers)

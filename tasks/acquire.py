@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,7 @@ from devices.sim.cli import run_simulators
 from ivmp_core.geometry.camera_model import CAMERAS, Rig
 from ivmp_core.geometry.kinematics import PlatformMount, pose_record, world_from_rig
 from ivmp_core.simulation.scene import SceneParams, build_scene
+from tasks import compute_pool
 from tasks.image_files import write_image
 from tasks.progress import Progress
 from tasks.schemas import (
@@ -99,7 +101,20 @@ def _pose(fields: dict[str, float], mount: PlatformMount) -> np.ndarray:
     )
 
 
-def _acquire_station(
+@dataclass
+class _Exposure:
+    """A station triggered, its frames not yet read (simulated ones are rendering meanwhile)."""
+
+    station_id: int
+    commanded: Station
+    trigger: Any
+    true: dict[str, float] | None
+    cams: dict[str, Camera]
+    own_cams: bool  # per-station simulated cameras, closed once read
+    log: list[Any]
+
+
+def _trigger_station(
     row: dict[str, Any],
     platform: Platform,
     sims: Any | None,
@@ -108,38 +123,65 @@ def _acquire_station(
     rig: Rig,
     mount: PlatformMount,
     params: AcquireParams,
-    out: Path,
-) -> dict[str, Any]:
-    """Move, trigger and capture both cameras at one station; write the images.
+) -> _Exposure:
+    """Trigger both cameras at the station the platform stands at (`row`).
 
     Simulated (`sims` given): both cameras render at the *achieved* pose, which is also the
     truth. Devices from config (`cameras` given): the configured camera backends capture; a
     simulated backend renders at the pose the devices read back (no truth is known).
     """
     station_id = int(row["station_id"])
-    commanded = Station.from_mapping(row)
-    platform.move_to(commanded)
     trigger = platform.trigger()
     true = sims.truth_at(trigger.counter) if sims is not None else None
     pose_fields = true if true is not None else trigger.readback.as_dict()
     pose = _pose(pose_fields, mount)
-    images, truth_points, poses = [], [], []
-    for cam_name in CAMERAS:
-        if cameras is None:
-            # One camera object per station, seeded by station: the noise never depends on how
-            # many frames came before, so a resumed acquisition reproduces the same images.
-            cam: Camera = SimulatedCamera(
-                scene, rig, cam_name, params.render, seed=_station_seed(params.seed, station_id)
+    if cameras is None:
+        # One camera object per station, seeded by station: the noise never depends on how
+        # many frames came before, so a resumed acquisition reproduces the same images.
+        station_cams: dict[str, Camera] = {}
+        for cam_name in CAMERAS:
+            station_cams[cam_name] = SimulatedCamera(
+                scene,
+                rig,
+                cam_name,
+                params.render,
+                seed=_station_seed(params.seed, station_id),
+                executor=compute_pool.executor(),
             )
-            cam.open()
-            cam.configure(params.camera)
-        else:
-            cam = cameras[cam_name]
+            station_cams[cam_name].open()
+            station_cams[cam_name].configure(params.camera)
+    else:
+        station_cams = cameras
+    # Both cameras are triggered before either is read, as by the rig's trigger line: simulated
+    # ones render meanwhile, one per core, while the platform drives on to the next station.
+    for cam in station_cams.values():
         if isinstance(cam, SimulatedCamera):
             cam.set_rig_pose(pose)
         cam.trigger()
+    return _Exposure(
+        station_id,
+        Station.from_mapping(row),
+        trigger,
+        true,
+        station_cams,
+        cameras is None,
+        platform.log.drain(),
+    )
+
+
+def _read_station(exposure: _Exposure, params: AcquireParams, out: Path) -> dict[str, Any]:
+    """Read both cameras' frames of a triggered station; write the images."""
+    station_id, commanded, trigger, true = (
+        exposure.station_id,
+        exposure.commanded,
+        exposure.trigger,
+        exposure.true,
+    )
+    images, truth_points, poses = [], [], []
+    for cam_name in CAMERAS:
+        cam = exposure.cams[cam_name]
         frame = cam.grab()
-        if cameras is None:
+        if exposure.own_cams:
             cam.close()
         image_id = f"s{station_id:03d}_{cam_name}"
         rel = f"images/{image_id}.{params.image_format}"
@@ -252,26 +294,33 @@ def _compute(
                 cameras = {}
                 for name in CAMERAS:
                     cam = make_camera(
-                        params.cameras, name, scene=scene, rig=rig, render=params.render
+                        params.cameras,
+                        name,
+                        scene=scene,
+                        rig=rig,
+                        render=params.render,
+                        executor=compute_pool.executor(),
                     )
                     cameras[name] = stack.enter_context(cam)
                     cameras[name].configure(params.camera)
+            # Each station: trigger where the platform stands, drive on to the next station
+            # while the frames are read (simulated: rendered), then store the station.
+            _start_station(todo[0], done_dir, platform)
             for i, row in enumerate(todo, 1):
-                sid = f"{int(row['station_id']):03d}"
-                # Marker first: a station cut off by a kill is known to be re-acquired.
+                exposure = _trigger_station(row, platform, sims, cameras, scene, rig, mount, params)
+                if i < len(todo):
+                    _start_station(todo[i], done_dir, platform)
+                result = _read_station(exposure, params, out)
+                sid = f"{exposure.station_id:03d}"
                 marker = done_dir / f"{sid}.started"
-                attempts = _cut_off_attempts(marker)
-                write_json_atomic(marker, {"attempts_cut_off": attempts})
-                result = _acquire_station(
-                    row, platform, sims, cameras, scene, rig, mount, params, out
-                )
+                attempts = json.loads(marker.read_text())["attempts_cut_off"]
                 for image in result["images"]:
                     image["interrupted_attempts"] = attempts
                 if result["truth_points"]:
                     pd.concat(result["truth_points"], ignore_index=True).to_parquet(
                         done_dir / f"{sid}_truth.parquet"
                     )
-                DeviceLog.to_frame(platform.log.drain()).to_parquet(done_dir / f"{sid}_log.parquet")
+                DeviceLog.to_frame(exposure.log).to_parquet(done_dir / f"{sid}_log.parquet")
                 # The station record is written last: it is what marks the station complete.
                 write_json_atomic(
                     done_dir / f"{sid}.json", {"images": result["images"], "poses": result["poses"]}
@@ -281,6 +330,14 @@ def _compute(
                     progress.update(len(done) + i)
         progress.close()
     _consolidate(writer, done_dir, scene if params.simulate else None)
+
+
+def _start_station(row: dict[str, Any], done_dir: Path, platform: Platform) -> None:
+    """Mark the station as being acquired (first: a kill from here on means it is acquired
+    again), then drive the platform to it."""
+    marker = done_dir / f"{int(row['station_id']):03d}.started"
+    write_json_atomic(marker, {"attempts_cut_off": _cut_off_attempts(marker)})
+    platform.move_to(Station.from_mapping(row))
 
 
 def _cut_off_attempts(marker: Path) -> int:

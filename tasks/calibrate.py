@@ -32,7 +32,7 @@ from ivmp_core.calibration.binocular import (
     RigCalibration,
     calibrate_rig_from_views,
 )
-from ivmp_core.calibration.board import BoardNotFound, BoardView, detect_board
+from ivmp_core.calibration.board import BoardNotFound, BoardView
 from ivmp_core.calibration.rig_quality import COVARIANCE_PARAMETERS
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
@@ -40,10 +40,11 @@ from ivmp_core.simulation.calibration_views import (
     CalibrationView,
     campaign_exposure,
     plate_views,
-    render_plate_view,
 )
 from ivmp_core.simulation.imaging import RenderParams
+from tasks import compute_pool
 from tasks.calibrate_params import CalibrateParams, CalibrateStageParams, SimulatedCampaign
+from tasks.cpu_work import plate_view_boards
 from tasks.fan_out import map_items
 from tasks.progress import Progress
 from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
@@ -267,14 +268,17 @@ def _simulate(writer: StageWriter, params: CalibrateStageParams) -> None:
         (campaign.cameras.intrinsics(c).width_px, campaign.cameras.intrinsics(c).height_px)
         for c in CAMERAS
     ]
-    cal = calibrate_rig_from_views(
+    # In a worker process too: the solve holds the GIL, and the acquisition (the simulated
+    # devices answer on threads of this process) may be running beside it.
+    cal = compute_pool.run(
+        calibrate_rig_from_views,
         [m for m, _ in found],
         [a for _, a in found],
         campaign.plate.board(),
         sizes[0],
         sizes[1],
-        names=names,
-        params=params.calibration,
+        names,
+        params.calibration,
     )
     out = cal.to_dict()
     for cam, (w, h) in zip(CAMERAS, sizes, strict=True):
@@ -291,10 +295,7 @@ def _view_task(
 ) -> tuple[BoardView | BoardNotFound, BoardView | BoardNotFound]:
     """One plate presentation (index, pose): both cameras' images, the plate found in each."""
     index, view = item
-    seed = int(np.random.SeedSequence([campaign.seed, 7001, index]).generate_state(1)[0])
-    images = render_plate_view(campaign.cameras, campaign.plate, view, campaign.render, seed)
-    board = campaign.plate.board()
-    return detect_board(images["main"], board), detect_board(images["assistant"], board)
+    return compute_pool.run(plate_view_boards, index, view, campaign)
 
 
 def _from_file(writer: StageWriter, params: CalibrateStageParams) -> None:

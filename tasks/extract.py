@@ -10,21 +10,16 @@ deterministic per image, so the tables are bit-identical whatever the runner.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import pandas as pd
 from prefect import task
 
 from ivmp_core.errors import InputError
-from ivmp_core.targets.detection import (
-    Extraction,
-    ExtractionParams,
-    empty_targets_table,
-    extract_targets,
-)
+from ivmp_core.targets.detection import ExtractionParams, empty_targets_table
+from tasks import compute_pool
+from tasks.cpu_work import extract_image_file
 from tasks.fan_out import map_items
-from tasks.image_files import read_image
 from tasks.progress import Progress
 from tasks.schemas import EXTRACTION_STATUS, IMAGES, OBSERVATIONS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
@@ -33,22 +28,11 @@ from tasks.store import StageRef, StageWriter, Store
 SPEC = StageSpec("extract", 1)
 
 
-def _extract(
-    path: Path | str, params: ExtractionParams
-) -> tuple[Extraction | None, str | None, float, float]:
-    t0, c0 = time.perf_counter(), time.thread_time()
-    try:
-        found, error = extract_targets(read_image(path), params), None
-    except InputError as exc:
-        found, error = None, str(exc)
-    return found, error, time.perf_counter() - t0, time.thread_time() - c0
-
-
 def extract_file(
     path: Path | str, params: ExtractionParams
 ) -> tuple[pd.DataFrame, str | None, float, float]:
     """(targets, error or None, wall s, CPU s) for one image; a bad file is an error, not a crash."""
-    found, error, seconds, cpu_seconds = _extract(path, params)
+    found, error, seconds, cpu_seconds = extract_image_file(path, params)
     return (found.targets if found else empty_targets_table()), error, seconds, cpu_seconds
 
 
@@ -58,7 +42,7 @@ def extract_image_task(
 ) -> tuple[pd.DataFrame, dict]:
     """One image (path, image_id): its targets (with image_id) and its status row."""
     path, image_id = image
-    found, error, seconds, cpu_seconds = _extract(path, params)
+    found, error, seconds, cpu_seconds = compute_pool.run(extract_image_file, path, params)
     targets = found.targets if found else empty_targets_table()
     status = {
         "image_id": image_id,

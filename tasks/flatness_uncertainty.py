@@ -17,6 +17,7 @@ import pandas as pd
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult
 from ivmp_core.flatness.uncertainty import FlatnessUncertainty, flatness_uncertainty
+from tasks import compute_pool
 from tasks.covariance_table import covariance_from_table
 from tasks.schemas import FLATNESS_UNCERTAINTY
 
@@ -51,17 +52,19 @@ def points_uncertainty(
         return None
     xyz = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=np.float64)
     panel = points["panel"].to_numpy() if points["panel"].notna().any() else None
+    # The draws' blocks go to the compute pool's workers when it is enabled (same figures).
+    common: dict[str, Any] = {
+        "panel": panel,
+        "progress": progress,
+        "map_blocks": compute_pool.map_in_order,
+    }
     if covariance is not None:
         cov = covariance_from_table(covariance, points["target_id"].astype(str).tolist())
-        return flatness_uncertainty(
-            xyz, params.uncertainty, covariance_mm2=cov, panel=panel, progress=progress
-        )
+        return flatness_uncertainty(xyz, params.uncertainty, covariance_mm2=cov, **common)
     sigmas = point_sigmas(points)
     if sigmas is None:
         return None
-    return flatness_uncertainty(
-        xyz, params.uncertainty, sigmas_mm=sigmas, panel=panel, progress=progress
-    )
+    return flatness_uncertainty(xyz, params.uncertainty, sigmas_mm=sigmas, **common)
 
 
 def uncertainty_table(unc: FlatnessUncertainty | None) -> pd.DataFrame:

@@ -21,6 +21,7 @@ import numpy as np
 from prefect import task
 
 from ivmp_core.params import Params
+from tasks import compute_pool
 from tasks import report_figures as rf
 from tasks.report_content import ReportContent, collect
 from tasks.report_html import render_page
@@ -45,27 +46,37 @@ def stage_params(config: Any, source: Mapping[str, Any]) -> ReportStageParams:
 
 
 def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
-    """Every figure whose data exists, by name (the name is the file stem and the HTML id)."""
+    """Every figure whose data exists, by name (the name is the file stem and the HTML id).
+
+    Each is a pure function of tables, drawn in the compute pool when it is enabled (one
+    figure per core at a time; the same bytes as drawn here)."""
     s = c.summary
     normal = np.asarray(s["normal"], dtype=float)
-    figs = {
-        "deviation_map": rf.deviation_map(
-            c.points, c.deviations, normal, s["contact_upper"], s["contact_lower"], dpi
+    jobs: dict[str, tuple[Any, ...]] = {
+        "deviation_map": (
+            rf.deviation_map,
+            c.points,
+            c.deviations,
+            normal,
+            s["contact_upper"],
+            s["contact_lower"],
+            dpi,
         ),
-        "deviation_histogram": rf.deviation_histogram(c.deviations, dpi),
+        "deviation_histogram": (rf.deviation_histogram, c.deviations, dpi),
     }
     if c.points[["sx_mm", "sy_mm", "sz_mm"]].notna().all(axis=None):
-        figs["sigma_along_panel"] = rf.sigma_along_panel(c.points, normal, dpi)
+        jobs["sigma_along_panel"] = (rf.sigma_along_panel, c.points, normal, dpi)
     if "residuals" in c.adjust and len(c.adjust["residuals"]):
-        figs["residuals_per_image"] = rf.residuals_per_image(c.adjust["residuals"], dpi)
-        figs["residual_histogram"] = rf.residual_histogram(c.adjust["residuals"], dpi)
+        jobs["residuals_per_image"] = (rf.residuals_per_image, c.adjust["residuals"], dpi)
+        jobs["residual_histogram"] = (rf.residual_histogram, c.adjust["residuals"], dpi)
     if len(c.adjust.get("scale_bars", [])):
-        figs["scale_bar_check"] = rf.scale_bar_check(c.adjust["scale_bars"], dpi)
+        jobs["scale_bar_check"] = (rf.scale_bar_check, c.adjust["scale_bars"], dpi)
     if len(c.convergence):
-        figs["de_pso_convergence"] = rf.convergence(c.convergence, s["flatness_mm"], dpi)
+        jobs["de_pso_convergence"] = (rf.convergence, c.convergence, s["flatness_mm"], dpi)
     if c.truth_errors is not None and len(c.truth_errors):
-        figs["truth_errors"] = rf.truth_errors(c.truth_errors, dpi)
-    return figs
+        jobs["truth_errors"] = (rf.truth_errors, c.truth_errors, dpi)
+    drawing = {name: compute_pool.submit(*job) for name, job in jobs.items()}
+    return {name: compute_pool.result(future) for name, future in drawing.items()}
 
 
 def _compute(

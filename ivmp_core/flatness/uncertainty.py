@@ -38,7 +38,8 @@ is an InputError. The matrix must also be symmetric to psd_rel_tol * max|C|.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import functools
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -242,6 +243,19 @@ def _panel_members(panel: ArrayLike | None, n: int) -> dict[str, NDArray[np.intp
     }
 
 
+def _block_figures(
+    points: FloatArray, scopes: dict[str, NDArray[np.intp] | None], deltas: FloatArray
+) -> dict[str, FloatArray]:
+    """(minimum zone, LSQ P-V) of every scope for each draw `points + deltas[k]`; (m, 2) each."""
+    n = len(points)
+    out = {s: np.empty((len(deltas), 2)) for s in scopes}
+    for k, delta in enumerate(deltas):
+        drawn = points + delta.reshape(n, 3)
+        for s, idx in scopes.items():
+            out[s][k] = _figures(drawn if idx is None else drawn[idx])
+    return out
+
+
 def flatness_uncertainty(
     points_mm: ArrayLike,
     params: UncertaintyParams = DEFAULT_UNCERTAINTY,
@@ -250,6 +264,7 @@ def flatness_uncertainty(
     sigmas_mm: ArrayLike | None = None,
     panel: ArrayLike | None = None,
     progress: Callable[[int, int], None] | None = None,
+    map_blocks: Callable[[Callable[[FloatArray], Any], list[FloatArray]], Iterable[Any]] = map,
 ) -> FlatnessUncertainty:
     """Monte Carlo uncertainty of the exact minimum zone and the LSQ P-V, whole set and per panel.
 
@@ -260,6 +275,8 @@ def flatness_uncertainty(
         sigmas_mm: (n, 3) independent 1-sigma of x, y, z, mm (used when no covariance).
         panel: optional (n,) panel labels; each panel's figures are propagated too.
         progress: called as progress(done, total) after each block of draws.
+        map_blocks: ``map``-like (function, blocks) -> results in order; the builtin by
+            default, a process pool's map to evaluate blocks of draws on several cores.
     Returns:
         FlatnessUncertainty; identical for identical inputs and seed.
     Raises:
@@ -288,19 +305,23 @@ def flatness_uncertainty(
     values = {s: _figures(points if idx is None else points[idx]) for s, idx in scopes.items()}
     out = {s: np.empty((params.draws, 2)) for s in scopes}
     rng = np.random.default_rng(params.seed)
-    for start in range(0, params.draws, _BLOCK):
+    # The draws come from one generator in order, so the blocks are the same wherever they
+    # are evaluated; `map_blocks` (e.g. a process pool's map) only decides where.
+    starts = list(range(0, params.draws, _BLOCK))
+    blocks = []
+    for start in starts:
         m = min(_BLOCK, params.draws - start)
         if factor is not None:
-            deltas = rng.standard_normal((m, factor.shape[1])) @ factor.T
+            blocks.append(rng.standard_normal((m, factor.shape[1])) @ factor.T)
         else:
             assert scale is not None
-            deltas = rng.standard_normal((m, 3 * n)) * scale
-        for k in range(m):
-            drawn = points + deltas[k].reshape(n, 3)
-            for s, idx in scopes.items():
-                out[s][start + k] = _figures(drawn if idx is None else drawn[idx])
+            blocks.append(rng.standard_normal((m, 3 * n)) * scale)
+    evaluate = functools.partial(_block_figures, points, scopes)
+    for start, figures_of_block in zip(starts, map_blocks(evaluate, blocks), strict=True):
+        for s in scopes:
+            out[s][start : start + len(figures_of_block[s])] = figures_of_block[s]
         if progress is not None:
-            progress(start + m, params.draws)
+            progress(start + len(figures_of_block["all"]), params.draws)
     figures = tuple(
         _summarise(s, method, values[s][col], out[s][:, col])
         for s in scopes

@@ -59,6 +59,25 @@ def test_simulated_rig_exposes_at_the_supplied_pose(sim):
         assert not cam.is_open
 
 
+def test_simulated_camera_renders_the_same_image_in_a_worker_process(sim):
+    """With an executor the render starts at the trigger, in another process: same pixels."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    scene, rig, pose = sim
+    images = {}
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+        for executor in (None, pool):
+            with SimulatedCamera(scene, rig, "assistant", seed=3, executor=executor) as cam:
+                cam.set_rig_pose(pose)
+                cam.trigger()
+                cam.trigger()  # two frames pending: each renders with its own frame id's noise
+                images[executor is None] = [cam.grab().image, cam.grab().image]
+    for inline, pooled in zip(images[True], images[False], strict=True):
+        np.testing.assert_array_equal(inline, pooled)
+    assert not np.array_equal(*images[True])
+
+
 def test_simulated_exposure_scales_the_light(sim):
     scene, rig, pose = sim
     with SimulatedCamera(scene, rig, "main") as cam:
