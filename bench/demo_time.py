@@ -1,10 +1,12 @@
 """`ivmp demo --quick` wall time from a cold start, with the compute pool and without it.
 
-    .venv/bin/python bench/demo_time.py [--reps N] [--full]
+    .venv/bin/python bench/demo_time.py [--reps N] [--full] [--database existing|new]
 
-Each repetition runs the demo as a user does on a fresh machine: a new IVMP home (so the
-Prefect server starts from nothing: a new SQLite database) and a new store, the wall clock
-from the command's start to its exit. Baseline: ``IVMP_WORKERS=1``, i.e. everything in the
+Each repetition runs the demo from a stopped Prefect server, in a new IVMP home and store, the
+wall clock from the command's start to its exit. `--database existing` (default): the home's
+server was started and stopped once before, so its SQLite database exists (every run but a
+machine's first); `new`: the first run on a fresh machine, whose server start also creates the
+database (Prefect's migrations, ~10 s more). Baseline: ``IVMP_WORKERS=1``, i.e. everything in the
 CLI's one process as before the compute pool (`tasks/compute_pool.py`) and the early start of
 the calibration (`flows/pipeline.py: run_concurrently`); the early server start applies to both.
 Prints the wall times, the time to the flow run's start (the server start), the stage times
@@ -29,11 +31,14 @@ ROOT = Path(__file__).resolve().parents[1]
 IVMP = ROOT / ".venv" / "bin" / "ivmp"
 
 
-def _one(env_extra: dict[str, str], full: bool) -> dict:
+def _one(env_extra: dict[str, str], full: bool, database: str) -> dict:
     home = Path(tempfile.mkdtemp(prefix="ivmp-home-"))
     store = home / "store"
     env = {**os.environ, "IVMP_HOME": str(home), "IVMP_PREFECT_PORT": "4299", **env_extra}
     env.pop("PREFECT_API_URL", None)
+    if database == "existing":
+        for verb in ("start", "stop"):
+            subprocess.run([str(IVMP), "server", verb], env=env, capture_output=True, check=True)
     cmd = [str(IVMP), "demo", "--store", str(store), *([] if full else ["--quick"])]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -64,16 +69,17 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--full", action="store_true", help="full resolution instead of --quick")
+    ap.add_argument("--database", choices=("existing", "new"), default="existing")
     args = ap.parse_args()
     variants = {"ours": {}, "baseline (IVMP_WORKERS=1)": {"IVMP_WORKERS": "1"}}
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     for rep in range(args.reps):
         for name, extra in variants.items():  # interleaved: drift hits both alike
-            r = _one(extra, args.full)
+            r = _one(extra, args.full, args.database)
             runs[name].append(r)
             print(f"rep {rep + 1} {name:<28} {r['wall_s']:6.1f} s", file=sys.stderr, flush=True)
     ours, base = (runs[v] for v in variants)
-    print(f"{'':<30} {'ours':>8} {'baseline':>9} {'ratio':>7}")
+    print(f"{args.database + ' database':<30} {'ours':>8} {'baseline':>9} {'ratio':>7}")
 
     def row(label: str, a: float, b: float) -> None:
         print(f"{label:<30} {a:8.1f} {b:9.1f} {b / a:7.2f}")
