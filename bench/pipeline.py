@@ -2,8 +2,9 @@
 
     .venv/bin/python bench/pipeline.py [--quick] [--scene FILE] [--seed N] [--store DIR]
 
-Runs one simulated inspection (`ivmp demo`'s config) on the thread runner, then the stages from
-`calibrate` to `report` again (recomputed, plan and acquire reused) on Prefect's process pool,
+Runs one simulated inspection (`ivmp demo`'s config) on the thread runner (with its compute
+pool; the calibration starts beside the acquisition, so its wall time overlaps it), then the
+stages from `calibrate` to `report` again (recomputed, plan and acquire reused) on Prefect's process pool,
 and prints each stage's wall time for both with the ratio threads / processes. For the extract
 stage it also times a plain `concurrent.futures` process pool over the same images (the
 alternative to Prefect's runner: no per-task engine overhead, same spawn cost) and checks that
@@ -136,6 +137,13 @@ def main() -> int:
     sums = [sum(r["stages"][n]["seconds"] for n in DOWNSTREAM) for r in (threads, procs)]
     print(f"{'calibrate..report':<12} {sums[0]:10.2f} {sums[1]:12.2f} {sums[0] / sums[1]:7.2f}")
     print(f"whole run (threads, incl. plan+acquire): {threads['wall_s']:.1f} s wall")
+    st = threads["stages"]
+    after = sum(st[n]["seconds"] for n in DOWNSTREAM if n != "calibrate")
+    print(
+        f"threads run: calibrate ran beside the acquisition ({st['calibrate']['seconds']:.1f} s "
+        f"within acquire's {st['acquire']['seconds']:.1f} s); extract..report after it: "
+        f"{after:.1f} s"
+    )
 
     ext = [Path(store.ref_from_run(r, "extract").dir) for r in (threads, procs)]
     status = pd.read_parquet(ext[0] / "extraction_status.parquet")
