@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
-from concurrent.futures import Future, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -195,36 +195,44 @@ def run_flow(
 def run_concurrently(
     steps: tuple[Step, ...], run_step: Callable[[Step, dict[str, StageRef]], StageRef]
 ) -> dict[str, StageRef]:
-    """Run the steps in pipeline order, each later step whose inputs are ready started early.
+    """Run every step once its inputs are made; returns each step's stage ref.
 
-    A step that reads nothing still to come (the calibration, while the platform acquires)
-    starts in a thread of this flow run (Prefect's context copied into it, so its task runs
-    are the flow's) and is waited for where the pipeline reaches it; its CPU work goes to the
-    task runner / compute pool like the rest. The steps themselves run here, so Ctrl-C stops
-    the run at once (the early threads are daemons). A failed early step stops the run before
-    the next step starts; a failure here waits for the early steps, whose stored stages stay
-    reusable, then raises.
+    The first ready step in pipeline order runs here; the other steps ready at that moment
+    (the calibration, which reads nothing, beside the plan and the acquisition) start in
+    threads of this flow run (Prefect's context copied into them, so their task runs are the
+    flow's), their CPU work on the task runner / compute pool like the rest. With nothing
+    ready, this waits for an early step. Ctrl-C stops the run at once (the early threads are
+    daemons). A failed early step stops the run before the next step starts; a failure here
+    waits for the early steps, whose stored stages stay reusable, then raises.
     """
     refs: dict[str, StageRef] = {}
     early: dict[str, Future[StageRef]] = {}
+    waiting = list(steps)
 
-    def failed_early() -> None:
-        for future in early.values():
-            if future.done() and future.exception() is not None:
-                raise future.exception()  # type: ignore[misc]
+    def collect_early() -> None:
+        for name, future in list(early.items()):
+            if future.done():
+                del early[name]
+                refs[name] = future.result()  # raises the early step's error
 
     try:
-        for i, step in enumerate(steps):
-            for later in steps[i + 1 :]:
-                if later.name not in early and all(n in refs for n in later.inputs):
-                    early[later.name] = _start_thread(
-                        run_step, later, {n: refs[n] for n in later.inputs}
-                    )
-            failed_early()
-            if step.name in early:
-                refs[step.name] = early[step.name].result()
-            else:
-                refs[step.name] = run_step(step, {n: refs[n] for n in step.inputs})
+        while waiting or early:
+            collect_early()
+            ready = [s for s in waiting if all(n in refs for n in s.inputs)]
+            if not ready:
+                if not early:  # a step whose input no step makes: a declaration error
+                    names = ", ".join(s.name for s in waiting)
+                    raise StoreError(f"pipeline steps never ready: {names}")
+                wait(list(early.values()), return_when=FIRST_COMPLETED)
+                continue
+            step, *others = ready
+            for s in ready:
+                waiting.remove(s)
+            for later in others:
+                early[later.name] = _start_thread(
+                    run_step, later, {n: refs[n] for n in later.inputs}
+                )
+            refs[step.name] = run_step(step, {n: refs[n] for n in step.inputs})
     except Exception:
         wait(list(early.values()))
         raise
