@@ -305,17 +305,19 @@ def _compute(
                     cameras[name].configure(params.camera)
             # Each station: trigger where the platform stands, drive on to the next station
             # while the frames are read (simulated: rendered), then store the station.
-            _start_station(todo[0], done_dir, platform)
+            # Attempts cut off before this one, per station (from the marker a killed run left).
+            cut_off = {int(todo[0]["station_id"]): _start_station(todo[0], done_dir, platform)}
             for i, row in enumerate(todo, 1):
                 exposure = _trigger_station(row, platform, sims, cameras, scene, rig, mount, params)
                 if i < len(todo):
-                    _start_station(todo[i], done_dir, platform)
+                    cut_off[int(todo[i]["station_id"])] = _start_station(
+                        todo[i], done_dir, platform
+                    )
                 result = _read_station(exposure, params, out)
                 sid = f"{exposure.station_id:03d}"
                 marker = done_dir / f"{sid}.started"
-                attempts = json.loads(marker.read_text())["attempts_cut_off"]
                 for image in result["images"]:
-                    image["interrupted_attempts"] = attempts
+                    image["interrupted_attempts"] = cut_off[exposure.station_id]
                 if result["truth_points"]:
                     pd.concat(result["truth_points"], ignore_index=True).to_parquet(
                         done_dir / f"{sid}_truth.parquet"
@@ -332,12 +334,14 @@ def _compute(
     _consolidate(writer, done_dir, scene if params.simulate else None)
 
 
-def _start_station(row: dict[str, Any], done_dir: Path, platform: Platform) -> None:
+def _start_station(row: dict[str, Any], done_dir: Path, platform: Platform) -> int:
     """Mark the station as being acquired (first: a kill from here on means it is acquired
-    again), then drive the platform to it."""
+    again), then drive the platform to it; returns the attempts at it cut off before."""
     marker = done_dir / f"{int(row['station_id']):03d}.started"
-    write_json_atomic(marker, {"attempts_cut_off": _cut_off_attempts(marker)})
+    attempts = _cut_off_attempts(marker)
+    write_json_atomic(marker, {"attempts_cut_off": attempts})
     platform.move_to(Station.from_mapping(row))
+    return attempts
 
 
 def _cut_off_attempts(marker: Path) -> int:
