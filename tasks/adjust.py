@@ -43,7 +43,7 @@ from tasks.schemas import (
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("adjust", 2)
+SPEC = StageSpec("adjust", 3)
 
 
 class AdjustStageParams(Params):

@@ -53,7 +53,12 @@ from ivmp_core.photogrammetry.covariance import (
 )
 from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
 from ivmp_core.photogrammetry.eccentricity import Eccentricity, network_eccentricity
-from ivmp_core.photogrammetry.network import Network, residuals_px, weighted_refinement
+from ivmp_core.photogrammetry.network import (
+    Network,
+    residuals_px,
+    weighted_refinement,
+    whitened,
+)
 from ivmp_core.photogrammetry.scale_bars import (
     ScaleBarGateParams,
     ScaleBarSpec,
@@ -94,6 +99,9 @@ class AdjustParams(Params):
     weighted adjustment again, this many times; 0 = adjust the ellipse centres as measured."""
     eccentricity_neighbours: int = Field(default=8, ge=3, le=100)
     propagate_calibration: bool = True
+    # Weight each observation by extraction's full 2x2 centre covariance (an oblique target's
+    # ellipse is centred worse along its major axis); False: by sigma_px alone.
+    anisotropic_weights: bool = True
     """Add the calibration's covariance (when it has one) to the points' covariance."""
     # QA gates
     sigma0_min: float = Field(default=0.5, gt=0.0, le=100.0, allow_inf_nan=False)
@@ -211,7 +219,7 @@ def _reject(
     net: Network, obs: pd.DataFrame, k: float, round_no: int
 ) -> tuple[list[dict[str, Any]], float]:
     """The worst observation per target whose residual exceeds ``k`` robust sigma0."""
-    w = np.linalg.norm(residuals_px(net), axis=1) / net.sigma
+    w = np.linalg.norm(whitened(net, residuals_px(net)), axis=1) / net.sigma
     s0 = float(np.median(w)) / _RAYLEIGH_MEDIAN
     bad = np.flatnonzero(w > k * max(s0, 1e-12))
     out: list[dict[str, Any]] = []
@@ -311,7 +319,9 @@ def adjust(
         fixed_station, fixed_frame = _fixed_frame(model, params)
         _solve(model, params, fixed_frame, loss_px)
         cur_rig = _model_rig(model, rig, params)
-        net, _, _ = to_network(model, cur_rig, (free, free), params.refine_sensor_from_rig)
+        net, _, _ = to_network(
+            model, cur_rig, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
+        )
         if round_no > params.max_rejection_rounds:
             break
         new, _ = _reject(net, model.obs, params.reject_k, round_no)
@@ -321,7 +331,9 @@ def adjust(
         cur_points = read_points(model)
         cur_poses = read_poses(model)
     assert model is not None
-    net, targets, stations = to_network(model, cur_rig, (free, free), params.refine_sensor_from_rig)
+    net, targets, stations = to_network(
+        model, cur_rig, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
+    )
     used = np.arange(len(net.uv))
     fixed_index = stations.index(fixed_station)
     # Distortion is only refined here, from pycolmap's optimum: allow steps to convergence.

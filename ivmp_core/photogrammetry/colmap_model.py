@@ -32,7 +32,7 @@ from ivmp_core.photogrammetry.colmap_rig import (
     rigid_to_colmap,
     to_colmap_pixels,
 )
-from ivmp_core.photogrammetry.network import Network
+from ivmp_core.photogrammetry.network import Network, observation_shapes
 
 POSE_COLUMNS = ("station_id", "qw", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
 
@@ -88,6 +88,8 @@ def _used_observations(
     obs["u_px"] = rows["u_px"].to_numpy(dtype=float)
     obs["v_px"] = rows["v_px"].to_numpy(dtype=float)
     obs["sigma_px"] = rows["sigma_px"].to_numpy(dtype=float)
+    for name in COVARIANCE_COLUMNS:  # extraction's 2x2 centre covariance, where it is known
+        obs[name] = rows[name].to_numpy(dtype=float) if name in rows else np.nan
     uv_ok = np.isfinite(obs[["u_px", "v_px"]].to_numpy()).all(axis=1)
     bad = ~(uv_ok & (obs["sigma_px"].to_numpy() > 0))
     if bad.any():
@@ -233,8 +235,12 @@ def to_network(
     rig: Rig,
     free_intrinsics: tuple[tuple[str, ...], tuple[str, ...]] = ((), ()),
     refine_sensor: bool = False,
+    anisotropic: bool = False,
 ) -> tuple[Network, list[str], list[int]]:
     """The model's current state as a `network.Network` (our pixel convention).
+
+    ``anisotropic``: weight each observation by its full 2x2 centre covariance (the shape from
+    `cov_uu_px2, cov_uv_px2, cov_vv_px2`, the scale from sigma_px) instead of sigma alone.
 
     Returns the network, the target label of each network point and the station of each
     network frame. Observations are ``model.obs`` rows in order. ``rig`` supplies the pixel
@@ -272,8 +278,18 @@ def to_network(
         sigma=obs["sigma_px"].to_numpy(dtype=float),
         free_intrinsics=free_intrinsics,
         refine_sensor=refine_sensor,
+        shape=_shapes(obs) if anisotropic else None,
     )
     return net, targets, stations
+
+
+COVARIANCE_COLUMNS = ("cov_uu_px2", "cov_uv_px2", "cov_vv_px2")
+
+
+def _shapes(obs: pd.DataFrame) -> np.ndarray:
+    c = obs[list(COVARIANCE_COLUMNS)].to_numpy(dtype=float)
+    cov = np.stack([np.stack([c[:, 0], c[:, 1]], 1), np.stack([c[:, 1], c[:, 2]], 1)], 1)
+    return observation_shapes(cov, obs["sigma_px"].to_numpy(dtype=float))
 
 
 def apply_network(

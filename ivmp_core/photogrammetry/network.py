@@ -47,6 +47,9 @@ class Network:
     sigma: np.ndarray  # (n,) px
     free_intrinsics: tuple[tuple[str, ...], tuple[str, ...]] = ((), ())
     refine_sensor: bool = False
+    # (n, 2, 2) or None: whitening of each observation's error shape beyond its sigma
+    # (`observation_shapes`); None = isotropic, sigma alone.
+    shape: np.ndarray | None = None
     _fixed: tuple[int, ...] = field(default=(), repr=False)
 
     @property
@@ -129,6 +132,7 @@ def jacobian(net: Network, rows: np.ndarray | None = None) -> tuple[sp.csr_matri
         net.sigma[sel],
         net.free_intrinsics,
         net.refine_sensor,
+        None if net.shape is None else net.shape[sel],
     )
     pr, pc, rs = camera_points(sub)
     uv, q = _project(sub, pc)
@@ -178,6 +182,8 @@ def jacobian(net: Network, rows: np.ndarray | None = None) -> tuple[sp.csr_matri
     d_world = np.einsum("nij,njk->nik", d_rig, net.R[sub.frame])
     blocks.append((d_world, net.point_col0 + 3 * sub.point[:, None] + np.arange(3)))
     n = len(z)
+    if sub.shape is not None:  # each observation's 2 rows whitened by its error shape
+        blocks = [(np.einsum("nij,njw->niw", sub.shape, vals), cols) for vals, cols in blocks]
     data, ri, ci = [], [], []
     for vals, cols in blocks:
         w = cols.shape[1]
@@ -188,8 +194,35 @@ def jacobian(net: Network, rows: np.ndarray | None = None) -> tuple[sp.csr_matri
         (np.concatenate(data), (np.concatenate(ri), np.concatenate(ci))),
         shape=(2 * n, net.n_params),
     )
-    res = ((sub.uv - uv) / sub.sigma[:, None]).reshape(-1)
+    res = whitened(sub, (sub.uv - uv) / sub.sigma[:, None]).reshape(-1)
     return jac, res
+
+
+def whitened(net: Network, r: np.ndarray) -> np.ndarray:
+    """(n, 2) residuals of every observation of ``net`` through its error shape (if any)."""
+    return r if net.shape is None else np.einsum("nij,nj->ni", net.shape, r)
+
+
+def observation_shapes(cov_px2: np.ndarray, sigma_px: np.ndarray) -> np.ndarray:
+    """(n, 2, 2) whitening L^-1 of each observation's covariance over its sigma^2 (L L' = C / s^2).
+
+    An elongated image ellipse is centred less precisely along its major axis (twice as
+    badly at an axis ratio of 2-10 on the rendered demo), which extraction's covariance says and
+    one sigma cannot. Rows whose covariance is not finite and positive definite get the
+    identity (sigma alone).
+    """
+    cov = np.asarray(cov_px2, dtype=float) / np.asarray(sigma_px, dtype=float)[:, None, None] ** 2
+    out = np.broadcast_to(np.eye(2), cov.shape).copy()
+    a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    ok = np.isfinite(cov).all(axis=(1, 2)) & (a > 0) & (a * c - b * b > 1e-12 * a * c)
+    l11 = np.sqrt(a[ok])
+    l21 = b[ok] / l11
+    l22 = np.sqrt(c[ok] - l21**2)
+    out[ok, 0, 0] = 1.0 / l11
+    out[ok, 0, 1] = 0.0
+    out[ok, 1, 0] = -l21 / (l11 * l22)
+    out[ok, 1, 1] = 1.0 / l22
+    return out
 
 
 def apply_step(net: Network, delta: np.ndarray) -> None:
