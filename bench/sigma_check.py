@@ -105,6 +105,11 @@ def _extraction(store: Store, run: dict) -> pd.DataFrame:
                     "ecc_eu": bias_pred[:, 0] - bias_true[:, 0],
                     "ecc_ev": bias_pred[:, 1] - bias_true[:, 1],
                     "semi_major_px": used.loc[rows, "semi_major_px"].to_numpy(),
+                    "semi_minor_px": used.loc[rows, "semi_minor_px"].to_numpy(),
+                    "angle_rad": np.radians(used.loc[rows, "angle_deg"].to_numpy()),
+                    "cov_uu": used.loc[rows, "cov_uu_px2"].to_numpy(),
+                    "cov_uv": used.loc[rows, "cov_uv_px2"].to_numpy(),
+                    "cov_vv": used.loc[rows, "cov_vv_px2"].to_numpy(),
                     "sigma_px": used.loc[rows, "sigma_px"].to_numpy(),
                     "dist": dist,
                 }
@@ -214,6 +219,30 @@ def main() -> int:
             rows.append(
                 f"    semi-major {lo:5.1f}-{hi:5.1f} px: error {err:.4f} px, "
                 f"sigma_px {np.sqrt((df.sigma_px[s] ** 2).mean()):.4f}"
+            )
+        # Along each ellipse's own axes: the error, extraction's covariance, and one sigma.
+        c, s_ = np.cos(df["angle_rad"]), np.sin(df["angle_rad"])
+        along = {
+            "major": (
+                df.eu * c + df.ev * s_,
+                df.cov_uu * c * c + 2 * df.cov_uv * c * s_ + df.cov_vv * s_ * s_,
+            ),
+            "minor": (
+                -df.eu * s_ + df.ev * c,
+                df.cov_uu * s_ * s_ - 2 * df.cov_uv * c * s_ + df.cov_vv * c * c,
+            ),
+        }
+        ratio = df["semi_major_px"] / df["semi_minor_px"]
+        for lo, hi in ((1.0, 1.3), (1.3, 2.0), (2.0, 100.0)):
+            s = (ratio >= lo) & (ratio < hi)
+            cells = [
+                f"{k} {np.sqrt((e[s] ** 2).mean()):.4f} (cov {np.sqrt(v[s].mean()):.4f})"
+                for k, (e, v) in along.items()
+            ]
+            rows.append(
+                f"    axis ratio {lo:.1f}-{hi:.1f}: n {int(s.sum())}, error along "
+                + ", ".join(cells)
+                + f", one sigma_px {np.sqrt((df.sigma_px[s] ** 2).mean()):.4f}"
             )
         print("\n".join(rows))
 
