@@ -29,6 +29,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -411,19 +412,20 @@ def monte_carlo(
     return out, ind
 
 
-def rendered(run_id: str, store_root: str | None) -> None:
-    """Score a stored demo run: adjust's points3d vs acquire's truth_targets (nearest match)."""
-    from tasks.store import Store
+def rendered_errors(
+    store: Any, run: dict, p3: pd.DataFrame
+) -> tuple[np.ndarray, np.ndarray, pd.DataFrame]:
+    """(errors (N, 3) mm, true target ids, truth table) of a stored run's points3d ``p3``.
 
-    store = Store(store_root)
-    run = store.read_run(run_id)
-    p3 = pd.read_parquet(Path(store.ref_from_run(run, "adjust").dir) / "points3d.parquet")
-    tt = pd.read_parquet(Path(store.ref_from_run(run, "acquire").dir) / "truth_targets.parquet")
-    truth = tt.set_index("target_id")[["x_mm", "y_mm", "z_mm"]]
+    The coded targets fix a rigid alignment of the truth onto the estimate; every point then
+    takes its nearest true target (uncoded labels are the run's own), and the errors are left
+    after a rigid least-squares fit of those targets, in the estimate's (antenna) frame."""
+    acquire = Path(store.ref_from_run(run, "acquire").dir)
+    truth = pd.read_parquet(acquire / "truth_targets.parquet").set_index("target_id")
+    truth = truth[["x_mm", "y_mm", "z_mm"]]
     coded = p3[p3["target_id"].isin(truth.index)]
     est_c = coded[["x_mm", "y_mm", "z_mm"]].to_numpy()
     tru_c = truth.loc[coded["target_id"]].to_numpy()
-    _, s = _align(tru_c, est_c, scale=False)
     cp, cq = tru_c.mean(0), est_c.mean(0)
     u, _, vt = np.linalg.svd((tru_c - cp).T @ (est_c - cq))
     d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
@@ -432,10 +434,21 @@ def rendered(run_id: str, store_root: str | None) -> None:
     est = p3[["x_mm", "y_mm", "z_mm"]].to_numpy()
     nearest = np.argmin(((est[:, None, :] - tru_all[None]) ** 2).sum(-1), axis=1)
     ids = truth.index.to_numpy()[nearest]
+    aligned, _ = _align(truth.loc[ids].to_numpy(), est, scale=False)
+    return est - aligned, ids, truth
+
+
+def rendered(run_id: str, store_root: str | None) -> None:
+    """Score a stored demo run: adjust's points3d vs acquire's truth_targets (nearest match)."""
+    from tasks.store import Store
+
+    store = Store(store_root)
+    run = store.read_run(run_id)
+    p3 = pd.read_parquet(Path(store.ref_from_run(run, "adjust").dir) / "points3d.parquet")
+    err, ids, truth = rendered_errors(store, run, p3)
     dup = len(ids) - len(set(ids))
     true = truth.loc[ids].to_numpy()
-    aligned, _ = _align(true, est, scale=False)
-    err = est - aligned
+    est = p3[["x_mm", "y_mm", "z_mm"]].to_numpy()
     rmse = np.sqrt((err**2).mean(0))
     sig = np.sqrt((p3[["sx_mm", "sy_mm", "sz_mm"]].to_numpy() ** 2).mean(0))
     _, k = _align(est, true, scale=True)

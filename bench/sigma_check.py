@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.accuracy import _align  # noqa: E402
+from bench.accuracy import rendered_errors  # noqa: E402
 from tasks.covariance_table import covariance_from_table  # noqa: E402
 from tasks.store import Store  # noqa: E402
 
@@ -37,22 +37,10 @@ AXES = "xyz"
 
 
 def _errors(store: Store, run: dict, p3: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(errors, truth positions) per point, indexed by true target id (nearest after a rigid
-    alignment on the coded targets, as bench/accuracy.py --rendered does)."""
-    acquire = Path(store.ref_from_run(run, "acquire").dir)
-    truth = pd.read_parquet(acquire / "truth_targets.parquet").set_index("target_id")
-    xyz = truth[["x_mm", "y_mm", "z_mm"]]
-    coded = p3[p3["target_id"].isin(xyz.index)]
-    est_c = coded[["x_mm", "y_mm", "z_mm"]].to_numpy()
-    tru_c = xyz.loc[coded["target_id"]].to_numpy()
-    cp, cq = tru_c.mean(0), est_c.mean(0)
-    u, _, vt = np.linalg.svd((tru_c - cp).T @ (est_c - cq))
-    rot = (u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt).T
-    moved = (xyz.to_numpy() - cp) @ rot.T + cq
-    est = p3[["x_mm", "y_mm", "z_mm"]].to_numpy()
-    ids = xyz.index.to_numpy()[np.argmin(((est[:, None] - moved[None]) ** 2).sum(-1), axis=1)]
-    aligned, _ = _align(xyz.loc[ids].to_numpy(), est, scale=False)
-    return pd.DataFrame(est - aligned, index=ids, columns=list(AXES)), xyz.loc[ids]
+    """(errors, truth positions) per point, indexed by true target id (bench/accuracy.py's
+    alignment and matching)."""
+    err, ids, truth = rendered_errors(store, run, p3)
+    return pd.DataFrame(err, index=ids, columns=list(AXES)), truth.loc[ids]
 
 
 def _ratio_row(label: str, err: np.ndarray, sig: np.ndarray) -> str:
