@@ -24,7 +24,7 @@ Regimes (scene deformation): signal-dominated shapes (bow, waves: the extremes a
 well apart from the rest) and a nearly flat panel where noise dominates the shape (many points
 compete for the extremes: the noise bias is largest and hardest to correct).
 
-Usage: .venv/bin/python bench/coverage.py [--reps 100] [--draws 200] [--mode covariance|adjust]
+Usage: .venv/bin/python bench/coverage.py [--reps 100] [--draws 1000 (the product default)] [--mode covariance|adjust]
        [--regimes bow,waves,flat]
 With 100 repetitions a true 95 % coverage shows as 90-99 % (binomial 2-sigma band).
 """
@@ -147,14 +147,14 @@ class AdjustedMeasurement:
         return measured, r.covariance_mm2, float(minimum_zone(true).flatness_mm)
 
 
-# Alternative rule scored beside ours: u_bias = bias / ALT_U_BIAS (ours: 0.4 bias, the bias
-# estimate's measured relative spread; the alternative sqrt(3): rectangular over [0, 2 bias]).
-ALT_U_BIAS = float(np.sqrt(3.0))
+# The previous rule, scored beside ours: u_bias = ALT_U_BIAS_FRACTION x bias (ours: 0.3 bias,
+# U_BIAS_FRACTION in ivmp_core/flatness/uncertainty.py, where both are explained).
+ALT_U_BIAS_FRACTION = 0.4
 
 
-def _covered_with(unc: FigureUncertainty, f_true: float, divisor: float) -> bool:
+def _covered_with(unc: FigureUncertainty, f_true: float, fraction: float) -> bool:
     lo, hi = unc.mc_interval_mm
-    u_b = unc.bias_mm / divisor
+    u_b = fraction * unc.bias_mm
     corrected = unc.value_mm - unc.bias_mm
     below = float(np.hypot(hi - unc.mc_mean_mm, 1.96 * u_b))
     above = float(np.hypot(unc.mc_mean_mm - lo, 1.96 * u_b))
@@ -177,7 +177,7 @@ def run_regime(
         bias.append(unc.bias_mm)
         u.append(unc.u_mm)
         ours.append(unc.ci95_mm[0] <= f_true <= unc.ci95_mm[1])
-        alt.append(_covered_with(unc, f_true, ALT_U_BIAS))
+        alt.append(_covered_with(unc, f_true, ALT_U_BIAS_FRACTION))
         base.append(unc.mc_interval_mm[0] <= f_true <= unc.mc_interval_mm[1])
         width.append(unc.ci95_mm[1] - unc.ci95_mm[0])
         if (r + 1) % 10 == 0 or mode == "adjust":
@@ -201,7 +201,7 @@ def run_regime(
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=100)
-    ap.add_argument("--draws", type=int, default=200)
+    ap.add_argument("--draws", type=int, default=UncertaintyParams().draws)
     ap.add_argument("--mode", choices=("covariance", "adjust"), default="covariance")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--regimes", default="", help="comma-separated substrings of regime names")
@@ -239,8 +239,8 @@ def main() -> None:
         "bias = mean(F_measured) - F_true (actual); bias_est = mean of the Monte Carlo estimate;"
         " sd = spread of F_measured; u = mean reported standard uncertainty; ours = bias-"
         "corrected interval, GUM-S1 = plain interval of the draws (baseline); alt = ours with"
-        " u_bias = bias / sqrt 3 (rectangular over [0, 2 bias]); est rsd = relative spread of"
-        " the bias estimate over the repetitions (ours takes u_bias = 0.4 bias); mm"
+        " the previous u_bias = 0.4 bias; est rsd = relative spread of"
+        " the bias estimate over the repetitions (ours takes u_bias = 0.3 bias); mm"
     )
 
 

@@ -1,6 +1,6 @@
 """Why are the reported sigmas what they are? Diagnostics of stored rendered runs against truth.
 
-    .venv/bin/python bench/sigma_check.py --store DIR RUN [RUN ...] [--refit]
+    .venv/bin/python bench/sigma_check.py --store DIR RUN [RUN ...] [--refit] [--floor]
 
 For full-resolution demo runs of one scene (e.g. `ivmp demo --seed N --store DIR`, N = 1..5)
 prints, reading the truth the simulator stored (a bench may; no stage does):
@@ -14,7 +14,13 @@ prints, reading the truth the simulator stored (a bench may; no stage does):
 4. extraction against the true image centroids: per-image and radial mean error, error and
    sigma_px by ellipse size, and the adjustment's eccentricity prediction against the truth;
 5. with `--refit`: the adjustment rerun on the stored tables with one constant sigma_px
-   (the baseline weighting) beside the extracted sigma_px.
+   (the baseline weighting) beside the extracted sigma_px;
+6. with `--floor`: what limits the flatness spread over seeds. Each run is re-adjusted with its
+   plate calibration (as the product does) and with the simulator's true rig (no calibration
+   error at all, a bench-only experiment); for both, the flatness error against the truth, the
+   Monte Carlo spread u_mc the covariance predicts for the flatness (the product's 1000 draws),
+   and the bending of the z errors along the panel (ends against middle, fitted) against the
+   sd the covariance predicts for it.
 """
 
 from __future__ import annotations
@@ -107,7 +113,11 @@ def _extraction(store: Store, run: dict) -> pd.DataFrame:
     return df[df["dist"] < 1.0]
 
 
-def _refit(store: Store, run: dict, constant: bool) -> pd.DataFrame:
+def _refit(
+    store: Store, run: dict, constant: bool, true_rig: bool = False
+) -> tuple[pd.DataFrame, np.ndarray]:
+    """(points3d, covariance) of the adjustment rerun on the stored tables; `constant`: one
+    sigma_px for all; `true_rig`: the simulator's cameras instead of the run's calibration."""
     from flows.inspection_config import InspectionConfig
     from ivmp_core.photogrammetry.bundle_adjustment import adjust
     from tasks.calibrate import read_rig, read_rig_covariance
@@ -122,18 +132,56 @@ def _refit(store: Store, run: dict, constant: bool) -> pd.DataFrame:
         obs = obs.assign(sigma_px=float(np.median(obs["sigma_px"])))
     cfg = InspectionConfig.model_validate(run["config"])
     rec = refs["reconstruct"]
+    rig = cfg.rig if true_rig else read_rig(refs["calibrate"].dir)
     result = adjust(
         obs,
         images,
-        read_rig(refs["calibrate"].dir),
+        rig,
         store.read_table(rec, RECON_POSES),
         store.read_table(rec, TRACKS),
         store.read_table(rec, RECON_POINTS),
         cfg.scale_bars(),
         cfg.adjust.params(),
-        read_rig_covariance(refs["calibrate"].dir),
+        None if true_rig else read_rig_covariance(refs["calibrate"].dir),
     )
-    return result.points3d
+    return result.points3d, result.covariance_mm2
+
+
+def _bending(pos: pd.DataFrame, err_z: np.ndarray, cov_z: np.ndarray) -> tuple[float, float]:
+    """(fitted, predicted sd) of the z errors' bending along the panel, um: the coefficient of
+    a^2 in a quadratic surface, a along the panel's longest extent scaled to [-1, 1] (so it is
+    the deflection of the ends against the middle)."""
+    span = pos.max() - pos.min()
+    a, b = (pos[c].to_numpy() for c in span.sort_values().index[:0:-1])
+    a, b = (2 * (v - v.min()) / np.ptp(v) - 1 for v in (a, b))
+    pinv = np.linalg.pinv(np.c_[np.ones_like(a), a, b, a * a, a * b, b * b])[3]
+    return 1e3 * float(pinv @ err_z), 1e3 * float(np.sqrt(pinv @ cov_z @ pinv))
+
+
+def _floor(store: Store, runs: dict[str, dict]) -> None:
+    from ivmp_core.flatness.minimum_zone import minimum_zone
+    from ivmp_core.flatness.uncertainty import flatness_uncertainty
+
+    errors: dict[str, list[float]] = {"plate calibration": [], "true rig": []}
+    for rid, run in runs.items():
+        cells = []
+        for label, true_rig in (("plate calibration", False), ("true rig", True)):
+            p3, cov = _refit(store, run, False, true_rig)
+            err, pos = _errors(store, run, p3)
+            est = p3[["x_mm", "y_mm", "z_mm"]].to_numpy()
+            flat_err = (
+                minimum_zone(est).flatness_mm - minimum_zone(est - err.to_numpy()).flatness_mm
+            )
+            u_mc = flatness_uncertainty(est, covariance_mm2=cov).get().u_mc_mm
+            bend, bend_sd = _bending(pos, err["z"].to_numpy(), cov[2::3, 2::3])
+            errors[label].append(flat_err)
+            cells.append(
+                f"{label}: flatness err {flat_err:+.4f} u_mc {u_mc:.4f} mm, bending "
+                f"{bend:+.2f} (sd {bend_sd:.2f}) um"
+            )
+        print(f"{rid}  " + " | ".join(cells))
+    for label, e in errors.items():
+        print(f"{label}: flatness error std over the runs {np.std(e, ddof=1):.4f} mm")
 
 
 def main() -> int:
@@ -141,6 +189,7 @@ def main() -> int:
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--store", required=True)
     ap.add_argument("--refit", action="store_true", help="also re-adjust with constant sigma_px")
+    ap.add_argument("--floor", action="store_true", help="also: what limits the seed spread")
     args = ap.parse_args()
     store = Store(args.store)
     runs = {r: store.read_run(r) for r in args.runs}
@@ -239,12 +288,15 @@ def main() -> int:
         for constant in (False, True):
             e_all, s_all = [], []
             for run in runs.values():
-                p3 = _refit(store, run, constant)
+                p3, _ = _refit(store, run, constant)
                 e, _ = _errors(store, run, p3)
                 e_all.append(e.to_numpy())
                 s_all.append(p3[["sx_mm", "sy_mm", "sz_mm"]].to_numpy())
             label = "constant sigma_px" if constant else "extracted sigma_px"
             print(_ratio_row(label, np.vstack(e_all), np.vstack(s_all)))
+    if args.floor:
+        print("\n## 6. flatness spread: plate calibration vs the true rig (re-adjusted)")
+        _floor(store, runs)
     return 0
 
 

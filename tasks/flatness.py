@@ -36,7 +36,7 @@ from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
 # 2: Monte Carlo uncertainty (flatness_uncertainty table, summary keys).
-SPEC = StageSpec("flatness", 2)
+SPEC = StageSpec("flatness", 3)
 
 
 def points_input(inputs: dict[str, StageRef]) -> StageRef:

@@ -17,11 +17,15 @@ the noise's standard deviation (the width of a max of competing noisy values), a
 see noise variance 2 sigma^2 against the measurement's sigma^2, so b_mc = (sqrt(2) - 1) bias;
 where the extremes are well separated b_mc and bias are both ~0. (Using b_mc itself, the
 plain bootstrap correction, leaves ~60 % of the bias in: bench/coverage.py.) The corrected
-estimate is F - bias. The bias estimate varies from one measurement to the next by about 40 %
-of itself (it depends on which points happen to compete; bench/coverage.py prints the measured
-relative spread), so the correction carries a standard uncertainty u_bias = 0.4 bias
-(`U_BIAS_FRACTION`). (A rectangular [0, 2 bias], bias / sqrt(3), over-covered: 99-100 % in
-three of six regimes of the coverage bench.) The standard uncertainty
+estimate is F - bias. The correction carries a standard uncertainty u_bias = 0.3 bias
+(`U_BIAS_FRACTION`), from two measured parts (bench/coverage.py, 100 repetitions per regime,
+observation-level and covariance modes): the estimate varies from one measurement to the next
+by 0.18-0.24 of itself (it depends on which points happen to compete), and the sqrt growth it
+assumes overstates the bias by 4-39 % where the extremes are partly separated (there the bias
+grows faster than sigma); sqrt(0.22^2 + 0.2^2) ~ 0.3. (0.4 bias over-covered the waves regime,
+100 %; a rectangular [0, 2 bias], bias / sqrt(3), over-covered three of six regimes; fitting the
+growth exponent from a second, wider set of draws doubled the estimate's spread, 0.37-0.48, and
+under-covered, 75-87 %.) The standard uncertainty
 `u_mm` combines the spread of the draws `u_mc_mm` with u_bias; the 95 % interval is the
 reflected (basic bootstrap) interval about the corrected estimate, each side widened in
 quadrature by 1.96 u_bias. GUM S1's plain probabilistically symmetric interval [q2.5, q97.5]
@@ -59,8 +63,8 @@ _BLOCK = 256
 _METHODS: tuple[Method, Method] = ("exact", "lsq")
 # bias / b_mc when the bias grows like the noise's standard deviation (module docstring).
 BIAS_SCALE = 1.0 / (np.sqrt(2.0) - 1.0)
-# u_bias / bias: the measured relative spread of the bias estimate (module docstring).
-U_BIAS_FRACTION = 0.4
+# u_bias / bias: spread and model error of the bias estimate, measured (module docstring).
+U_BIAS_FRACTION = 0.3
 
 
 class UncertaintyParams(Params):
