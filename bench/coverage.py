@@ -24,8 +24,9 @@ Regimes (scene deformation): signal-dominated shapes (bow, waves: the extremes a
 well apart from the rest) and a nearly flat panel where noise dominates the shape (many points
 compete for the extremes: the noise bias is largest and hardest to correct).
 
-Usage: .venv/bin/python bench/coverage.py [--reps 100] [--draws 1000 (the product default)] [--mode covariance|adjust]
+Usage: .venv/bin/python bench/coverage.py [--reps 100] [--draws 1000] [--mode covariance|adjust]
        [--regimes bow,waves,flat]
+(--draws defaults to the product's 1000.)
 With 100 repetitions a true 95 % coverage shows as 90-99 % (binomial 2-sigma band).
 """
 
@@ -43,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ivmp_core.flatness.minimum_zone import minimum_zone  # noqa: E402
 from ivmp_core.flatness.uncertainty import (  # noqa: E402
+    U_BIAS_FRACTION,
     FigureUncertainty,
     UncertaintyParams,
     flatness_uncertainty,
@@ -240,7 +242,7 @@ def main() -> None:
         " sd = spread of F_measured; u = mean reported standard uncertainty; ours = bias-"
         "corrected interval, GUM-S1 = plain interval of the draws (baseline); alt = ours with"
         " the previous u_bias = 0.4 bias; est rsd = relative spread of"
-        " the bias estimate over the repetitions (ours takes u_bias = 0.3 bias); mm"
+        f" the bias estimate over the repetitions (ours takes u_bias = {U_BIAS_FRACTION} bias); mm"
     )
 
 
