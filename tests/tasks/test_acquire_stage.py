@@ -75,22 +75,26 @@ def test_kill_inside_a_station_keeps_completed_stations_and_reacquires_the_cut_o
 
     proc = _acquire(tmp_path / "b")
     stages = tmp_path / "b" / "stages" / "acquire"
-    cut: Path | None = None
+    partial: Path | None = None
     deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and cut is None:
-        # Inside a station: its marker is written before the platform moves, its record after
-        # its images; kill while the third station is under way.
-        for marker in stages.glob(".partial-*/stations/*.started"):
-            if len(list(marker.parent.glob("*.json"))) >= 2:
-                cut = marker
+    while time.monotonic() < deadline and partial is None:
+        # Kill once two stations are complete: the next one is then under way (its marker is
+        # written before the platform moves, its record after its images).
+        for stations in stages.glob(".partial-*/stations"):
+            if len(list(stations.glob("*.json"))) >= 2:
+                partial = stations.parent
         time.sleep(0.01)
-    assert cut is not None, "acquisition made no progress"
+    assert partial is not None, "acquisition made no progress"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    partial = cut.parents[1]
+    # What the kill left is read after it: the station(s) cut are those with a marker and no
+    # record (the next one is started while the current one is read, so there can be two; a
+    # station whose record was written just before the kill is complete, marker or not).
     done_before = {p.stem for p in (partial / "stations").glob("*.json")}
-    cut_station = int(cut.stem)
-    assert 2 <= len(done_before) < n_stations and f"{cut_station:03d}" not in done_before
+    cut_stations = {
+        int(p.stem) for p in (partial / "stations").glob("*.started") if p.stem not in done_before
+    }
+    assert 2 <= len(done_before) < n_stations and cut_stations, (done_before, cut_stations)
     kept = {p.name: p.read_bytes() for p in (partial / "images").glob("s*.png")}
     assert not list(stages.glob("[!.]*")), "looks complete after kill"
 
@@ -107,13 +111,15 @@ def test_kill_inside_a_station_keeps_completed_stations_and_reacquires_the_cut_o
             assert data == kept[f"{image_id}.png"]
             assert by_id.loc[image_id, "sha256"] == ref_by_id.loc[image_id, "sha256"]
             assert by_id.loc[image_id, "interrupted_attempts"] == 0
-    again = images[images["station_id"] == cut_station]
-    assert len(again) == 2 and (again["interrupted_attempts"] == 1).all()
-    others = images[images["station_id"] != cut_station]
+    again = images[images["station_id"].isin(cut_stations)]
+    assert len(again) == 2 * len(cut_stations) and (again["interrupted_attempts"] == 1).all()
+    others = images[~images["station_id"].isin(cut_stations)]
     assert (others["interrupted_attempts"] == 0).all()
     # The re-acquired station's images and truth agree: its truth poses are its own.
     poses = pd.read_parquet(resumed / "truth_poses.parquet")
-    assert set(poses.loc[poses["station_id"] == cut_station, "image_id"]) == set(again["image_id"])
+    assert set(poses.loc[poses["station_id"].isin(cut_stations), "image_id"]) == set(
+        again["image_id"]
+    )
     log = pd.read_parquet(resumed / "device_log.parquet")
     assert (log["outcome"] == "ok").mean() > 0.9 and log["device"].nunique() >= 6
     assert not (resumed / "stations").exists()
