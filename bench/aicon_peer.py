@@ -1,0 +1,155 @@
+"""Peer check (issue 19): our free-network adjustment vs AICON 3D Studio on its own project.
+
+Data: ../shared/data/aicon_network_jaicov (JAICOV's example, GPL-3). Ours reads only `.phc`,
+`.ior` (initial camera) and `.scale`, orients from scratch and adjusts; AICON's results
+(`.obc`, `.eor`, the protocol `example.htm`) are read here only, to compare. Point 1087 is left
+out on both sides: AICON computed no coordinate for it (it is absent from its `.obc`), although
+the `.phc` marks its 4 rays active. Nothing was tuned on this network: the weights (0.0005 mm)
+and the outlier test value (4.706) are AICON's protocol settings, the model's form was checked
+against AICON's residuals.
+
+Variants: "ours" (every image point sigma 0.0005 mm); "ours, AICON's weights": four image
+points (images 48 and 54, both with 5 rays) get sigma 0.005 mm as in AICON's protocol table,
+which its outlier passes set; nothing in the input files says so. Points and orientations are
+compared after a 7-parameter similarity (our datum is the inner constraint about our own
+start, AICON's about its own); our covariance is rotated into AICON's frame for the sigmas.
+
+Usage: .venv/bin/python bench/aicon_peer.py
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ivmp_core.photogrammetry.aicon_format import parse_eor, parse_obc
+from ivmp_core.photogrammetry.aicon_network import AiconProject, NetworkParams, adjust_aicon_project
+from ivmp_core.photogrammetry.photogrammetric_camera import INTERIOR_NAMES, rotation_from_angles
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "aicon_network_jaicov"
+AICON_S0_MM = 0.000405
+AICON_REDUNDANCY = 18804
+AICON_DEWEIGHTED = ((48, 27, 0.005), (48, 49, 0.005), (48, 60, 0.005), (54, 49, 0.005))
+PROTOCOL_NAMES = {"Ck": "c", "Xh": "xh", "Yh": "yh", "A1": "a1", "A2": "a2", "B1": "b1", "B2": "b2"}
+
+
+def protocol_interior(text: str) -> dict[str, tuple[float, float]]:
+    """AICON's adjusted interior parameters and sigmas from its protocol (free ones only)."""
+    out = {}
+    for key, name in PROTOCOL_NAMES.items():
+        m = re.search(rf"{key}\s*:\s*([-+0-9.eE]+)\s+([-+0-9.eE]+)", text)
+        out[name] = (float(m.group(1)), float(m.group(2)))
+    return out
+
+
+def similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares s, R, t with b ~ s R a + t (Umeyama)."""
+    ca, cb = a.mean(0), b.mean(0)
+    u, sv, vt = np.linalg.svd((b - cb).T @ (a - ca))
+    d = np.diag([1.0, 1.0, np.linalg.det(u @ vt)])
+    rot = u @ d @ vt
+    s = float(np.trace(np.diag(sv) @ d) / np.sum((a - ca) ** 2))
+    return s, rot, cb - s * rot @ ca
+
+
+def run(label: str, params: NetworkParams, project: AiconProject, aicon: dict) -> list[str]:
+    t0 = time.perf_counter()
+    outcome = adjust_aicon_project(project, params)
+    total = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    # wall time of the adjustment alone (incl. covariance), from the same start
+    from ivmp_core.photogrammetry.free_network import adjust_free_network
+
+    r0 = outcome.result
+    adjust_free_network(
+        outcome.data,
+        r0.camera.with_values(np.asarray(aicon["ior_start"])),
+        r0.poses,
+        r0.points,
+        params.adjust,
+    )
+    t_adjust = time.perf_counter() - t1
+    r = outcome.result
+    ids = outcome.data.point_ids
+    obc = np.array([aicon["obc"][int(p)] for p in ids])
+    s, rot, t = similarity(r.points, obc[:, :3])
+    diff_um = 1000 * ((s * (rot @ r.points.T).T + t) - obc[:, :3])
+    cov = s**2 * np.einsum("ij,pjk,lk->pil", rot, r.point_cov_mm2, rot)
+    ratio = np.sqrt(np.einsum("pii->pi", cov)) / obc[:, 3:]
+    eor = np.array([aicon["eor"][int(i)] for i in outcome.data.image_ids])
+    centre_mm = (s * (rot @ r.poses[:, :3].T).T + t) - eor[:, :3]
+    r_ours = rot @ rotation_from_angles(r.poses[:, 3:])
+    r_aicon = rotation_from_angles(eor[:, 3:])
+    rel = np.einsum("nji,njk->nik", r_aicon, r_ours)
+    ang_urad = 1e6 * np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    lines = [
+        f"== {label}: {len(outcome.data.image_ids)} images, {len(ids)} points, "
+        f"{int(r.used.sum())} image points, outliers {list(r.outliers)}, left out {list(outcome.left_out)}",
+        f"{'quantity':34s} {'ours':>14s} {'AICON':>14s} {'ours/AICON or diff':>20s}",
+        f"{'s0 (mm, image)':34s} {r.sigma0_mm:14.7f} {AICON_S0_MM:14.6f} {r.sigma0_mm / AICON_S0_MM:20.4f}",
+        f"{'redundancy':34s} {r.redundancy:14d} {AICON_REDUNDANCY:14d} {r.redundancy - AICON_REDUNDANCY:20d}",
+        f"{'scale bar 506-507 adjusted (mm)':34s} {r.distance_adjusted_mm[0]:14.5f} {1389.688:14.5f} "
+        f"{r.distance_adjusted_mm[0] - 1389.688:20.5f}",
+        f"{'similarity scale - 1 (ppm)':34s} {1e6 * (s - 1):14.3f}",
+    ]
+    for k, axis in enumerate("XYZ"):
+        lines.append(
+            f"{'point ' + axis + ' diff RMS / max (um)':34s} {np.sqrt(np.mean(diff_um[:, k] ** 2)):14.3f} "
+            f"{np.abs(diff_um[:, k]).max():14.3f}"
+        )
+    for k, axis in enumerate("XYZ"):
+        q = ratio[:, k]
+        lines.append(
+            f"{'sigma ' + axis + ' ours/AICON med [min,max]':34s} {np.median(q):14.4f} "
+            f"{'':14s} [{q.min():.3f}, {q.max():.3f}]"
+        )
+    free = r.camera.free_indices()
+    sig = np.sqrt(np.diag(r.interior_cov))
+    for j, idx in enumerate(free):
+        name = INTERIOR_NAMES[idx]
+        val, s_a = aicon["interior"][name]
+        lines.append(
+            f"{'interior ' + name + ' (diff/sigma_A, s/s_A)':34s} {r.camera.values[idx]:14.7e} {val:14.7e} "
+            f"{(r.camera.values[idx] - val) / s_a:9.4f} {sig[j] / s_a:9.4f}"
+        )
+    lines += [
+        f"{'centres diff RMS / max (mm)':34s} {np.sqrt(np.mean(centre_mm**2)):14.5f} {np.abs(centre_mm).max():14.5f}",
+        f"{'attitude diff RMS / max (urad)':34s} {np.sqrt(np.mean(ang_urad**2)):14.3f} {ang_urad.max():14.3f}",
+        f"{'wall: import+orient+adjust (s)':34s} {total:14.2f}",
+        f"{'wall: adjustment incl. cov (s)':34s} {t_adjust:14.2f}",
+    ]
+    return lines
+
+
+def main() -> int:
+    if not DATA.exists():
+        print(f"no data at {DATA}", file=sys.stderr)
+        return 2
+    read = lambda ext: (DATA / f"example.{ext}").read_text(encoding="latin-1")  # noqa: E731
+    project = AiconProject(
+        read("phc"), read("ior"), read("scale"), ("example.phc", "example.ior", "example.scale")
+    )
+    from ivmp_core.photogrammetry.photogrammetric_camera import parse_ior
+
+    aicon = {
+        "obc": parse_obc(read("obc")),
+        "eor": parse_eor(read("eor")),
+        "interior": protocol_interior(re.sub(r"<[^>]+>", " ", read("htm"))),
+        "ior_start": parse_ior(read("ior"))[0].values,
+    }
+    base = NetworkParams(exclude_points=(1087,))
+    for label, params in (
+        ("ours", base),
+        ("ours, AICON's weights", base.model_copy(update={"point_sigma_mm": AICON_DEWEIGHTED})),
+    ):
+        print("\n".join(run(label, params, project, aicon)))
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
