@@ -648,3 +648,95 @@ TABLES: dict[str, TableSchema] = {
         QA,
     )
 }
+
+# -- imported target networks (`ivmp network`, AICON projects) -----------------------------------
+NETWORK_IMAGE_POINTS = TableSchema(
+    "network_image_points",
+    1,
+    (
+        _c("image_id", I64, "image number of the imported project"),
+        _c("point_id", I64, "object point number (the target_id of points3d)"),
+        _c("camera_id", I64, "camera number (the .ior's)"),
+        _c("x_mm", F64, "measured image x, mm in the image plane (x right, sensor centre)"),
+        _c("y_mm", F64, "measured image y, mm in the image plane (y up)"),
+        _c("line", I64, "line of the imported file"),
+    ),
+    "active measured image points of an imported network",
+)
+
+NETWORK_DISTANCES = TableSchema(
+    "network_distances",
+    1,
+    (
+        _c("distance_id", I64, "distance number of the imported file"),
+        _c("label", STR, "its name"),
+        _c("point_a", I64, "first point number"),
+        _c("point_b", I64, "second point number"),
+        _c("length_mm", F64, "nominal length (observation)"),
+        _c("sigma_mm", F64, "its a-priori sigma"),
+        _c("adjusted_mm", F64, "adjusted length (NaN before the adjustment)"),
+        _c("line", I64, "line of the imported file"),
+    ),
+    "distance observations (scale bars) of a network",
+)
+
+NETWORK_INTERIOR = TableSchema(
+    "network_interior",
+    1,
+    (
+        _c("camera_id", I64, "camera number"),
+        _c("parameter", STR, "c, xh, yh, a1..a3, b1, b2, c1, c2, r0, sensor_width, ..."),
+        _c("value", F64, "value in AICON units (mm, mm^-2, mm^-4, mm^-6, mm^-1, 1, px)"),
+        _c("sigma", F64, "adjusted 1-sigma (NaN: fixed or not adjusted)"),
+        _c("free", BOOL, "adjusted (True) or fixed"),
+    ),
+    "photogrammetric camera (AICON .ior), one row per parameter",
+)
+
+NETWORK_POSES = TableSchema(
+    "network_poses",
+    1,
+    (
+        _c("image_id", I64, "image number"),
+        _c("x0_mm", F64, "projection centre X"),
+        _c("y0_mm", F64, "projection centre Y"),
+        _c("z0_mm", F64, "projection centre Z"),
+        _c("omega_deg", F64, "omega (AICON omega-phi-kappa)"),
+        _c("phi_deg", F64, "phi"),
+        _c("kappa_deg", F64, "kappa"),
+        _c("s_x0_mm", F64, "1-sigma of X0 (NaN before the adjustment)"),
+        _c("s_y0_mm", F64, "1-sigma of Y0"),
+        _c("s_z0_mm", F64, "1-sigma of Z0"),
+        _c("oriented", BOOL, "False: left out"),
+        _c("note", STR, "why it was left out ('' when oriented)"),
+    ),
+    "exterior orientation of each image of a network",
+)
+
+NETWORK_RESIDUALS = TableSchema(
+    "network_residuals",
+    1,
+    (
+        _c("image_id", I64, "image number"),
+        _c("point_id", I64, "point number"),
+        _c("vx_mm", F64, "residual x, computed - measured"),
+        _c("vy_mm", F64, "residual y"),
+        _c("test_x", F64, "standardised residual |v| / (s0 sqrt(r)) (NaN: not computed)"),
+        _c("test_y", F64, "standardised residual y"),
+        _c("used", BOOL, "False: rejected as an outlier"),
+    ),
+    "image residuals of the free-network adjustment",
+)
+
+TABLES.update(
+    {
+        s.name: s
+        for s in (
+            NETWORK_IMAGE_POINTS,
+            NETWORK_DISTANCES,
+            NETWORK_INTERIOR,
+            NETWORK_POSES,
+            NETWORK_RESIDUALS,
+        )
+    }
+)

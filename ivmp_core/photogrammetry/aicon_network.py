@@ -9,7 +9,13 @@ from pydantic import Field
 
 from ivmp_core.errors import InputError
 from ivmp_core.params import Params
-from ivmp_core.photogrammetry.aicon_format import check_observations, parse_phc, parse_scale
+from ivmp_core.photogrammetry.aicon_format import (
+    Distance,
+    ImagePoints,
+    check_observations,
+    parse_phc,
+    parse_scale,
+)
 from ivmp_core.photogrammetry.free_network import (
     FreeNetworkParams,
     FreeNetworkResult,
@@ -18,11 +24,17 @@ from ivmp_core.photogrammetry.free_network import (
 )
 from ivmp_core.photogrammetry.network_selection import build_network_data, restrict_network
 from ivmp_core.photogrammetry.network_start import (
+    NetworkStart,
     NetworkStartParams,
     check_connected,
     orient_network,
 )
-from ivmp_core.photogrammetry.photogrammetric_camera import DEFAULT_FREE, INTERIOR_NAMES, parse_ior
+from ivmp_core.photogrammetry.photogrammetric_camera import (
+    DEFAULT_FREE,
+    INTERIOR_NAMES,
+    PhotogrammetricCamera,
+    parse_ior,
+)
 
 
 class NetworkParams(Params):
@@ -58,41 +70,43 @@ class NetworkOutcome:
     start_pair: tuple[int, int]
 
 
-def adjust_aicon_project(
-    project: AiconProject, params: NetworkParams | None = None, progress=None
-) -> NetworkOutcome:
-    """Parse and check the files, orient from scratch, adjust as a free network."""
-    params = params or NetworkParams()
-    phc_name, ior_name, scale_name = project.names
+def network_inputs(
+    obs: ImagePoints,
+    cameras: list[PhotogrammetricCamera],
+    distances: list[Distance],
+    params: NetworkParams,
+    names: tuple[str, str, str],
+) -> tuple[NetworkData, np.ndarray, PhotogrammetricCamera]:
+    """Check parsed files against each other and index them: (data, `.phc` rows used, camera)."""
+    phc_name, ior_name, scale_name = names
     unknown = [n for n in params.free_interior if n not in INTERIOR_NAMES]
     if unknown:
         raise InputError(
             f"free_interior: unknown parameter(s) {unknown}; known: {list(INTERIOR_NAMES)}"
         )
-    cameras = {c.camera_id: c for c in parse_ior(project.ior, ior_name, params.free_interior)}
-    obs = parse_phc(project.phc, phc_name)
-    bad = np.flatnonzero(~np.isin(obs.camera_id, list(cameras)))
+    by_id = {c.camera_id: c.with_free(params.free_interior) for c in cameras}
+    bad = np.flatnonzero(~np.isin(obs.camera_id, list(by_id)))
     if len(bad):
         raise InputError(
             f"{phc_name} line {obs.line[bad[0]]}: camera {obs.camera_id[bad[0]]} is not in {ior_name} "
-            f"(cameras there: {sorted(cameras)})"
+            f"(cameras there: {sorted(by_id)})"
         )
     if len(np.unique(obs.camera_id)) > 1:
         raise InputError(
             f"{phc_name}: several cameras ({sorted(set(obs.camera_id.tolist()))}); one is supported"
         )
-    camera = cameras[int(obs.camera_id[0])]
-    distances = parse_scale(project.scale, scale_name) if project.scale.strip() else []
-    keep = ~np.isin(obs.point_id, np.array(params.exclude_points, dtype=np.int64))
+    camera = by_id[int(obs.camera_id[0])]
+    excluded = np.array(params.exclude_points, dtype=np.int64)
+    keep = ~np.isin(obs.point_id, excluded)
     if not keep.any():
         raise InputError(f"{phc_name}: every point is excluded")
-    kept = type(obs)(
-        obs.image_id[keep],
-        obs.point_id[keep],
-        obs.camera_id[keep],
-        obs.xy_mm[keep],
-        obs.line[keep],
-        obs.name,
+    kept = replace(
+        obs,
+        image_id=obs.image_id[keep],
+        point_id=obs.point_id[keep],
+        camera_id=obs.camera_id[keep],
+        xy_mm=obs.xy_mm[keep],
+        line=obs.line[keep],
     )
     check_observations(
         kept,
@@ -107,9 +121,29 @@ def adjust_aicon_project(
             sigma[(img == image) & (pt == point)] = value
         data = replace(data, sigma_xy_mm=sigma)
     check_connected(data, phc_name, params.start.min_shared_points)
+    return data, rows, camera
+
+
+def adjust_aicon_project(
+    project: AiconProject, params: NetworkParams | None = None, progress=None
+) -> NetworkOutcome:
+    """Parse and check the files, orient from scratch, adjust as a free network."""
+    params = params or NetworkParams()
+    phc_name, ior_name, scale_name = project.names
+    cameras = parse_ior(project.ior, ior_name, params.free_interior)
+    obs = parse_phc(project.phc, phc_name)
+    distances = parse_scale(project.scale, scale_name) if project.scale.strip() else []
+    data, rows, camera = network_inputs(obs, cameras, distances, params, project.names)
     start = orient_network(data, camera, params.start, progress)
+    return adjust_from_start(data, rows, camera, start, params, progress)
+
+
+def adjust_from_start(
+    data, rows, camera, start: NetworkStart, params: NetworkParams, progress=None
+) -> NetworkOutcome:
+    """Adjust the oriented part of ``data`` from ``start``'s initial values."""
     sub, poses, points, sub_rows = restrict_network(data, start.poses, start.points)
     if len(sub.point_ids) < 4:
-        raise InputError(f"{phc_name}: fewer than 4 object points could be triangulated")
+        raise InputError("fewer than 4 object points could be triangulated")
     result = adjust_free_network(sub, camera, poses, points, params.adjust, progress)
     return NetworkOutcome(result, sub, rows[sub_rows], start.left_out, start.start_pair)
