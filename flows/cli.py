@@ -79,6 +79,25 @@ def build_parser() -> argparse.ArgumentParser:
         "--refresh", action="store_true", help="with --store: recompute every stage (no cache)"
     )
 
+    p = sub.add_parser(
+        "network", help="adjust an imported target network (AICON project), flatness, report"
+    )
+    p.add_argument("folder", metavar="DIR", help="project folder: one .phc, one .ior, a .scale")
+    p.add_argument("--format", choices=["aicon"], default="aicon", help="project format")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--export", metavar="OUT", help="also write the result as AICON files into OUT")
+    p.add_argument(
+        "--config", metavar="FILE", help="parameter TOML (sections network, flatness, report)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a parameter, e.g. network.exclude_points=[1087]",
+    )
+    _store_arg(p)
+
     p = sub.add_parser("demo", help="a complete simulated inspection, every stage, the report")
     p.add_argument("--scene", metavar="FILE")
     p.add_argument("--seed", type=int, default=0)
@@ -239,6 +258,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "sweep": ("flows.sweep", "sweep_command"),
     "server": ("flows.server", "server_command"),
     "nightly": ("flows.nightly", "nightly_command"),
+    "network": ("flows.network", "network_command"),
 }
 
 

@@ -64,6 +64,10 @@ def pipeline_steps(pipeline: str) -> tuple[Step, ...]:
         from flows.inspection_pipeline import INSPECTION_PIPELINE, REPLAY_PIPELINE
 
         PIPELINES.update(inspection=INSPECTION_PIPELINE, replay=REPLAY_PIPELINE)
+    if base == "network" and base not in PIPELINES:
+        from flows.network import network_pipeline
+
+        PIPELINES["network"] = network_pipeline()
     if base not in PIPELINES or variant not in ("", "sweep"):
         raise StoreError(f"unknown pipeline {pipeline!r}")
     steps = PIPELINES[base]

@@ -32,6 +32,10 @@ def config_model(pipeline: str) -> type[Params]:
         return PointsConfig
     if base in ("inspection", "replay"):
         return inspection_config_model()
+    if base == "network":
+        from flows.network import NetworkConfig
+
+        return NetworkConfig
     from flows.config import ConfigError
 
     raise ConfigError(f"unknown pipeline {pipeline!r}")

@@ -40,8 +40,9 @@ SPEC = StageSpec("flatness", 3)
 
 
 def points_input(inputs: dict[str, StageRef]) -> StageRef:
-    """The one upstream stage that provides points3d (`adjust` in an inspection, `points` on import)."""
-    for name in ("adjust", "points"):
+    """The one upstream stage that provides points3d (`adjust` in an inspection, `points` on
+    import, `network_adjust` for an imported target network)."""
+    for name in ("adjust", "network_adjust", "points"):
         if name in inputs:
             return inputs[name]
     raise KeyError("flatness needs an 'adjust' or 'points' input")

@@ -16,53 +16,18 @@ import numpy as np
 import pandas as pd
 from prefect import task
 
-from ivmp_core.errors import InputError
-from ivmp_core.params import Params
 from ivmp_core.photogrammetry.aicon_format import Distance, ImagePoints, parse_phc, parse_scale
 from ivmp_core.photogrammetry.photogrammetric_camera import (
     INTERIOR_NAMES,
     PhotogrammetricCamera,
     parse_ior,
 )
+from tasks.network_files import ROLES, NetworkSource, project_files, source_params
 from tasks.schemas import NETWORK_DISTANCES, NETWORK_IMAGE_POINTS, NETWORK_INTERIOR
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import OutsideInput, StageRef, StageWriter, Store
 
-ROLES = ("phc", "ior", "scale")
 _SENSOR = ("r0", "sensor_width", "sensor_height", "width_px", "height_px")
-
-
-class NetworkSource(Params):
-    """Identity of an imported project: each file's content hash ('' for no `.scale`)."""
-
-    format: str = "aicon"
-    phc_sha256: str
-    ior_sha256: str
-    scale_sha256: str = ""
-
-
-def project_files(folder: Path) -> dict[str, Path]:
-    """The project's `.phc`, `.ior` and (optional) `.scale` in ``folder``: exactly one of each."""
-    if not folder.is_dir():
-        raise InputError(f"{folder}: not a directory (an AICON project folder is expected)")
-    found: dict[str, Path] = {}
-    for role in ROLES:
-        files = sorted(folder.glob(f"*.{role}"))
-        if len(files) > 1:
-            raise InputError(
-                f"{folder}: several .{role} files ({', '.join(f.name for f in files)})"
-            )
-        if files:
-            found[role] = files[0]
-        elif role != "scale":
-            raise InputError(f"{folder}: no .{role} file")
-    return found
-
-
-def source_params(files: Mapping[str, Path]) -> NetworkSource:
-    from tasks.stage_files import sha256_file
-
-    return NetworkSource(**{f"{role}_sha256": sha256_file(path) for role, path in files.items()})
 
 
 def _outside(params: Any, runtime: Mapping[str, Any]) -> list[OutsideInput]:
@@ -208,3 +173,6 @@ def network_import_task(
     return run_stage(
         Store(store_root), SPEC, params, inputs, _compute, refresh=refresh, paths=paths or {}
     )
+
+
+__all__ = ["SPEC", "NetworkSource", "network_import_task", "project_files", "source_params"]
