@@ -94,17 +94,11 @@ def points_from_table(df: pd.DataFrame, name: str) -> ImagePoints:
 
 
 def distances_from_table(df: pd.DataFrame) -> list[Distance]:
+    ints = df[["distance_id", "point_a", "point_b", "line"]].to_numpy(np.int64)
+    floats = df[["length_mm", "sigma_mm"]].to_numpy(float)
     return [
-        Distance(
-            int(r.distance_id),
-            str(r.label),
-            int(r.point_a),
-            int(r.point_b),
-            float(r.length_mm),
-            float(r.sigma_mm),
-            int(r.line),
-        )
-        for r in df.itertuples()
+        Distance(int(i[0]), str(label), int(i[1]), int(i[2]), float(f[0]), float(f[1]), int(i[3]))
+        for i, f, label in zip(ints, floats, df["label"], strict=True)
     ]
 
 

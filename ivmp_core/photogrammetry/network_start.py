@@ -120,8 +120,8 @@ def orient_network(
     }
     cv2.setRNGSeed(params.seed)
     eye = np.eye(3)
-    rot_cv = [None] * m
-    t_cv = [None] * m
+    rot_cv: list[np.ndarray | None] = [None] * m
+    t_cv: list[np.ndarray | None] = [None] * m
     points = np.full((p, 3), np.nan)
 
     inc = scipy.sparse.csr_matrix(
@@ -210,8 +210,9 @@ def orient_network(
         _triangulate_new(data, cv_xy, rot_cv, t_cv, points, obs_of_image)
     poses = np.full((m, 6), np.nan)
     for k in range(m):
-        if rot_cv[k] is not None and np.isfinite(rot_cv[k]).all():
-            poses[k] = _cv_pose(rot_cv[k], t_cv[k])
+        rk, tk = rot_cv[k], t_cv[k]
+        if rk is not None and tk is not None and np.isfinite(rk).all():
+            poses[k] = _cv_pose(rk, tk)
     _apply_scale(data, poses, points)
     if progress:
         progress(f"orient: {int(np.isfinite(poses[:, 0]).sum())} of {m} images oriented")
