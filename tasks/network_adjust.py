@@ -199,7 +199,7 @@ def _adjust(
     free = [INTERIOR_NAMES[i] for i in r.camera.free_indices()]
     isig = dict(zip(free, np.sqrt(np.diag(r.interior_cov)), strict=True))
     writer.write_table(NETWORK_INTERIOR, interior_table(r.camera, isig))
-    test = r.test_value if r.test_value is not None else np.full_like(r.residual_mm, np.nan)
+    test = r.test_value
     writer.write_table(
         NETWORK_RESIDUALS,
         pd.DataFrame(
@@ -239,6 +239,7 @@ def _adjust(
             "outliers": [list(o) for o in r.outliers],
             "left_out_images": [list(x) for x in outcome.left_out],
             "iterations": r.n_iterations,
+            "redundancy_numbers": "exact" if r.point_cov_full_mm2 is not None else "mean r/n",
             "adjust_seconds": round(seconds, 3),
             "rms_sigma_mm": np.sqrt(np.mean(sigma**2, axis=0)).tolist(),
             "scale_bars_mm": {f"{a}-{b}": v for (a, b), v in adjusted.items()},

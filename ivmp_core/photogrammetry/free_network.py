@@ -65,7 +65,8 @@ class FreeNetworkResult:
     ``point_cov_mm2`` (p, 3, 3) and ``pose_sigma`` (m, 6) scaled by the a-posteriori s0;
     ``interior_cov`` (k, k) of the camera's free parameters (``camera.free`` order);
     ``point_cov_full_mm2`` (3p, 3p) or None when too large; ``test_value`` (n, 2) standardised
-    residuals (None without the full covariance); ``distance_adjusted_mm`` (d,)."""
+    residuals |v| sqrt(p) / (s0 sqrt(r)) with ``redundancy_number`` r (n, 2): exact when the full
+    covariance is computed, else the mean r / n; ``distance_adjusted_mm`` (d,)."""
 
     camera: PhotogrammetricCamera
     poses: np.ndarray
@@ -79,8 +80,8 @@ class FreeNetworkResult:
     pose_sigma: np.ndarray
     interior_cov: np.ndarray
     point_cov_full_mm2: np.ndarray | None
-    test_value: np.ndarray | None
-    redundancy_number: np.ndarray | None
+    test_value: np.ndarray
+    redundancy_number: np.ndarray
     distance_adjusted_mm: np.ndarray
     outliers: tuple[tuple[int, int], ...]
 
@@ -292,7 +293,7 @@ def adjust_free_network(
     while True:
         result = _adjust_once(data, camera, poses, points, used, params, progress)
         camera, poses, points = result.camera, result.poses, result.points
-        if result.test_value is None or len(outliers) >= params.max_outliers:
+        if len(outliers) >= params.max_outliers:
             break
         t = np.where(used[:, None], result.test_value, 0.0).max(axis=1)
         worst = int(np.argmax(t))
@@ -352,17 +353,18 @@ def _adjust_once(data, camera, poses, points, used, params, progress):
     q_cc, q_blocks, q_full = solver.covariance(full)
     residual = np.zeros_like(data.xy_mm)
     residual[used] = -w.reshape(-1, 2)
-    test = r_num = None
+    r_num = np.ones_like(data.xy_mm)
     if q_full is not None:
-        r_rows = _redundancy_numbers(cols, vals, weight, q_full)
-        r_num = np.ones_like(data.xy_mm)
-        r_num[used] = r_rows.reshape(-1, 2)
-        test = np.zeros_like(data.xy_mm)
-        test[used] = (
-            np.abs(w.reshape(-1, 2))
-            * np.sqrt(weight.reshape(-1, 2))
-            / (s0 * np.sqrt(np.maximum(r_num[used], 1e-12)))
-        )
+        r_num[used] = _redundancy_numbers(cols, vals, weight, q_full).reshape(-1, 2)
+    else:
+        # no full cofactor matrix: every observation gets the mean redundancy number r / n
+        r_num[used] = redundancy / n_obs
+    test = np.zeros_like(data.xy_mm)
+    test[used] = (
+        np.abs(w.reshape(-1, 2))
+        * np.sqrt(weight.reshape(-1, 2))
+        / (s0 * np.sqrt(np.maximum(r_num[used], 1e-12)))
+    )
     var = s0**2
     pose_var = np.diag(q_cc)[k:].reshape(m, 6) * var
     return FreeNetworkResult(

@@ -92,3 +92,16 @@ def test_disconnected_network_names_the_groups():
     )
     with pytest.raises(InputError, match=r"net\.phc: network is disconnected into 2 groups"):
         check_connected(cut, "net.phc", 5)
+
+
+def test_without_full_covariance_blocks_agree_and_the_test_uses_mean_redundancy():
+    data, cam, poses, pts = simulate(seed=4, n_images=12, grid=5)
+    full = adjust_free_network(data, cam, poses, pts)
+    blocks = adjust_free_network(
+        data, cam, poses, pts, FreeNetworkParams(full_covariance_max_unknowns=0)
+    )
+    assert blocks.point_cov_full_mm2 is None
+    np.testing.assert_allclose(blocks.point_cov_mm2, full.point_cov_mm2, rtol=1e-6, atol=1e-14)
+    mean_r = full.redundancy / (2 * len(data.xy_mm) + 1)
+    np.testing.assert_allclose(blocks.redundancy_number, mean_r)
+    assert np.mean(full.redundancy_number) == pytest.approx(mean_r, rel=0.01)
