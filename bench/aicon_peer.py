@@ -14,7 +14,13 @@ which its outlier passes set; nothing in the input files says so. Points and ori
 compared after a 7-parameter similarity (our datum is the inner constraint about our own
 start, AICON's about its own); our covariance is rotated into AICON's frame for the sigmas.
 
-Usage: .venv/bin/python bench/aicon_peer.py
+Second table: honesty of our sigmas where the truth is known (not tuned on either): the
+synthetic network of `ivmp_core.simulation.target_network` (24 images, 49 points, image noise
+0.0005 mm), oriented from scratch from a wrong camera (c +0.2 %, A1/A2 -20 %), per seed: RMS
+error / RMS sigma per axis after a rigid fit onto the truth (the datum's own degrees of
+freedom), the share of |error| < 1.96 sigma (95 % expected), and s0 / the true noise.
+
+Usage: .venv/bin/python bench/aicon_peer.py [--seeds 10]
 """
 
 from __future__ import annotations
@@ -125,7 +131,51 @@ def run(label: str, params: NetworkParams, project: AiconProject, aicon: dict) -
     return lines
 
 
+def synthetic(seeds: int) -> list[str]:
+    from ivmp_core.photogrammetry.free_network import adjust_free_network
+    from ivmp_core.photogrammetry.network_selection import restrict_network
+    from ivmp_core.photogrammetry.network_start import orient_network
+    from ivmp_core.simulation.target_network import TRUE_VALUES, simulate
+
+    lines = [
+        f"== synthetic network, {seeds} seeds: ours vs the truth",
+        f"{'seed':>4s} {'err/sig X':>10s} {'err/sig Y':>10s} {'err/sig Z':>10s} "
+        f"{'in 1.96 sig':>12s} {'s0/true':>8s} {'c z-score':>10s}",
+    ]
+    ratios, cover = [], []
+    for seed in range(seeds):
+        data, cam, _, pts = simulate(seed=100 + seed)
+        start_cam = cam.with_values(TRUE_VALUES * np.r_[1.002, 0, 0, 0.8, 0.8, 0, 0, 0, 1, 1])
+        start = orient_network(data, start_cam)
+        sub, p0, x0, _ = restrict_network(data, start.poses, start.points)
+        r = adjust_free_network(sub, start_cam, p0, x0)
+        truth = pts[np.searchsorted(data.point_ids, sub.point_ids)]
+        _, rot, t = similarity(r.points, truth)
+        err = (rot @ r.points.T).T + (truth.mean(0) - rot @ r.points.mean(0)) - truth
+        cov = np.einsum("ij,pjk,lk->pil", rot, r.point_cov_mm2, rot)
+        sig = np.sqrt(np.einsum("pii->pi", cov))
+        ratio = np.sqrt((err**2).mean(0)) / np.sqrt((sig**2).mean(0))
+        inside = float(np.mean(np.abs(err) < 1.96 * sig))
+        zc = (r.camera.value("c") - TRUE_VALUES[0]) / np.sqrt(r.interior_cov[0, 0])
+        ratios.append(ratio)
+        cover.append(inside)
+        lines.append(
+            f"{seed:4d} {ratio[0]:10.3f} {ratio[1]:10.3f} {ratio[2]:10.3f} {inside:12.3f} "
+            f"{r.sigma0_mm / 0.0005:8.3f} {zc:10.2f}"
+        )
+    q = np.sqrt(np.mean(np.array(ratios) ** 2, axis=0))
+    lines.append(
+        f"{'all':>4s} {q[0]:10.3f} {q[1]:10.3f} {q[2]:10.3f} {np.mean(cover):12.3f}   (RMS over seeds)"
+    )
+    return lines
+
+
 def main() -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10, help="synthetic seeds (0: none)")
+    args = parser.parse_args()
     if not DATA.exists():
         print(f"no data at {DATA}", file=sys.stderr)
         return 2
@@ -148,6 +198,8 @@ def main() -> int:
     ):
         print("\n".join(run(label, params, project, aicon)))
         print()
+    if args.seeds:
+        print("\n".join(synthetic(args.seeds)))
     return 0
 
 

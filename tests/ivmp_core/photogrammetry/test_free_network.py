@@ -7,7 +7,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.photogrammetry.free_network import FreeNetworkParams, adjust_free_network
 from ivmp_core.photogrammetry.network_selection import restrict_network
 from ivmp_core.photogrammetry.network_start import check_connected, orient_network
-from tests.ivmp_core.photogrammetry.network_sim import TRUE_VALUES, simulate
+from ivmp_core.simulation.target_network import TRUE_VALUES, simulate
 
 
 def _similarity(a, b):

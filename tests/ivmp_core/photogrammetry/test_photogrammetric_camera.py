@@ -12,7 +12,7 @@ from ivmp_core.photogrammetry.photogrammetric_camera import (
     reduced_from_measured,
     rotation_from_angles,
 )
-from tests.ivmp_core.photogrammetry.network_sim import simulate, true_camera
+from ivmp_core.simulation.target_network import simulate, true_camera
 
 IOR = """       1     -999   -28.78507     0.01735     0.05669 -1.09607e-004 1.49566e-007     13.488
                                                0.00000e+000

@@ -1,4 +1,8 @@
-"""A synthetic single-camera network with known truth (tests only)."""
+"""A synthetic single-camera target network with known truth (tests and benches only).
+
+A flat 1 m x 1 m grid of targets (20 mm waviness) seen from a dome of images with 90-degree
+rolls, through the photogrammetric camera; Gaussian image noise; one diagonal scale bar.
+"""
 
 from __future__ import annotations
 
