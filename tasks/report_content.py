@@ -261,6 +261,12 @@ def collect(
             else:
                 content.adjust[name] = table
         content.adjust_summary = _optional_json(inputs["adjust"], "adjust_summary.json")
+    elif "network_adjust" in inputs:
+        why = (
+            "free-network adjustment of an imported target network: see the network_adjust "
+            "stage's network_poses, network_interior, network_residuals and summary.json"
+        )
+        content.missing.update(dict.fromkeys(ADJUST_TABLES, why))
     else:
         why = "the points were imported, not adjusted from images (no adjust stage in this run)"
         content.missing.update(dict.fromkeys(ADJUST_TABLES, why))

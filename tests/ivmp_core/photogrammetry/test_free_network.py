@@ -105,3 +105,28 @@ def test_without_full_covariance_blocks_agree_and_the_test_uses_mean_redundancy(
     mean_r = full.redundancy / (2 * len(data.xy_mm) + 1)
     np.testing.assert_allclose(blocks.redundancy_number, mean_r)
     assert np.mean(full.redundancy_number) == pytest.approx(mean_r, rel=0.01)
+
+
+def test_image_that_cannot_be_oriented_is_listed_with_why():
+    data, cam, poses, pts = simulate(seed=6, n_images=10, grid=5)
+    # a new image sharing 5 new points with image 1 only: connected, but nothing to resect on
+    first = np.flatnonzero(data.image_index == 0)[:5]
+    other = np.flatnonzero(data.image_index == 1)[:5]
+    new_pt = len(data.point_ids) + np.arange(5)
+    new_img = len(data.image_ids)
+    extended = dataclasses.replace(
+        data,
+        image_ids=np.r_[data.image_ids, 99],
+        point_ids=np.r_[data.point_ids, 901 + np.arange(5)],
+        image_index=np.r_[data.image_index, np.zeros(5, int), np.full(5, new_img)],
+        point_index=np.r_[data.point_index, new_pt, new_pt],
+        xy_mm=np.r_[data.xy_mm, data.xy_mm[first], data.xy_mm[other]],
+    )
+    check_connected(extended, "net.phc", 5)
+    start = orient_network(extended, cam)
+    assert start.left_out == (
+        (99, "only 0 of its points could be triangulated (5 needed for a resection)"),
+    )
+    sub, p0, x0, _ = restrict_network(extended, start.poses, start.points)
+    assert 99 not in sub.image_ids and not np.isin(901 + np.arange(5), sub.point_ids).any()
+    assert adjust_free_network(sub, cam, p0, x0).sigma0_mm == pytest.approx(0.0005, rel=0.15)
