@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ivmp_core.photogrammetry.aicon_format import parse_eor, parse_obc
-from ivmp_core.photogrammetry.aicon_network import AiconProject, NetworkParams, adjust_aicon_project
+from ivmp_core.photogrammetry.aicon_network import AiconProject, NetworkParams
 from ivmp_core.photogrammetry.photogrammetric_camera import INTERIOR_NAMES, rotation_from_angles
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "aicon_network_jaicov"
@@ -63,22 +63,24 @@ def similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.ndar
 
 
 def run(label: str, params: NetworkParams, project: AiconProject, aicon: dict) -> list[str]:
-    t0 = time.perf_counter()
-    outcome = adjust_aicon_project(project, params)
-    total = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    # wall time of the adjustment alone (incl. covariance), from the same start
-    from ivmp_core.photogrammetry.free_network import adjust_free_network
+    from ivmp_core.photogrammetry.aicon_format import parse_phc, parse_scale
+    from ivmp_core.photogrammetry.aicon_network import adjust_from_start, network_inputs
+    from ivmp_core.photogrammetry.network_start import orient_network
+    from ivmp_core.photogrammetry.photogrammetric_camera import parse_ior
 
-    r0 = outcome.result
-    adjust_free_network(
-        outcome.data,
-        r0.camera.with_values(np.asarray(aicon["ior_start"])),
-        r0.poses,
-        r0.points,
-        params.adjust,
+    t0 = time.perf_counter()
+    obs = parse_phc(project.phc, project.names[0])
+    cameras = parse_ior(project.ior, project.names[1], params.free_interior)
+    data, rows, camera = network_inputs(
+        obs, cameras, parse_scale(project.scale), params, project.names
     )
-    t_adjust = time.perf_counter() - t1
+    t_import = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    start = orient_network(data, camera, params.start)
+    t_orient = time.perf_counter() - t0
+    t0, c0 = time.perf_counter(), time.process_time()
+    outcome = adjust_from_start(data, rows, camera, start, params)
+    t_adjust, c_adjust = time.perf_counter() - t0, time.process_time() - c0
     r = outcome.result
     ids = outcome.data.point_ids
     obc = np.array([aicon["obc"][int(p)] for p in ids])
@@ -125,8 +127,10 @@ def run(label: str, params: NetworkParams, project: AiconProject, aicon: dict) -
     lines += [
         f"{'centres diff RMS / max (mm)':34s} {np.sqrt(np.mean(centre_mm**2)):14.5f} {np.abs(centre_mm).max():14.5f}",
         f"{'attitude diff RMS / max (urad)':34s} {np.sqrt(np.mean(ang_urad**2)):14.3f} {ang_urad.max():14.3f}",
-        f"{'wall: import+orient+adjust (s)':34s} {total:14.2f}",
-        f"{'wall: adjustment incl. cov (s)':34s} {t_adjust:14.2f}",
+        f"{'wall: parse + checks (s)':34s} {t_import:14.2f}",
+        f"{'wall: orientation from scratch (s)':34s} {t_orient:14.2f}",
+        f"{'wall: adjustment incl. cov (s)':34s} {t_adjust:14.2f}   (AICON: 5 s in its protocol)",
+        f"{'CPU: adjustment incl. cov (s)':34s} {c_adjust:14.2f}   (all threads; wall > CPU = load)",
     ]
     return lines
 
@@ -183,13 +187,10 @@ def main() -> int:
     project = AiconProject(
         read("phc"), read("ior"), read("scale"), ("example.phc", "example.ior", "example.scale")
     )
-    from ivmp_core.photogrammetry.photogrammetric_camera import parse_ior
-
     aicon = {
         "obc": parse_obc(read("obc")),
         "eor": parse_eor(read("eor")),
         "interior": protocol_interior(re.sub(r"<[^>]+>", " ", read("htm"))),
-        "ior_start": parse_ior(read("ior"))[0].values,
     }
     base = NetworkParams(exclude_points=(1087,))
     for label, params in (
