@@ -52,6 +52,17 @@ def protocol_interior(text: str) -> dict[str, tuple[float, float]]:
     return out
 
 
+def protocol_correlation(text: str) -> np.ndarray:
+    """AICON's 7 x 7 interior correlation matrix (Ck Xh Yh A1 A2 B1 B2) from its protocol."""
+    block = [ln for ln in text[text.index("Korrelation:") :].splitlines()[1:10] if ln.strip()][:7]
+    corr = np.eye(7)
+    for i, line in enumerate(block):
+        values = [float(v) for v in line.split()[1:]]
+        corr[i, : len(values)] = values
+        corr[: len(values), i] = values
+    return corr
+
+
 def similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Least-squares s, R, t with b ~ s R a + t (Umeyama)."""
     ca, cb = a.mean(0), b.mean(0)
@@ -124,6 +135,11 @@ def run(label: str, params: NetworkParams, project: AiconProject, aicon: dict) -
             f"{'interior ' + name + ' (diff/sigma_A, s/s_A)':34s} {r.camera.values[idx]:14.7e} {val:14.7e} "
             f"{(r.camera.values[idx] - val) / s_a:9.4f} {sig[j] / s_a:9.4f}"
         )
+    cov = r.interior_cov
+    corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+    lines.append(
+        f"{'interior correlations max |diff|':34s} {np.abs(corr - aicon['corr']).max():14.4f}"
+    )
     lines += [
         f"{'centres diff RMS / max (mm)':34s} {np.sqrt(np.mean(centre_mm**2)):14.5f} {np.abs(centre_mm).max():14.5f}",
         f"{'attitude diff RMS / max (urad)':34s} {np.sqrt(np.mean(ang_urad**2)):14.3f} {ang_urad.max():14.3f}",
@@ -191,6 +207,7 @@ def main() -> int:
         "obc": parse_obc(read("obc")),
         "eor": parse_eor(read("eor")),
         "interior": protocol_interior(re.sub(r"<[^>]+>", " ", read("htm"))),
+        "corr": protocol_correlation(re.sub(r"<[^>]+>", " ", read("htm"))),
     }
     base = NetworkParams(exclude_points=(1087,))
     for label, params in (
