@@ -338,11 +338,15 @@ def _adjust_once(data, camera, poses, points, used, params, progress):
             progress(f"adjust: iteration {iteration}, largest update {step:.2e} mm")
         if step < params.converged_mm:
             break
+    else:
+        raise InputError(
+            f"adjustment did not converge in {params.max_iterations} iterations "
+            f"(last update {step:.2e} mm): check the initial values and the observations"
+        )
     cols, vals, w, weight, dcols, dvals, dw_obs, dw, _, length = _design(
         data, camera, poses, points, used, params
     )
-    normal, rhs = _normal(cols, vals, w, weight, dcols, dvals, dw_obs, dw, n_unknowns)
-    solver = _Solver(normal, inner_constraints(points, with_scale), n_cam, coupled)
+    # covariance from the last iteration's factors: its update was below converged_mm
     n_obs = len(w) + len(dw_obs)
     redundancy = n_obs - n_unknowns + (7 if with_scale else 6)
     if redundancy <= 0:
