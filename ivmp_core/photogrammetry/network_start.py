@@ -25,6 +25,7 @@ from ivmp_core.photogrammetry.photogrammetric_camera import (
     PhotogrammetricCamera,
     angles_from_rotation,
     reduced_from_measured,
+    rotation_from_angles,
 )
 
 # camera frame of OpenCV (x right, y down, looking along +z) from AICON's (x right, y up, -z)
@@ -214,6 +215,7 @@ def orient_network(
         if rk is not None and tk is not None and np.isfinite(rk).all():
             poses[k] = _cv_pose(rk, tk)
     _apply_scale(data, poses, points)
+    _to_object_frame(poses, points)
     if progress:
         progress(f"orient: {int(np.isfinite(poses[:, 0]).sum())} of {m} images oriented")
     return NetworkStart(
@@ -258,3 +260,24 @@ def _apply_scale(data: NetworkData, poses: np.ndarray, points: np.ndarray) -> No
     s = float(np.mean(data.distance_mm[ok] / length[ok]))
     points *= s
     poses[:, :3] *= s
+
+
+def _to_object_frame(poses: np.ndarray, points: np.ndarray) -> None:
+    """Move the start into the object's own frame, in place: origin at the points' centroid,
+    x/y along their largest/second extent, z their normal towards the cameras (right-handed).
+    The inner constraints keep this frame through the adjustment."""
+    ok = np.isfinite(points).all(axis=1)
+    if ok.sum() < 3:
+        return
+    centroid = points[ok].mean(axis=0)
+    _, _, vt = np.linalg.svd(points[ok] - centroid)
+    axes = vt.copy()  # rows: x, y, z of the object frame in the start frame
+    cams = np.isfinite(poses).all(axis=1)
+    if cams.any() and np.mean((poses[cams, :3] - centroid) @ axes[2]) < 0:
+        axes[2] *= -1
+    if np.linalg.det(axes) < 0:
+        axes[1] *= -1
+    points[:] = (points - centroid) @ axes.T
+    rot = rotation_from_angles(poses[cams, 3:])
+    poses[cams, :3] = (poses[cams, :3] - centroid) @ axes.T
+    poses[cams, 3:] = angles_from_rotation(axes @ rot)
