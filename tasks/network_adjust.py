@@ -243,6 +243,12 @@ def _adjust(
             "adjust_seconds": round(seconds, 3),
             "rms_sigma_mm": np.sqrt(np.mean(sigma**2, axis=0)).tolist(),
             "scale_bars_mm": {f"{a}-{b}": v for (a, b), v in adjusted.items()},
+            "interior_free": free,
+            "interior_correlation": np.round(
+                r.interior_cov
+                / np.sqrt(np.outer(np.diag(r.interior_cov), np.diag(r.interior_cov))),
+                4,
+            ).tolist(),
         },
     )
 
