@@ -151,6 +151,37 @@ def run(label: str, params: NetworkParams, project: AiconProject, aicon: dict) -
     return lines
 
 
+def model_check(read, aicon: dict) -> list[str]:
+    """Our model's residuals at AICON's own solution against the residuals AICON wrote."""
+    from ivmp_core.photogrammetry.photogrammetric_camera import corrections, parse_ior, project
+
+    cam = parse_ior(read("ior"))[0]
+    values = cam.values.copy()
+    for name, (value, _) in aicon["interior"].items():
+        values[INTERIOR_NAMES.index(name)] = value  # the protocol's digits, not the .ior's
+    cam = cam.with_values(values)
+    rows = np.array([ln.split() for ln in read("phc").splitlines() if ln.strip()], dtype=float)
+    rows = rows[(rows[:, 9] > 0) & np.isin(rows[:, 1], list(aicon["obc"]))]
+    pts = np.array([aicon["obc"][int(q)][:3] for q in rows[:, 1]])
+    poses = np.array([aicon["eor"][int(i)] for i in rows[:, 0]])
+    xy, v_aicon = rows[:, 2:4], rows[:, 6:8]
+    pr = project(cam, poses, pts)
+    ours = pr.xy_mm - xy
+    # the alternative reading: corrections at the measured coordinates
+    bare = cam.with_values(np.r_[values[:3], np.zeros(7)])  # no corrections: xh + xs
+    xs = project(bare, poses, pts).xy_mm - [cam.value("xh"), cam.value("yh")]
+    dx, dy, *_ = corrections(cam, xs[:, 0], xs[:, 1])
+    dxm, dym, *_ = corrections(cam, xy[:, 0] - cam.value("xh"), xy[:, 1] - cam.value("yh"))
+    alt = ours - np.column_stack([dx, dy]) + np.column_stack([dxm, dym])
+    rms = lambda a: 1e6 * np.sqrt(np.mean(a**2, axis=0))  # noqa: E731  nm
+    return [
+        "== model check: residuals at AICON's own solution vs AICON's .phc residuals (nm RMS x, y)",
+        f"corrections at projected coordinates (ours)   {rms(ours - v_aicon)[0]:8.1f} {rms(ours - v_aicon)[1]:8.1f}",
+        f"corrections at measured coordinates           {rms(alt - v_aicon)[0]:8.1f} {rms(alt - v_aicon)[1]:8.1f}",
+        f"AICON's residuals themselves                  {rms(v_aicon)[0]:8.1f} {rms(v_aicon)[1]:8.1f}",
+    ]
+
+
 def synthetic(seeds: int) -> list[str]:
     from ivmp_core.photogrammetry.free_network import adjust_free_network
     from ivmp_core.photogrammetry.network_selection import restrict_network
@@ -209,6 +240,8 @@ def main() -> int:
         "interior": protocol_interior(re.sub(r"<[^>]+>", " ", read("htm"))),
         "corr": protocol_correlation(re.sub(r"<[^>]+>", " ", read("htm"))),
     }
+    print("\n".join(model_check(read, aicon)))
+    print()
     base = NetworkParams(exclude_points=(1087,))
     for label, params in (
         ("ours", base),
