@@ -8,17 +8,19 @@ parametric angle in (u, v), v pointing down), binarised half-way between the dot
 levels, and read at the sector phase that separates 0 and 1 best. A ring is accepted only when
 every sector is clearly 0 or 1 on every sampled radius and the gap inside and the band outside
 the ring are background, which keeps neighbouring targets crossing the ring from reading as
-a (wrong) code.
+a (wrong) code. Which number a clear ring carries is the code family's business
+(`ivmp_core.targets.code_families`); a ring may be decoded by several families at once.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-from ivmp_core.targets.codes import CodeRingGeometry, decode_word, word_from_sectors
+from ivmp_core.targets.code_families import CodeFamily, code_family
+from ivmp_core.targets.codes import CodeRingGeometry
 from ivmp_core.targets.ellipse_fit import Ellipse
 
 SAMPLES_PER_SECTOR = 12
@@ -33,12 +35,18 @@ class RingReading:
     ``confidence``: 0..1, the smallest margin of a sector's mean level from the 0/1 threshold,
     doubled (1 = every sector fully 0 or fully 1).
     ``sectors``: (n_bits,) bool as read, sector 0 at the chosen phase, or None.
+    ``margin``: the decode's margin (`ivmp_core.targets.code_families.Decoded`), NaN unread.
+    ``uncoded_reason``: why a ring that was seen got no number ("" when decoded or no ring).
+    ``family_codes``: (family name, code ID or None) for every family the ring was decoded by.
     """
 
     has_ring: bool
     code_id: int | None
     confidence: float
     sectors: np.ndarray | None = None
+    margin: float = float("nan")
+    uncoded_reason: str = ""
+    family_codes: tuple[tuple[str, int | None], ...] = ()
 
 
 NO_RING = RingReading(False, None, 0.0)
@@ -76,6 +84,8 @@ def read_code_ring(
     n_bits: int,
     geometry: CodeRingGeometry,
     min_confidence: float = 0.4,
+    families: tuple[CodeFamily, ...] | None = None,
+    min_margin: float = 1.0,
 ) -> RingReading:
     """Read the ring around a fitted dot ellipse.
 
@@ -88,7 +98,11 @@ def read_code_ring(
         geometry: ring radii in dot radii.
         min_confidence: sectors must sit at least this (0..1, doubled margin) from the 0/1
             threshold for the ring to decode.
+        families: families of ``n_bits`` sectors to decode by (the first gives ``code_id``);
+            None = the AICON-compatible ring of ``n_bits``.
+        min_margin: `ivmp_core.targets.code_families.CodeFamily.decode`'s decision margin.
     """
+    families = families or (code_family(f"aicon{n_bits}"),)
     span = dot_level - background_level
     if span == 0:
         return NO_RING
@@ -111,7 +125,7 @@ def read_code_ring(
     if on.mean() < 0.5 / n_bits:
         return NO_RING
     if np.mean(levels[n_ring:] > 0.5) > 0.02:
-        return RingReading(True, None, 0.0)
+        return RingReading(True, None, 0.0, uncoded_reason="ring surroundings not clear")
     # Material anywhere across the band counts: the dot radius of a small blurred target is
     # off by a few tenths of a pixel, which shifts the band by more than its sampling step.
     votes: np.ndarray = np.any(on, axis=0).astype(np.float64)  # (n_samples,)
@@ -121,5 +135,61 @@ def read_code_ring(
     confidence = float(margins[best])
     sectors = sector_means[best] > 0.5
     if confidence < min_confidence:
-        return RingReading(True, None, confidence, sectors)
-    return RingReading(True, decode_word(word_from_sectors(sectors), n_bits), confidence, sectors)
+        return RingReading(True, None, confidence, sectors, uncoded_reason="sectors unclear")
+    evidence = 2.0 * sector_means[best] - 1.0
+    decoded = [(f.name, f.decode(evidence, min_margin)) for f in families]
+    first = decoded[0][1]
+    reason = "" if first.code_id is not None else "low margin" if first.valid else "invalid word"
+    return RingReading(
+        True,
+        first.code_id,
+        confidence,
+        sectors,
+        first.margin,
+        reason,
+        tuple((name, d.code_id) for name, d in decoded),
+    )
+
+
+def read_families(
+    image: np.ndarray,
+    ellipse: Ellipse,
+    dot_level: float,
+    background_level: float,
+    families: tuple[CodeFamily, ...],
+    geometry: CodeRingGeometry | None,
+    min_confidence: float,
+    min_margin: float,
+) -> RingReading:
+    """`read_code_ring` once per ring layout (sector count and radii) of ``families``; the
+    reading of the first family's layout is returned, with every family's code ID in
+    ``family_codes`` (registry order of ``families``), or the first that decoded. ``geometry`` overrides the families'
+    ring radii (None = each family's own)."""
+    groups: dict[tuple[int, CodeRingGeometry], list[CodeFamily]] = {}
+    for f in families:
+        groups.setdefault((f.n_bits, geometry or f.ring), []).append(f)
+    readings = [
+        read_code_ring(
+            image,
+            ellipse,
+            dot_level,
+            background_level,
+            n,
+            ring,
+            min_confidence,
+            tuple(fs),
+            min_margin,
+        )
+        for (n, ring), fs in groups.items()
+    ]
+    if len(readings) == 1:
+        return readings[0]
+    codes = dict(pair for r in readings for pair in r.family_codes)
+    # The layout that decoded speaks for the target (its confidence and sectors).
+    first = next((r for r in readings if r.code_id is not None), readings[0])
+    return replace(
+        first,
+        code_id=codes.get(families[0].name),
+        has_ring=any(r.has_ring for r in readings),
+        family_codes=tuple((f.name, codes.get(f.name)) for f in families),
+    )

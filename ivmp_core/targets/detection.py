@@ -93,7 +93,9 @@ def _full_scale(image: np.ndarray) -> float:
     return float(2**bits - 1)
 
 
-def _suppress(targets: list[MeasuredTarget], ring: CodeRingGeometry) -> list[MeasuredTarget]:
+def _suppress(
+    targets: list[MeasuredTarget], ring: CodeRingGeometry, any_family: bool = False
+) -> list[MeasuredTarget]:
     """Drop blobs nested in a larger target (see below), blobs on a ringed target's code
     ring, and marginal blobs within a ring's reach of a larger target (segments of a code
     ring left unread)."""
@@ -124,9 +126,17 @@ def _suppress(targets: list[MeasuredTarget], ring: CodeRingGeometry) -> list[Mea
         nested |= marginal[near] & (rho < reach) & (area[near] < area[i])
         if t.ring.has_ring:
             smaller = minor[near] < 0.8 * t.ellipse.semi_minor_px
-            nested |= (rho < reach) & (smaller | (t.ring.code_id is not None))
+            nested |= (rho < reach) & (smaller | _decoded(t, any_family))
         dropped[near[nested]] = True
     return [t for t, d in zip(targets, dropped, strict=True) if not d]
+
+
+def _decoded(t: MeasuredTarget, any_family: bool) -> bool:
+    """Decoded by the first family read, or (``any_family``: under ``auto``, where the image's
+    pick may be another) by any."""
+    if t.ring.code_id is not None:
+        return True
+    return any_family and any(c is not None for _, c in t.ring.family_codes)
 
 
 def empty_targets_table() -> pd.DataFrame:
@@ -134,9 +144,11 @@ def empty_targets_table() -> pd.DataFrame:
     return pd.DataFrame({name: pd.Series(dtype=dtype) for name, dtype in COLUMNS.items()})
 
 
-def _table(targets: list[MeasuredTarget]) -> pd.DataFrame:
+def _table(targets: list[MeasuredTarget], families: tuple[str, ...]) -> pd.DataFrame:
+    """The table of `COLUMNS`, sorted, plus one ``_family:NAME`` column (Int64) per family."""
+    extra = {f"_family:{n}": pd.Series(dtype="Int64") for n in families}
     if not targets:
-        return empty_targets_table()
+        return empty_targets_table().assign(**extra)
     cov = np.array([t.cov for t in targets])
     rows = {
         "u_px": [t.ellipse.u_px for t in targets],
@@ -164,6 +176,10 @@ def _table(targets: list[MeasuredTarget]) -> pd.DataFrame:
         "marginal": [t.marginal for t in targets],
     }
     df = pd.DataFrame(rows).astype(COLUMNS)
+    for name in families:
+        df[f"_family:{name}"] = pd.array(
+            [dict(t.ring.family_codes).get(name) for t in targets], dtype="Int64"
+        )
     return df.sort_values(["v_px", "u_px"], ignore_index=True)
 
 
@@ -179,6 +195,15 @@ class Extraction:
     """Blobs and fitted dots rejected by `ExtractionParams.max_diameter_px` (0 without a cap)."""
     rejected: dict[str, int]
     """Measured blobs rejected, by reason (``"too large"``, ``"incomplete edge"``, ...)."""
+    code_family: str | None = None
+    """Family whose numbers ``targets.code_id`` holds (None: codes not read)."""
+    family_codes: dict[str, pd.Series] | None = None
+    """Every family read (``auto``): its code IDs (Int64, aligned with ``targets``' rows,
+    duplicates within the image already removed)."""
+    uncoded: dict[str, int] | None = None
+    """Targets with a ring seen but no number, by reason, for ``code_family``: ``"sectors
+    unclear"``, ``"ring surroundings not clear"``, ``"invalid word"``, ``"low margin"``,
+    ``"duplicate in image"`` (the same number read on two targets: both stay uncoded)."""
 
 
 def _search_passes(params: ExtractionParams, shape: tuple[int, ...]) -> list[float]:
@@ -255,7 +280,11 @@ def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -
         candidates += found if k == 0 else [replace(c, min_blob_px=min_size) for c in found]
         min_size = 0.75 * max_size
     capped = params.max_diameter_px is not None and params.max_diameter_px < min(img.shape)
-    ctx = MeasureContext(img, params, noise, min_contrast, min_clean, full_scale, min_area)
+    families = params.code_families()
+    auto = params.code_family == "auto"
+    ctx = MeasureContext(
+        img, params, noise, min_contrast, min_clean, full_scale, min_area, families
+    )
     # Compact blobs (dots) first: once a coded target is decoded, candidates on its ring are
     # skipped unmeasured, which saves most of the work on code-ring segments.
     candidates.sort(key=lambda c: -c.area_px / max((c.u1 - c.u0) * (c.v1 - c.v0), 1))
@@ -269,11 +298,11 @@ def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -
         for t in measure_candidate(cand, ctx, seen[cand.polarity]):
             if isinstance(t, MeasuredTarget):
                 targets.append(t)
-                if t.ring.code_id is not None:
+                if _decoded(t, auto):
                     _mark_ring(skip, t.ellipse, params.ring.outer_radius_ratio + 0.5)
             else:
                 rejected[t] += 1
-    targets = _suppress(targets, params.ring)
+    targets = _suppress(targets, params.ring, auto)
     reach = params.ring.outer_radius_ratio + 0.5
     for pol, rows in seen.items():
         weak = [t for t in targets if t.marginal and t.polarity == pol]
@@ -283,7 +312,44 @@ def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -
             drop = {id(t) for t in weak if marginal_near_blob(t, blobs, tree, reach)}
             targets = [t for t in targets if id(t) not in drop]
     n_too_large = rejected["too large"] + (n_oversize if capped else 0)
-    return Extraction(_table(targets), conversion, n_too_large, dict(sorted(rejected.items())))
+    names = tuple(f.name for f in families)
+    table = _table(targets, names)
+    by_family = {n: _unique_codes(table.pop(f"_family:{n}")) for n in names}
+    chosen = names[0] if names else None
+    if auto and names:
+        chosen = max(names, key=lambda n: by_family[n].notna().sum())
+    uncoded: Counter[str] = Counter()
+    if chosen is not None:
+        duplicated = table["code_id"].notna() & by_family[chosen].isna()
+        table["code_id"] = by_family[chosen]
+        uncoded.update(_uncoded_reasons(targets, chosen))
+        uncoded["duplicate in image"] = int(duplicated.sum())
+    return Extraction(
+        table,
+        conversion,
+        n_too_large,
+        dict(sorted(rejected.items())),
+        chosen,
+        by_family if params.code_family is not None else None,
+        {k: v for k, v in sorted(uncoded.items()) if v} if chosen else None,
+    )
+
+
+def _unique_codes(codes: pd.Series) -> pd.Series:
+    """``codes`` with every number read on more than one target of the image set to <NA>."""
+    counts = codes.value_counts()
+    twice = codes.isin(counts.index[counts > 1])
+    return codes.mask(twice).astype("Int64")
+
+
+def _uncoded_reasons(targets: list[MeasuredTarget], family: str) -> Counter[str]:
+    """Why rings seen were not given a number by ``family`` (duplicates aside)."""
+    out: Counter[str] = Counter()
+    for t in targets:
+        if not t.ring.has_ring or dict(t.ring.family_codes).get(family) is not None:
+            continue
+        out[t.ring.uncoded_reason or "invalid word"] += 1
+    return out
 
 
 _SKIP_CELL = 2

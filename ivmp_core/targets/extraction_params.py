@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ivmp_core.params import Params
+from ivmp_core.targets.code_families import FAMILY_NAMES, CodeFamily, code_family
 from ivmp_core.targets.codes import CodeRingGeometry
 from ivmp_core.targets.ellipse_fit import EllipseFitParams
 from ivmp_core.targets.grey_image import Channel
+
+CodeFamilyName = Literal["aicon12", "aicon14", "cern14", "auto"]
 
 
 class ExtractionParams(Params):
@@ -18,7 +21,15 @@ class ExtractionParams(Params):
 
     polarity: Literal["light", "dark", "both"] = "both"
     code_bits: Literal[0, 12, 14] = 14
-    """Ring code length to decode; 0 = do not read rings."""
+    """Ring code length to decode (the AICON-compatible family of that length, unless
+    ``code_family`` names one); 0 = do not read rings."""
+    code_family: CodeFamilyName | None = None
+    """Code family (`ivmp_core.targets.code_families`): ``aicon12``, ``aicon14``, ``cern14``
+    (MMVII), or ``auto`` = decode by every family and let the run keep the one with the most
+    consistent decodes (`ivmp_core.targets.family_choice`). None = ``aicon<code_bits>``."""
+    min_code_margin: float = Field(default=1.0, gt=0, le=14)
+    """Decision margin of a decode: the sectors another code would need misread must add up
+    to this much evidence (each sector 0..1; `CodeFamily.decode`), or the ring stays uncoded."""
     channel: Channel = "luma"
     """How a colour image becomes grey (`ivmp_core.targets.grey_image.Channel`); grey images
     are used as they are."""
@@ -83,3 +94,26 @@ class ExtractionParams(Params):
     out 1.22-1.33 unscaled (0.94-1.02 scaled): harmonics 3-9 of the edge residuals carry a
     little less power than the first, which is the one that moves the centre."""
     ellipse_fit: EllipseFitParams = EllipseFitParams()
+
+    @model_validator(mode="after")
+    def _check_family(self) -> ExtractionParams:
+        family = self.code_family
+        if family not in (None, "auto") and "code_bits" in self.model_fields_set:
+            bits = code_family(family).n_bits
+            if self.code_bits != bits:
+                raise ValueError(
+                    f"code_family {family} has {bits} bits, code_bits is {self.code_bits}"
+                )
+        return self
+
+    def code_families(self) -> tuple[CodeFamily, ...]:
+        """Families to decode by, the one that names ``code_id`` first (empty: no codes).
+
+        A named family is read with all the others, so that the run can tell when another
+        family fits the images far better (a wrong family forced); ``code_family = None``
+        reads only ``aicon<code_bits>``, as before families existed."""
+        if self.code_family is None:
+            return (code_family(f"aicon{self.code_bits}"),) if self.code_bits else ()
+        first = () if self.code_family == "auto" else (self.code_family,)
+        names = first + tuple(n for n in FAMILY_NAMES if n not in first)
+        return tuple(code_family(n) for n in names)

@@ -16,7 +16,8 @@ from scipy import special
 from scipy.spatial import cKDTree
 
 from ivmp_core.targets.candidates import Candidate
-from ivmp_core.targets.code_ring import NO_RING, RingReading, read_code_ring
+from ivmp_core.targets.code_families import CodeFamily
+from ivmp_core.targets.code_ring import NO_RING, RingReading, read_families
 from ivmp_core.targets.ellipse_fit import Ellipse, fit_ellipse_robust, geometric_distances
 from ivmp_core.targets.extraction_params import ExtractionParams
 from ivmp_core.targets.subpixel_edges import EdgePoints, subpixel_edge_points
@@ -35,6 +36,8 @@ class MeasureContext:
     """Lower floor for targets on a clean background (`ExtractionParams.min_contrast_local_snr`)."""
     full_scale: float
     min_area: float
+    families: tuple[CodeFamily, ...] = ()
+    """Code families to decode rings by (`ExtractionParams.code_families`); empty: no rings."""
 
 
 @dataclass(frozen=True)
@@ -311,9 +314,16 @@ def _measure_blob(
         saturated = bool(np.mean(dot_samples >= ctx.full_scale) > 0.25)
 
     ring = NO_RING
-    if p.code_bits and not is_donut:
-        ring = read_code_ring(
-            img, e, dot_level, bg_level, p.code_bits, p.ring, p.min_ring_confidence
+    if ctx.families and not is_donut:
+        ring = read_families(
+            img,
+            e,
+            dot_level,
+            bg_level,
+            ctx.families,
+            p.ring if "ring" in p.model_fields_set else None,
+            p.min_ring_confidence,
+            p.min_code_margin,
         )
     return MeasuredTarget(
         ellipse=e,
