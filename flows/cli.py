@@ -147,7 +147,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("extract", help="target extraction on image files")
     p.add_argument("images", nargs="+", metavar="IMAGE")
-    p.add_argument("--code-bits", type=int, choices=[12, 14], default=14)
+    p.add_argument("--code-bits", type=int, choices=[12, 14], default=None)
+    p.add_argument(
+        "--code-family",
+        choices=["aicon12", "aicon14", "cern14", "auto"],
+        default=None,
+        help="code family of the rings (default: aicon<code-bits>, 14 bits); auto = the "
+        "family with the most consistent decodes over all the images given",
+    )
     p.add_argument(
         "--channel",
         choices=["luma", "green", "red", "blue"],

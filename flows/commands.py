@@ -422,29 +422,56 @@ def reprocess_command(args: argparse.Namespace) -> int:
 
 
 def extract_command(args: argparse.Namespace) -> int:
-    """Contract 7: one JSON object per image; a bad image is reported and the others go on."""
+    """Contract 7: one JSON object per image; a bad image is reported and the others go on.
+
+    With ``--code-family`` the family is decided from all the images given
+    (`ivmp_core.targets.family_choice`) before any image's codes are printed."""
     import sys
     import time
 
+    from pydantic import ValidationError
+
+    from flows.config import format_validation_error
     from ivmp_core.errors import InputError
     from ivmp_core.targets.detection import Extraction, ExtractionParams, extract_targets
+    from ivmp_core.targets.family_choice import choose_family
     from tasks.image_files import read_image
 
-    params = ExtractionParams(code_bits=args.code_bits, channel=args.channel)
-    results, failed = [], 0
+    given = {"code_bits": args.code_bits, "code_family": args.code_family}
+    try:
+        params = ExtractionParams(
+            channel=args.channel, **{k: v for k, v in given.items() if v is not None}
+        )
+    except ValidationError as exc:
+        raise InputError(f"extract: {format_validation_error(exc)}") from None
+    done: list[tuple[str, Extraction | None, str | None, float]] = []
+    failed = 0
     for path in args.images:
         t0 = time.perf_counter()
         found: Extraction | None = None
+        error: str | None = None
         try:
             found = extract_targets(read_image(path), params)
-            targets, error = found.targets, None
         except InputError as exc:
-            targets, error = None, str(exc)
+            error = str(exc)
             failed += 1
             print(
                 f"ivmp: error: {path}: {exc}" if path not in str(exc) else f"ivmp: error: {exc}",
                 file=sys.stderr,
             )
+        done.append((path, found, error, time.perf_counter() - t0))
+    extractions = [f for _, f, _, _ in done if f is not None]
+    choice = choose_family(
+        [f.family_codes or {} for f in extractions], params.code_family, len(done)
+    )
+    if params.code_family is not None:
+        same = f" (decodes as {', '.join(choice.equivalent)})" if choice.equivalent else ""
+        print(f"extract: code family {choice.family}{same}: {choice.reason}", file=sys.stderr)
+    results = []
+    for path, found, error, seconds in done:
+        targets = None if found is None else found.targets
+        if found is not None and found.family_codes and choice.family in found.family_codes:
+            targets = found.targets.assign(code_id=found.family_codes[choice.family])
         rows = (
             []
             if targets is None
@@ -459,11 +486,15 @@ def extract_command(args: argparse.Namespace) -> int:
                 "targets": rows,
                 "n_targets": len(rows),
                 "n_coded": sum(r["code_id"] is not None for r in rows),
+                "n_uncoded": sum(r["code_id"] is None for r in rows),
+                "code_family": (choice.family or found.code_family) if found else None,
+                "code_family_choice": choice.as_dict() if params.code_family else None,
                 "grey_conversion": found.grey_conversion if found else None,
                 "n_too_large": found.n_too_large if found else None,
                 "rejected": found.rejected if found else None,
+                "uncoded_reasons": found.uncoded if found else None,
                 "error": error,
-                "seconds": round(time.perf_counter() - t0, 4),
+                "seconds": round(seconds, 4),
             }
         )
         if not args.json:

@@ -1,15 +1,20 @@
 """Stage `extract`: target centres, ellipses, sigmas and code IDs in every image.
 
 Reads: `images.parquet` of the upstream `acquire` stage and the image files it lists.
-Writes: `observations.parquet` (one row per target per image, schema OBSERVATIONS) and
-`extraction_status.parquet` (one row per image: counts, or the one-line error that stopped it;
-the other images go on). Per-image work is a Prefect task mapped over the images on the flow's
+Writes: `observations.parquet` (one row per target per image, schema OBSERVATIONS),
+`extraction_status.parquet` (one row per image: counts, rejections and uncoded rings by reason,
+or the one-line error that stopped it; the other images go on) and `extract_summary.json` (the
+run's code family: `ivmp_core.targets.family_choice.FamilyChoice.as_dict`, with which family
+``auto`` chose and why). Per-image work is a Prefect task mapped over the images on the flow's
 task runner (`tasks.fan_out.map_items`: threads, processes or a Dask cluster); extraction is
-deterministic per image, so the tables are bit-identical whatever the runner.
+deterministic per image, and the family decision is taken from all images once they are done,
+so the tables are bit-identical whatever the runner.
 """
 
 from __future__ import annotations
 
+import json
+import sys
 from pathlib import Path
 
 import pandas as pd
@@ -17,6 +22,7 @@ from prefect import task
 
 from ivmp_core.errors import InputError
 from ivmp_core.targets.detection import ExtractionParams, empty_targets_table
+from ivmp_core.targets.family_choice import FamilyChoice, choose_family
 from tasks import compute_pool
 from tasks.cpu_work import extract_image_file
 from tasks.fan_out import map_items
@@ -25,7 +31,9 @@ from tasks.schemas import EXTRACTION_STATUS, IMAGES, OBSERVATIONS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("extract", 1)
+SPEC = StageSpec("extract", 2)
+SUMMARY_FILE = "extract_summary.json"
+_FAMILY_PREFIX = "_family:"
 
 
 def extract_file(
@@ -40,10 +48,15 @@ def extract_file(
 def extract_image_task(
     image: tuple[str, str], params: ExtractionParams
 ) -> tuple[pd.DataFrame, dict]:
-    """One image (path, image_id): its targets (with image_id) and its status row."""
+    """One image (path, image_id): its targets (with image_id; one ``_family:NAME`` column of
+    code IDs per family read when ``params.code_family`` is set) and its status row."""
     path, image_id = image
     found, error, seconds, cpu_seconds = compute_pool.run(extract_image_file, path, params)
     targets = found.targets if found else empty_targets_table()
+    families = (found.family_codes or {}) if found else {}
+    targets = targets.assign(
+        image_id=image_id, **{_FAMILY_PREFIX + n: codes for n, codes in families.items()}
+    )
     status = {
         "image_id": image_id,
         "n_targets": len(targets),
@@ -53,8 +66,43 @@ def extract_image_task(
         "error": error,
         "seconds": seconds,
         "cpu_seconds": cpu_seconds,
+        "n_uncoded": int(targets["code_id"].isna().sum()),
+        "code_family": found.code_family if found else None,
+        "rejected": json.dumps(found.rejected, sort_keys=True) if found else None,
+        "uncoded_reasons": json.dumps(found.uncoded or {}, sort_keys=True) if found else None,
     }
-    return targets.assign(image_id=image_id), status
+    return targets, status
+
+
+def apply_family_choice(
+    results: list[tuple[pd.DataFrame, dict]], requested: str | None
+) -> tuple[list[tuple[pd.DataFrame, dict]], FamilyChoice]:
+    """The run's family (`choose_family` over the processed images), its code IDs put in
+    ``code_id`` of every image and the ``_family:`` columns dropped."""
+    done = [(t, s) for t, s in results if s["error"] is None]
+    per_image = [
+        {c[len(_FAMILY_PREFIX) :]: t[c].tolist() for c in t.columns if c.startswith(_FAMILY_PREFIX)}
+        for t, _ in done
+    ]
+    choice = choose_family(per_image, requested, len(results))
+    if choice.family is None:  # a single family read: the images say which
+        family = next((s["code_family"] for _, s in done if s["code_family"]), None)
+        choice = FamilyChoice(family, requested, reason=choice.reason)
+    out = []
+    for targets, status in results:
+        column = _FAMILY_PREFIX + str(choice.family)
+        if column in targets.columns:
+            targets = targets.assign(code_id=targets[column].astype("Int64"))
+        targets = targets.drop(columns=[c for c in targets if c.startswith(_FAMILY_PREFIX)])
+        if status["error"] is None:
+            status = dict(
+                status,
+                n_coded=int(targets["code_id"].notna().sum()),
+                n_uncoded=int(targets["code_id"].isna().sum()),
+                code_family=choice.family,
+            )
+        out.append((targets, status))
+    return out, choice
 
 
 def _compute(
@@ -69,6 +117,16 @@ def _compute(
         params,
         progress=Progress("extract", len(paths), unit="image"),
     )
+    results, choice = apply_family_choice(results, params.code_family)
+    if params.code_family is not None:
+        scores = ", ".join(f"{n} {k}" for n, k in choice.scores.items())
+        same = f" (decodes as {', '.join(choice.equivalent)})" if choice.equivalent else ""
+        print(
+            f"extract: code family {choice.family}{same}: {choice.reason}; "
+            f"consistent decodes {scores}",
+            file=sys.stderr,
+            flush=True,
+        )
     tables = [t for t, _ in results if len(t)]
     obs = (
         pd.concat(tables, ignore_index=True)
@@ -80,6 +138,7 @@ def _compute(
         EXTRACTION_STATUS,
         pd.DataFrame([s for _, s in results], columns=EXTRACTION_STATUS.column_names),
     )
+    writer.write_json(SUMMARY_FILE, choice.as_dict())
 
 
 @task(**stage_task_options(SPEC))

@@ -285,7 +285,7 @@ OBSERVATIONS = TableSchema(
 
 EXTRACTION_STATUS = TableSchema(
     "extraction_status",
-    2,
+    3,
     (
         _c("image_id", STR, "image identifier"),
         _c("n_targets", I64, "targets found"),
@@ -300,6 +300,25 @@ EXTRACTION_STATUS = TableSchema(
         _c("error", STR, "why the image could not be processed (null = processed)", nullable=True),
         _c("seconds", F64, "extraction wall time (images run concurrently)"),
         _c("cpu_seconds", F64, "extraction CPU time of the image's thread"),
+        _c("n_uncoded", I64, "targets without a code number (uncoded dots, unread rings)"),
+        _c(
+            "code_family",
+            STR,
+            "code family whose numbers code_id holds (the run's choice; null: none read)",
+            nullable=True,
+        ),
+        _c(
+            "rejected",
+            STR,
+            "measured blobs rejected, JSON {reason: count}",
+            nullable=True,
+        ),
+        _c(
+            "uncoded_reasons",
+            STR,
+            "rings seen but left uncoded by the image's own read, JSON {reason: count}",
+            nullable=True,
+        ),
     ),
     "one row per image: what extraction did with it",
 )
