@@ -21,6 +21,7 @@ import pandas as pd
 from prefect import task
 
 from ivmp_core.errors import InputError
+from ivmp_core.targets.code_consistency import demote_inconsistent
 from ivmp_core.targets.detection import ExtractionParams, empty_targets_table
 from ivmp_core.targets.family_choice import FamilyChoice, choose_family
 from tasks import compute_pool
@@ -105,6 +106,48 @@ def apply_family_choice(
     return out, choice
 
 
+def cross_check(
+    results: list[tuple[pd.DataFrame, dict]],
+) -> tuple[list[tuple[pd.DataFrame, dict]], dict]:
+    """Numbers that do not map onto the same target in the other images (a ring half hidden by
+    something as dark as the target's black, read as another valid word) or read twice in one
+    image lose their number (`ivmp_core.targets.code_consistency.demote_inconsistent`); the
+    status rows count them under ``"inconsistent across images"``."""
+    sizes = [len(t) for t, _ in results]
+    if not sum(sizes):
+        return results, {"pairs": 0}
+    obs = pd.concat([t for t, _ in results], ignore_index=True)
+    checked, check = demote_inconsistent(obs)
+    lost = obs["code_id"].notna() & checked["code_id"].isna()
+    out, start = [], 0
+    for (targets, status), n in zip(results, sizes, strict=True):
+        part = checked.iloc[start : start + n]
+        k = int(lost.iloc[start : start + n].sum())
+        start += n
+        if k:
+            targets = targets.assign(code_id=part["code_id"].astype("Int64").array)
+            reasons = json.loads(status["uncoded_reasons"] or "{}")
+            reasons["inconsistent across images"] = k
+            status = dict(
+                status,
+                n_coded=int(targets["code_id"].notna().sum()),
+                n_uncoded=int(targets["code_id"].isna().sum()),
+                uncoded_reasons=json.dumps(reasons, sort_keys=True),
+            )
+        out.append((targets, status))
+    report = {
+        "pairs": check.pairs,
+        "numbers": check.n_numbers,
+        "decodes": check.n_observations,
+        "off_plane": list(check.off_plane),
+        "demoted": [
+            list(x)
+            for x in sorted(set(check.suspect) | set(check.duplicates) | set(check.unconfirmed))
+        ],
+    }
+    return out, report
+
+
 def _compute(
     writer: StageWriter, params: ExtractionParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
@@ -118,6 +161,9 @@ def _compute(
         progress=Progress("extract", len(paths), unit="image"),
     )
     results, choice = apply_family_choice(results, params.code_family)
+    summary = choice.as_dict()
+    if params.code_family is not None:
+        results, summary["consistency"] = cross_check(results)
     if params.code_family is not None:
         scores = ", ".join(f"{n} {k}" for n, k in choice.scores.items())
         same = f" (decodes as {', '.join(choice.equivalent)})" if choice.equivalent else ""
@@ -138,7 +184,7 @@ def _compute(
         EXTRACTION_STATUS,
         pd.DataFrame([s for _, s in results], columns=EXTRACTION_STATUS.column_names),
     )
-    writer.write_json(SUMMARY_FILE, choice.as_dict())
+    writer.write_json(SUMMARY_FILE, summary)
 
 
 @task(**stage_task_options(SPEC))

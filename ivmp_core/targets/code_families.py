@@ -162,10 +162,13 @@ class CodeFamily:
         word = int(np.sum(hard.astype(np.int64) << np.arange(self.n_bits)))
         canon = int(rotation_class_table(self.n_bits)[word])
         number = self._by_word.get(canon)
-        table = _family_bits(self)  # (n_codes * n_bits, n_bits) bool
-        differ = table != hard[None, :]
-        cost = np.where(differ, np.abs(e)[None, :], 0.0).sum(axis=1)
-        hamming = differ.sum(axis=1)
+        # For code rows b (0/1) and the read h: [b != h] = b + h - 2 b h, so the summed
+        # evidence |e| over differing sectors, and their count, are two matrix products.
+        table, ones = _family_bits(self)  # (n_codes * n_bits, n_bits) float64, row sums
+        a = np.abs(e)
+        h = hard.astype(np.float64)
+        cost = table @ (a - 2.0 * h * a) + float(h @ a)
+        hamming = np.rint(ones + h.sum() - 2.0 * (table @ h)).astype(np.int64)
         if number is not None:
             other = _family_numbers(self) != number
             cost, hamming = cost[other], hamming[other]
@@ -178,9 +181,10 @@ class CodeFamily:
 
 
 @lru_cache(maxsize=8)
-def _family_bits(family: CodeFamily) -> np.ndarray:
+def _family_bits(family: CodeFamily) -> tuple[np.ndarray, np.ndarray]:
     rot = _rotations(np.asarray(family.words), family.n_bits).ravel()
-    return _bits(rot, family.n_bits)
+    table = _bits(rot, family.n_bits).astype(np.float64)
+    return table, table.sum(axis=1)
 
 
 @lru_cache(maxsize=8)

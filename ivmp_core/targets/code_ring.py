@@ -86,6 +86,7 @@ def read_code_ring(
     min_confidence: float = 0.4,
     families: tuple[CodeFamily, ...] | None = None,
     min_margin: float = 1.0,
+    min_contrast: float = 0.0,
 ) -> RingReading:
     """Read the ring around a fitted dot ellipse.
 
@@ -101,6 +102,8 @@ def read_code_ring(
         families: families of ``n_bits`` sectors to decode by (the first gives ``code_id``);
             None = the AICON-compatible ring of ``n_bits``.
         min_margin: `ivmp_core.targets.code_families.CodeFamily.decode`'s decision margin.
+        min_contrast: every sector's graded evidence (mean grey level, 0 = background, 1 =
+            dot, mapped to -1..1) must be at least this far from 0.
     """
     families = families or (code_family(f"aicon{n_bits}"),)
     span = dot_level - background_level
@@ -136,7 +139,15 @@ def read_code_ring(
     sectors = sector_means[best] > 0.5
     if confidence < min_confidence:
         return RingReading(True, None, confidence, sectors, uncoded_reason="sectors unclear")
-    evidence = 2.0 * sector_means[best] - 1.0
+    # Graded evidence: how far each sector's grey level sits from the 0/1 threshold (0 = the
+    # background, 1 = the dot). Votes alone say a grey patch of tape or a hot spot over a ring
+    # is clearly 0 or 1; its level says it is neither.
+    level = np.clip(levels[:n_ring].max(axis=0), 0.0, 1.0)
+    evidence = np.clip(2.0 * level[_PHASE_INDEX[n_bits][best]].mean(axis=1) - 1.0, -1.0, 1.0)
+    agree = (evidence > 0) == sectors
+    contrast = float(np.abs(evidence).min())
+    if not agree.all() or contrast < min_contrast:
+        return RingReading(True, None, confidence, sectors, uncoded_reason="ring contrast low")
     decoded = [(f.name, f.decode(evidence, min_margin)) for f in families]
     first = decoded[0][1]
     reason = "" if first.code_id is not None else "low margin" if first.valid else "invalid word"
@@ -160,6 +171,7 @@ def read_families(
     geometry: CodeRingGeometry | None,
     min_confidence: float,
     min_margin: float,
+    min_contrast: float = 0.0,
 ) -> RingReading:
     """`read_code_ring` once per ring layout (sector count and radii) of ``families``; the
     reading of the first family's layout is returned, with every family's code ID in

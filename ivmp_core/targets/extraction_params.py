@@ -82,6 +82,11 @@ class ExtractionParams(Params):
     is flagged hollow (``is_donut``)."""
     ring: CodeRingGeometry = CodeRingGeometry()
     min_ring_confidence: float = Field(default=0.4, gt=0, le=1)
+    min_ring_contrast: float = Field(default=0.4, ge=0, lt=1)
+    """Every sector's mean grey level (0 = background, 1 = dot) must lie outside
+    0.5 -/+ this / 2 (default: below 0.3 or above 0.7), or the ring stays uncoded: grey tape,
+    a hot spot or a shadow over part of a ring. Only with ``code_family`` set; the legacy
+    ``aicon<code_bits>`` reading (``code_family`` None) does not test it."""
     candidate_scale: int | None = Field(default=None, ge=1, le=8)
     """Block size of the candidate search; None = min_diameter_px / 2, clamped to 1..4."""
     edge_smoothing_px: float = Field(default=0.0, ge=0)

@@ -144,13 +144,15 @@ def _blobs(
         mask.astype(np.uint8), connectivity=8
     )
     ph, pw = patch.shape
+    # Filter the components with array operations: on textured patches (carbon fibre under a
+    # flash) there are hundreds of specks per patch, and a Python loop over them all cost
+    # more than measuring the targets.
+    sx, sy, sw, sh, sa = stats[1:].T
+    keep = (sa >= min_area) & (sx > 0) & (sy > 0) & (sx + sw < pw) & (sy + sh < ph)
+    keep &= np.maximum(sw, sh) >= min_size
     blobs = []
-    for i in range(1, n):
-        x, y, bw, bh, area = (int(v) for v in stats[i])
-        if area < min_area or x == 0 or y == 0 or x + bw == pw or y + bh == ph:
-            continue
-        if max(bw, bh) < min_size:
-            continue
+    for i in np.flatnonzero(keep) + 1:
+        x, y, bw, bh = (int(v) for v in stats[i, :4])
         blobs.append(
             _Blob(labels == i, float(centroids[i, 0]), float(centroids[i, 1]), (x, y, bw, bh))
         )
@@ -213,7 +215,9 @@ def measure_candidate(
         return ["weak on a textured background"]
     if seen is not None:
         for b in all_blobs:
-            seen.append((b.u_px + u0, b.v_px + v0, *_moment_ellipse(b.mask)))
+            bx, by, bw, bh = b.box  # central moments: the blob's box is enough
+            box = b.mask[by : by + bh, bx : bx + bw]
+            seen.append((b.u_px + u0, b.v_px + v0, *_moment_ellipse(box)))
     blobs = [
         b
         for b in all_blobs
@@ -324,6 +328,7 @@ def _measure_blob(
             p.ring if "ring" in p.model_fields_set else None,
             p.min_ring_confidence,
             p.min_code_margin,
+            p.min_ring_contrast if p.code_family is not None else 0.0,
         )
     return MeasuredTarget(
         ellipse=e,
