@@ -429,13 +429,16 @@ def extract_command(args: argparse.Namespace) -> int:
     import sys
     import time
 
+    import pandas as pd
     from pydantic import ValidationError
 
     from flows.config import format_validation_error
     from ivmp_core.errors import InputError
+    from ivmp_core.targets.code_consistency import demote_inconsistent
     from ivmp_core.targets.detection import Extraction, ExtractionParams, extract_targets
     from ivmp_core.targets.family_choice import choose_family
     from tasks.image_files import read_image
+    from tasks.progress import Progress
 
     given = {"code_bits": args.code_bits, "code_family": args.code_family}
     try:
@@ -446,6 +449,7 @@ def extract_command(args: argparse.Namespace) -> int:
         raise InputError(f"extract: {format_validation_error(exc)}") from None
     done: list[tuple[str, Extraction | None, str | None, float]] = []
     failed = 0
+    progress = Progress("extract", len(args.images), unit="image")
     for path in args.images:
         t0 = time.perf_counter()
         found: Extraction | None = None
@@ -460,6 +464,8 @@ def extract_command(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
         done.append((path, found, error, time.perf_counter() - t0))
+        progress.update(len(done))
+    progress.close()
     extractions = [f for _, f, _, _ in done if f is not None]
     choice = choose_family(
         [f.family_codes or {} for f in extractions], params.code_family, len(done)
@@ -467,11 +473,26 @@ def extract_command(args: argparse.Namespace) -> int:
     if params.code_family is not None:
         same = f" (decodes as {', '.join(choice.equivalent)})" if choice.equivalent else ""
         print(f"extract: code family {choice.family}{same}: {choice.reason}", file=sys.stderr)
+    tables: dict[int, pd.DataFrame] = {}
+    for k, (_, found, _, _) in enumerate(done):
+        if found is not None:
+            codes = (found.family_codes or {}).get(str(choice.family))
+            t = found.targets if codes is None else found.targets.assign(code_id=codes)
+            tables[k] = t.assign(image_id=str(k))
+    demoted: dict[int, int] = {}
+    if params.code_family is not None and tables:
+        # The run-level check of the extract stage (`tasks.extract.cross_check`).
+        both = pd.concat(tables.values(), ignore_index=True)
+        checked, _ = demote_inconsistent(both)
+        start = 0
+        for k, t in tables.items():
+            part = checked["code_id"].iloc[start : start + len(t)]
+            demoted[k] = int(t["code_id"].notna().sum() - part.notna().sum())
+            tables[k] = t.assign(code_id=part.astype("Int64").array)
+            start += len(t)
     results = []
-    for path, found, error, seconds in done:
-        targets = None if found is None else found.targets
-        if found is not None and found.family_codes and choice.family in found.family_codes:
-            targets = found.targets.assign(code_id=found.family_codes[choice.family])
+    for k, (path, found, error, seconds) in enumerate(done):
+        targets = tables[k].drop(columns="image_id") if k in tables else None
         rows = (
             []
             if targets is None
@@ -492,7 +513,13 @@ def extract_command(args: argparse.Namespace) -> int:
                 "grey_conversion": found.grey_conversion if found else None,
                 "n_too_large": found.n_too_large if found else None,
                 "rejected": found.rejected if found else None,
-                "uncoded_reasons": found.uncoded if found else None,
+                "uncoded_reasons": (
+                    dict(found.uncoded or {}, **({"inconsistent across images": demoted[k]}))
+                    if demoted.get(k)
+                    else found.uncoded
+                )
+                if found
+                else None,
                 "error": error,
                 "seconds": round(seconds, 4),
             }

@@ -43,6 +43,8 @@ class Consistency:
 
     pairs: int
     residual_px: np.ndarray
+    residual_code_id: np.ndarray
+    """(M,) int: the number of each ``residual_px`` entry."""
     off_plane: tuple[int, ...]
     suspect: tuple[tuple[str, int], ...]
     duplicates: tuple[tuple[str, int], ...]
@@ -121,6 +123,7 @@ def check_consistency(
     return Consistency(
         n_pairs,
         table["residual_px"].to_numpy(),
+        table["code_id"].to_numpy(np.int64),
         off_plane,
         tuple(suspect),
         duplicates,

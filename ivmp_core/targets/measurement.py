@@ -374,9 +374,13 @@ def _moment_ellipse(mask: np.ndarray) -> tuple[float, float, float, float, float
     m = cv2.moments(mask.view(np.uint8), binaryImage=True)
     area = float(m["m00"])
     # A uniform ellipse has semi-axes 2 sigma; +1/12 px^2 for the pixel's own extent.
-    c = 4.0 * np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / area + np.eye(2) / 3
-    w = np.linalg.inv(c)
-    return area, float(np.sqrt(np.linalg.eigvalsh(c)[-1])), w[0, 0], w[0, 1], w[1, 1]
+    # Closed-form 2 x 2 inverse and largest eigenvalue: called for every blob of every patch.
+    cuu = 4.0 * m["mu20"] / area + 1.0 / 3.0
+    cuv = 4.0 * m["mu11"] / area
+    cvv = 4.0 * m["mu02"] / area + 1.0 / 3.0
+    det = cuu * cvv - cuv * cuv
+    top = 0.5 * (cuu + cvv) + math.sqrt(0.25 * (cuu - cvv) ** 2 + cuv * cuv)
+    return area, math.sqrt(top), cvv / det, -cuv / det, cuu / det
 
 
 def marginal_near_blob(
