@@ -81,8 +81,12 @@ def apply_family_choice(
     """The run's family (`choose_family` over the processed images), its code IDs put in
     ``code_id`` of every image and the ``_family:`` columns dropped."""
     done = [(t, s) for t, s in results if s["error"] is None]
-    per_image = [
-        {c[len(_FAMILY_PREFIX) :]: t[c].tolist() for c in t.columns if c.startswith(_FAMILY_PREFIX)}
+    per_image: list[dict[str, object]] = [
+        {
+            str(c)[len(_FAMILY_PREFIX) :]: t[c].tolist()
+            for c in t.columns
+            if str(c).startswith(_FAMILY_PREFIX)
+        }
         for t, _ in done
     ]
     choice = choose_family(per_image, requested, len(results))
@@ -94,7 +98,7 @@ def apply_family_choice(
         column = _FAMILY_PREFIX + str(choice.family)
         if column in targets.columns:
             targets = targets.assign(code_id=targets[column].astype("Int64"))
-        targets = targets.drop(columns=[c for c in targets if c.startswith(_FAMILY_PREFIX)])
+        targets = targets.drop(columns=[c for c in targets if str(c).startswith(_FAMILY_PREFIX)])
         if status["error"] is None:
             status = dict(
                 status,

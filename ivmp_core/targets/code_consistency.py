@@ -73,7 +73,7 @@ def check_consistency(
     coded = observations[observations["code_id"].notna()]
     coded = coded.assign(code_id=coded["code_id"].astype(np.int64))
     counts = coded.groupby(["image_id", "code_id"]).size()
-    duplicates = tuple((str(i), int(c)) for (i, c), n in counts.items() if n > 1)
+    duplicates = tuple((str(i), int(c)) for i, c in counts[counts > 1].index.tolist())
     unique = coded.drop_duplicates(["image_id", "code_id"], keep=False)
     by_image = {
         str(i): g.set_index("code_id")[["u_px", "v_px"]] for i, g in unique.groupby("image_id")
@@ -99,7 +99,11 @@ def check_consistency(
     table = pd.DataFrame(rows, columns=["image_a", "image_b", "code_id", "residual_px"])
     off = table["residual_px"] > tolerance_px
     off_by_number = off.groupby(table["code_id"]).mean() if len(table) else pd.Series()
-    off_plane = tuple(int(c) for c, f in off_by_number.items() if f >= off_fraction)
+    off_plane = tuple(
+        int(c)
+        for c, f in zip(off_by_number.index.tolist(), off_by_number.tolist(), strict=True)
+        if f >= off_fraction
+    )
     per_obs = pd.concat(
         [
             table.rename(columns={"image_a": "image_id"})[["image_id", "code_id"]].assign(off=off),
@@ -110,7 +114,7 @@ def check_consistency(
     suspect: list[tuple[str, int]] = []
     if len(per_obs):
         share = per_obs.groupby(["image_id", "code_id"])["off"].mean()
-        for (image, code), f in share.items():
+        for (image, code), f in zip(share.index.tolist(), share.tolist(), strict=True):
             if f >= off_fraction and int(code) not in off_plane:
                 suspect.append((str(image), int(code)))
     tested = set(per_obs[["image_id", "code_id"]].itertuples(index=False, name=None))

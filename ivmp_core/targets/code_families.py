@@ -192,7 +192,13 @@ def _family_numbers(family: CodeFamily) -> np.ndarray:
     return np.repeat(np.asarray(family.numbers), family.n_bits)
 
 
-def family_from_lookup(name: str, n_bits: int, rows: np.ndarray, **kw: object) -> CodeFamily:
+def family_from_lookup(
+    name: str,
+    n_bits: int,
+    rows: np.ndarray,
+    ring: CodeRingGeometry | None = None,
+    description: str = "",
+) -> CodeFamily:
     """A family from a lookup table: ``rows`` (N, 2) int = (target number, word in any rotation),
     as MMVII's ``14bit_lookup.txt``."""
     rows = np.asarray(rows, dtype=np.int64)
@@ -200,8 +206,13 @@ def family_from_lookup(name: str, n_bits: int, rows: np.ndarray, **kw: object) -
         raise InputError(f"lookup of {name}: expected (number, {n_bits}-bit word) rows")
     canon = rotation_class_table(n_bits)[rows[:, 1]]
     return CodeFamily(
-        name, n_bits, tuple(int(c) for c in canon), tuple(int(n) for n in rows[:, 0]), **kw
-    )  # type: ignore[arg-type]
+        name,
+        n_bits,
+        tuple(int(c) for c in canon),
+        tuple(int(n) for n in rows[:, 0]),
+        ring or CodeRingGeometry(),
+        description,
+    )
 
 
 @lru_cache(maxsize=len(FAMILY_NAMES))

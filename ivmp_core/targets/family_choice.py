@@ -18,7 +18,9 @@ at least 10 more): then the images carry another family and the run refuses with
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -50,7 +52,7 @@ class FamilyChoice:
 
 
 def _ids(codes: object) -> np.ndarray:
-    values = pd.array(list(codes), dtype="Int64")  # type: ignore[call-overload]
+    values: Any = pd.array(list(codes), dtype="Int64")  # type: ignore[call-overload]
     return np.asarray(values[~values.isna()], dtype=np.int64)
 
 
@@ -66,7 +68,9 @@ def consistent_decodes(per_image: list[np.ndarray]) -> int:
 
 
 def choose_family(
-    family_codes: list[dict[str, object]], requested: str | None, n_images: int | None = None
+    family_codes: Sequence[Mapping[str, Any]],
+    requested: str | None,
+    n_images: int | None = None,
 ) -> FamilyChoice:
     """Decide the run's family.
 
