@@ -9,13 +9,25 @@ except the three raised targets, which are off the plane in every pair (parallax
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import cv2
+import numpy as np
 import pandas as pd
 import pytest
 
+from ivmp_core.errors import InputError
 from ivmp_core.targets.code_consistency import check_consistency
 from ivmp_core.targets.detection import ExtractionParams
-from tasks.extract import apply_family_choice, cross_check, extract_image_task
+from tasks.extract import (
+    SUMMARY_FILE,
+    apply_family_choice,
+    cross_check,
+    extract_image_task,
+    extract_task,
+)
+from tasks.schemas import IMAGES, OBSERVATIONS
+from tasks.store import StageRef, Store
 from tests.conftest import shared_data
 
 RAISED = (72, 73, 74)  # off the plane in every pair of frames (measured, bench/extract_real.py)
@@ -73,3 +85,54 @@ def test_all_39_frames_every_number_one_target() -> None:
     assert tuple(report["off_plane"]) == RAISED
     assert report["demoted"] == []
     assert sum(s["n_coded"] for _, s in results) >= 2000
+
+
+def _acquire_stage(store: Store, files: dict[str, np.ndarray]) -> StageRef:
+    """A minimal stored `acquire` stage holding ``files`` (image_id -> grey image)."""
+    key = "0123456789abcdef0123"
+    with (
+        store.lock("acquire", key),
+        store.write_stage("acquire", key, version=1, params={}, inputs={}) as writer,
+    ):
+        rows = []
+        for image_id, image in files.items():
+            path = writer.path / f"{image_id}.png"
+            cv2.imwrite(str(path), image)
+            rows.append(
+                (image_id, -1, "main", path.name, "0" * 64, image.shape[1], image.shape[0], 8)
+            )
+        writer.write_table(IMAGES, pd.DataFrame(rows, columns=IMAGES.column_names))
+    ref = store.lookup("acquire", key)
+    assert ref is not None
+    return ref
+
+
+def test_stage_says_which_family_and_refuses_a_run_without_codes(tmp_path: Path) -> None:
+    folder = shared_data("circ_coded_panel_mmvii", "images")
+    frames = {
+        n: cv2.imread(str(folder / f"{n}_Scaled.tif"), cv2.IMREAD_GRAYSCALE)
+        for n in ("043_0035", "671_0035")
+    }
+    store = Store(tmp_path / "store")
+    inputs = {"acquire": _acquire_stage(store, frames)}
+    result = extract_task.fn(str(store.root), ExtractionParams(code_family="auto"), inputs)
+    stage = Path(result.ref.dir)
+    summary = json.loads((stage / SUMMARY_FILE).read_text())
+    assert "cern14" in (summary["code_family"], *summary["equivalent"])
+    assert summary["requested"] == "auto" and summary["consistency"]["pairs"] == 1
+    status = pd.read_parquet(stage / "extraction_status.parquet")
+    obs = pd.read_parquet(stage / "observations.parquet")
+    assert (status["n_coded"] >= 45).all() and status["code_family"].eq(
+        summary["code_family"]
+    ).all()
+    assert list(obs.columns) == OBSERVATIONS.column_names
+    assert obs.groupby("image_id")["code_id"].apply(lambda c: c.dropna().is_unique).all()
+    # Photos without any code (uncoded dots only): one line naming the problem, no stage.
+    dots = np.full((400, 600), 20, np.uint8)
+    for k in range(12):
+        cv2.circle(dots, (50 + 45 * k, 100 + 15 * (k % 3)), 8, 220, -1, cv2.LINE_AA)
+    bare = Store(tmp_path / "bare")
+    params = ExtractionParams(code_family="auto")
+    with pytest.raises(InputError, match="stage extract: no coded target decodes in any of 1"):
+        extract_task.fn(str(bare.root), params, {"acquire": _acquire_stage(bare, {"d": dots})})
+    assert not list((bare.root / "stages").glob("extract/*"))
