@@ -311,6 +311,7 @@ def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -
             tree = cKDTree(blobs[:, :2])
             drop = {id(t) for t in weak if marginal_near_blob(t, blobs, tree, reach)}
             targets = [t for t in targets if id(t) not in drop]
+    targets = _drop_unlike_neighbours(targets, params, rejected)
     n_too_large = rejected["too large"] + (n_oversize if capped else 0)
     names = tuple(f.name for f in families)
     table = _table(targets, names)
@@ -333,6 +334,35 @@ def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -
         by_family if params.code_family is not None else None,
         {k: v for k, v in sorted(uncoded.items()) if v} if chosen else None,
     )
+
+
+_NEIGHBOURS = 6
+
+
+def _drop_unlike_neighbours(
+    targets: list[MeasuredTarget], params: ExtractionParams, rejected: Counter[str]
+) -> list[MeasuredTarget]:
+    """Drop targets far smaller (semi-major, which incidence does not shrink) or far more
+    elongated than their `_NEIGHBOURS` nearest targets: in a field of 16 px dots a 4 px
+    speck (printed text, a glint on carbon weave) or an arc of a code ring whose dot was not
+    found is not a target; neighbours on one surface share size and incidence. Counted as
+    ``"unlike its neighbours"``. Needs more than `_NEIGHBOURS` targets; off when both
+    settings are 0."""
+    size_ratio, elongation = params.min_size_vs_neighbours, params.max_elongation_vs_neighbours
+    if len(targets) <= _NEIGHBOURS or (size_ratio <= 0 and elongation <= 0):
+        return targets
+    centres = np.array([t.ellipse.centre for t in targets])
+    major = np.array([t.ellipse.semi_major_px for t in targets])
+    ratio = major / np.array([t.ellipse.semi_minor_px for t in targets])
+    _, idx = cKDTree(centres).query(centres, k=_NEIGHBOURS + 1)
+    near = idx[:, 1:]
+    drop = np.zeros(len(targets), dtype=bool)
+    if size_ratio > 0:
+        drop |= major < size_ratio * np.median(major[near], axis=1)
+    if elongation > 0:
+        drop |= ratio > np.median(ratio[near], axis=1) + elongation
+    rejected["unlike its neighbours"] += int(drop.sum())
+    return [t for t, d in zip(targets, drop, strict=True) if not d]
 
 
 def _unique_codes(codes: pd.Series) -> pd.Series:

@@ -62,6 +62,12 @@ class ExtractionParams(Params):
     contrast / spread is >= 12.8 for 99 % of the 4-6 px ones (median 22); dim dots printed on
     synthetic paper texture reach 8.7 (tests/ivmp_core/test_target_detection.py). On a
     background without a mask dim 4-5 px dots mostly fail."""
+    min_size_vs_neighbours: float = Field(default=0.4, ge=0, lt=1)
+    """A target whose semi-major axis is below this fraction of the median of its 6 nearest
+    targets' is dropped (counted "unlike its neighbours"): specks, printed text. 0 = off."""
+    max_elongation_vs_neighbours: float = Field(default=1.0, ge=0)
+    """A target whose axis ratio exceeds its 6 nearest targets' median by more than this is
+    dropped (an arc of a code ring whose dot was not found). 0 = off."""
     border_margin_px: float = Field(default=2.0, ge=0)
     """The fitted ellipse plus one edge width must stay this far inside the image (targets
     cut by the border are dropped)."""
