@@ -16,7 +16,8 @@ from scipy import special
 from scipy.spatial import cKDTree
 
 from ivmp_core.targets.candidates import Candidate
-from ivmp_core.targets.code_ring import NO_RING, RingReading, read_code_ring
+from ivmp_core.targets.code_families import CodeFamily
+from ivmp_core.targets.code_ring import NO_RING, RingReading, read_families
 from ivmp_core.targets.ellipse_fit import Ellipse, fit_ellipse_robust, geometric_distances
 from ivmp_core.targets.extraction_params import ExtractionParams
 from ivmp_core.targets.subpixel_edges import EdgePoints, subpixel_edge_points
@@ -35,6 +36,8 @@ class MeasureContext:
     """Lower floor for targets on a clean background (`ExtractionParams.min_contrast_local_snr`)."""
     full_scale: float
     min_area: float
+    families: tuple[CodeFamily, ...] = ()
+    """Code families to decode rings by (`ExtractionParams.code_families`); empty: no rings."""
 
 
 @dataclass(frozen=True)
@@ -141,13 +144,15 @@ def _blobs(
         mask.astype(np.uint8), connectivity=8
     )
     ph, pw = patch.shape
+    # Filter the components with array operations: on textured patches (carbon fibre under a
+    # flash) there are hundreds of specks per patch, and a Python loop over them all cost
+    # more than measuring the targets.
+    sx, sy, sw, sh, sa = stats[1:].T
+    keep = (sa >= min_area) & (sx > 0) & (sy > 0) & (sx + sw < pw) & (sy + sh < ph)
+    keep &= np.maximum(sw, sh) >= min_size
     blobs = []
-    for i in range(1, n):
-        x, y, bw, bh, area = (int(v) for v in stats[i])
-        if area < min_area or x == 0 or y == 0 or x + bw == pw or y + bh == ph:
-            continue
-        if max(bw, bh) < min_size:
-            continue
+    for i in np.flatnonzero(keep) + 1:
+        x, y, bw, bh = (int(v) for v in stats[i, :4])
         blobs.append(
             _Blob(labels == i, float(centroids[i, 0]), float(centroids[i, 1]), (x, y, bw, bh))
         )
@@ -210,7 +215,9 @@ def measure_candidate(
         return ["weak on a textured background"]
     if seen is not None:
         for b in all_blobs:
-            seen.append((b.u_px + u0, b.v_px + v0, *_moment_ellipse(b.mask)))
+            bx, by, bw, bh = b.box  # central moments: the blob's box is enough
+            box = b.mask[by : by + bh, bx : bx + bw]
+            seen.append((b.u_px + u0, b.v_px + v0, *_moment_ellipse(box)))
     blobs = [
         b
         for b in all_blobs
@@ -311,9 +318,17 @@ def _measure_blob(
         saturated = bool(np.mean(dot_samples >= ctx.full_scale) > 0.25)
 
     ring = NO_RING
-    if p.code_bits and not is_donut:
-        ring = read_code_ring(
-            img, e, dot_level, bg_level, p.code_bits, p.ring, p.min_ring_confidence
+    if ctx.families and not is_donut:
+        ring = read_families(
+            img,
+            e,
+            dot_level,
+            bg_level,
+            ctx.families,
+            p.ring if "ring" in p.model_fields_set else None,
+            p.min_ring_confidence,
+            p.min_code_margin,
+            p.min_ring_contrast if p.code_family is not None else 0.0,
         )
     return MeasuredTarget(
         ellipse=e,
@@ -359,9 +374,13 @@ def _moment_ellipse(mask: np.ndarray) -> tuple[float, float, float, float, float
     m = cv2.moments(mask.view(np.uint8), binaryImage=True)
     area = float(m["m00"])
     # A uniform ellipse has semi-axes 2 sigma; +1/12 px^2 for the pixel's own extent.
-    c = 4.0 * np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / area + np.eye(2) / 3
-    w = np.linalg.inv(c)
-    return area, float(np.sqrt(np.linalg.eigvalsh(c)[-1])), w[0, 0], w[0, 1], w[1, 1]
+    # Closed-form 2 x 2 inverse and largest eigenvalue: called for every blob of every patch.
+    cuu = 4.0 * m["mu20"] / area + 1.0 / 3.0
+    cuv = 4.0 * m["mu11"] / area
+    cvv = 4.0 * m["mu02"] / area + 1.0 / 3.0
+    det = cuu * cvv - cuv * cuv
+    top = 0.5 * (cuu + cvv) + math.sqrt(0.25 * (cuu - cvv) ** 2 + cuv * cuv)
+    return area, math.sqrt(top), cvv / det, -cuv / det, cuu / det
 
 
 def marginal_near_blob(
