@@ -187,11 +187,16 @@ def build_parser() -> argparse.ArgumentParser:
     _store_arg(p)
 
     p = sub.add_parser(
-        "nightly", help="nightly reprocessing deployment: serve (on its cron) | run-now"
+        "nightly",
+        help="nightly reprocessing: serve (on its cron) | run-now | deploy (work pool) | worker",
     )
-    p.add_argument("action", choices=["serve", "run-now"])
+    p.add_argument("action", choices=["serve", "run-now", "deploy", "worker"])
     p.add_argument("--config", metavar="FILE", help="nightly TOML (default: configs/nightly.toml)")
-    p.add_argument("--json", action="store_true", help="run-now: print one JSON object")
+    p.add_argument("--json", action="store_true", help="run-now, deploy: print one JSON object")
+    p.add_argument("--name", metavar="NAME", help="worker: its name (default: host-pid)")
+    p.add_argument(
+        "--limit", type=int, default=1, metavar="N", help="worker: flow runs at once (default 1)"
+    )
     _store_arg(p)
 
     p = sub.add_parser("server", help="the local Prefect server: start | stop | status")

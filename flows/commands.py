@@ -169,13 +169,19 @@ def rerun_config(parent_id: str, sets: list[str]) -> tuple[dict[str, Any], Any, 
 
 
 def rerun_run(
-    parent_id: str, from_stage: str, sets: list[str], quiet: bool = False, flow: Any = None
+    parent_id: str,
+    from_stage: str,
+    sets: list[str],
+    quiet: bool = False,
+    flow: Any = None,
+    run_id: str | None = None,
 ) -> dict[str, Any]:
     """A new run of stored run `parent_id` reusing every stage upstream of `from_stage`.
 
     What `ivmp rerun` and the nightly flow both do. The caller has called `use_server` first.
     Returns the run id, its directory, the parent, its stages and (if computed) the flatness
     summary. `flow`: `run_flow` with a task runner (`--runner`), default the thread pool.
+    `run_id`: the new run's id (the nightly derives it, so a retry rewrites the same run).
     """
     from tasks.store import Store
 
@@ -187,7 +193,7 @@ def rerun_run(
     # point file, replayed images) whose content is no longer what the keys record.
     reuse, _ = plan_rerun(store, parent, from_stage, config, source)
     check_outside(parent["pipeline"], config, source, skip=tuple(reuse))
-    run_id = store.new_run_id()
+    run_id = run_id or store.new_run_id()
     record = new_run_record(
         run_id, parent["pipeline"], config, source, parent=parent_id, from_stage=from_stage
     )

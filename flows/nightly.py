@@ -2,9 +2,12 @@
 
 Each night the flow reruns the selected stored runs from one stage with fixed overrides, exactly
 as `ivmp rerun RUN --from STAGE --set ...` does (`flows.commands.rerun_run`), records parent ->
-new run in a Prefect markdown artifact, carries on past a run that fails and ends Failed if any
-did. `ivmp nightly serve` keeps the deployment served (the process must stay running);
-`ivmp nightly run-now` runs the same flow once, now.
+new run in a Prefect markdown artifact and in the store (`nightly/<flow run id>/summary.json`),
+carries on past a run that fails and ends Failed if any did. `ivmp nightly serve` keeps the
+deployment served (the process must stay running); `ivmp nightly run-now` runs the same flow
+once, now. With `pool` set, each run is a child flow run on that Prefect work pool, run by
+`ivmp nightly worker` processes on any machine that mounts the store (docs/nightly.md);
+`ivmp nightly deploy` registers the pool, the child deployment and the crash detection.
 
 Config (configs/nightly.toml; every key optional, defaults in `NightlyConfig`):
   cron, timezone   when to run (5-field cron, IANA time zone)
@@ -17,32 +20,91 @@ Config (configs/nightly.toml; every key optional, defaults in `NightlyConfig`):
 from __future__ import annotations
 
 import argparse
+import os
+import socket
 import sys
 from typing import Any
 
 from flows.cli import _print_json
-from flows.nightly_config import DEPLOYMENT_NAME, FLOW_NAME, load_nightly
+from flows.nightly_config import DEPLOYMENT_NAME, FLOW_NAME, NightlyConfig, load_nightly
+from ivmp_core.errors import InputError
+
+
+def _worker(args: argparse.Namespace, config: NightlyConfig) -> int:
+    """`ivmp nightly worker`: a Prefect process worker polling the pool, in this process."""
+    from tasks.ledger import check_store
+    from tasks.store import Store
+
+    if config.pool is None:
+        raise InputError(f"{args.config or 'configs/nightly.toml'}: no `pool` to poll (set pool)")
+    if not 1 <= args.limit <= 64:
+        raise InputError(f"--limit {args.limit}: expected 1-64 flow runs at once")
+    store = check_store(str(Store().root.resolve()))  # this machine must see the shared store
+    from flows.server import use_server
+
+    info = use_server(progress=True)
+    name = args.name or f"{socket.gethostname()}-{os.getpid()}"
+    env = {
+        **os.environ,
+        "IVMP_STORE": str(store.root),
+        "PREFECT_FLOWS_HEARTBEAT_FREQUENCY": str(config.heartbeat_s),
+        # A worker's log is its operator's only view: say what it picks up and why it fails.
+        "PREFECT_LOGGING_LEVEL": os.environ.get("IVMP_WORKER_LOG_LEVEL", "INFO"),
+        "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL": os.environ.get("IVMP_WORKER_LOG_LEVEL", "INFO"),
+    }
+    print(
+        f"nightly worker {name}: polling pool {config.pool} at {info.api_url}, {args.limit} run(s)"
+        f" at once; store {store.root}",
+        file=sys.stderr,
+        flush=True,
+    )
+    cmd = [sys.executable, "-m", "prefect", "worker", "start", "--pool", config.pool]
+    cmd += ["--type", "process", "--limit", str(args.limit), "--name", name]
+    os.execve(sys.executable, cmd, env)  # signals reach the worker itself; never returns
 
 
 def nightly_command(args: argparse.Namespace) -> int:
-    """`ivmp nightly serve|run-now [--config FILE] [--json]`."""
+    """`ivmp nightly serve|run-now|deploy|worker [--config FILE] [--json]`."""
     config = load_nightly(args.config)
+    if args.action == "worker":
+        return _worker(args, config)
+    if args.action == "deploy" and config.pool is None:
+        raise InputError(f"{args.config or 'configs/nightly.toml'}: no `pool` to deploy to")
     from flows.server import use_server
     from tasks.store import Store
 
     info = use_server(progress=not args.json)
-    params = {"store_root": str(Store().root), "settings": config.model_dump(mode="json")}
+    if config.pool is not None and args.action in ("deploy", "serve"):  # run-now: the flow does
+        from flows.nightly_pool import deploy
+
+        out = deploy(config)
+        if args.action == "deploy":
+            if args.json:
+                _print_json(out)
+            else:
+                print(
+                    f"deployed {out['deployment']} on work pool {out['pool']} (concurrency"
+                    f" {out['concurrency']}) at {info.api_url}; crash detection: automation"
+                    f" {out['automation']!r}; start workers with `ivmp nightly worker`"
+                )
+            return 0
+    params = {"store_root": str(Store().root.resolve()), "settings": config.model_dump(mode="json")}
     from flows.nightly_flow import nightly_flow
 
     if args.action == "run-now":
         state: Any = nightly_flow(**params, quiet=args.json, return_state=True)  # a State
         rows = state.result(raise_on_failure=False)
+        if isinstance(rows, BaseException):  # e.g. no worker polled the pool in time
+            raise rows
         if args.json:
             _print_json({"state": state.name, "runs": rows})
         else:
             for r in rows:
                 tail = r.get("run_id") or f"FAILED: {r.get('error')}"
-                print(f"{r['parent_run']} -> {tail}")
+                tries = (
+                    f" ({len(r['attempts'])} attempts)" if len(r.get("attempts", [])) > 1 else ""
+                )
+                print(f"{r['parent_run']} -> {tail}{tries}")
             print(f"nightly {state.name.lower()}: {len(rows)} run(s)")
         return 0 if state.is_completed() else 1
     from prefect.schedules import Cron

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import zoneinfo
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, field_validator
 
@@ -18,6 +18,8 @@ from ivmp_core.params import Params
 DEFAULT_CONFIG = CONFIG_DIR / "nightly.toml"
 FLOW_NAME = "ivmp-nightly"
 DEPLOYMENT_NAME = "nightly"
+CHILD_FLOW_NAME = "ivmp-nightly-rerun"  # one stored run's rerun, run by a pool's worker
+CHILD_DEPLOYMENT_NAME = "rerun"
 
 _CRON_FIELDS = (  # (name, low, high, names)
     ("minute", 0, 59, ()),
@@ -73,6 +75,37 @@ class NightlyConfig(Params):
     limit: int = Field(default=1, ge=1)
     set: tuple[str, ...] = ('flatness.method="all"',)
     tolerances: NightlyTolerances = NightlyTolerances()
+    # Across machines (flows.nightly_pool, docs/nightly.md): unset `pool` reruns in-process.
+    pool: str | None = Field(default=None, min_length=1, max_length=100, pattern=r"^[\w.-]+$")
+    concurrency: int = Field(default=4, ge=1, le=1000, description="pool's concurrent runs")
+    retries: int = Field(default=2, ge=0, le=10, description="new attempts for a crashed run")
+    retry_delay_s: tuple[float, ...] = Field(
+        default=(10.0, 60.0), min_length=1, description="backoff before retry i (last repeats)"
+    )
+    heartbeat_s: int = Field(default=30, ge=30, le=3600, description="flow-run heartbeat period")
+    crash_after_s: float = Field(
+        default=90.0, ge=40.0, le=86400.0, description="no heartbeat this long: Crashed"
+    )
+    worker_wait_s: float = Field(
+        default=3600.0, ge=0.0, le=86400.0, description="fail when no worker polls this long"
+    )
+    note_every_s: float = Field(default=30.0, ge=1.0, le=3600.0, description="waiting note")
+    timeout_s: float = Field(default=43200.0, gt=0.0, le=604800.0, description="whole night")
+
+    @field_validator("retry_delay_s")
+    @classmethod
+    def _delays(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if any(not 0.0 <= d <= 3600.0 for d in v):
+            raise ValueError("each delay must be 0-3600 s")
+        return v
+
+    @field_validator("crash_after_s")
+    @classmethod
+    def _crash_window(cls, v: float, info: Any) -> float:
+        beat = info.data.get("heartbeat_s", 30)
+        if v < 1.3 * beat:
+            raise ValueError(f"must be at least 1.3 x heartbeat_s ({beat} s)")
+        return v
 
     @field_validator("cron")
     @classmethod
