@@ -48,6 +48,8 @@ def _worker(args: argparse.Namespace, config: NightlyConfig) -> int:
         **os.environ,
         "IVMP_STORE": str(store.root),
         "PREFECT_FLOWS_HEARTBEAT_FREQUENCY": str(config.heartbeat_s),
+        # Poll every 5 s (Prefect's default 10 s idles a worker between short reruns).
+        "PREFECT_WORKER_QUERY_SECONDS": os.environ.get("PREFECT_WORKER_QUERY_SECONDS", "5"),
         # A worker's log is its operator's only view: say what it picks up and why it fails.
         "PREFECT_LOGGING_LEVEL": os.environ.get("IVMP_WORKER_LOG_LEVEL", "INFO"),
         "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL": os.environ.get("IVMP_WORKER_LOG_LEVEL", "INFO"),

@@ -164,21 +164,105 @@ def _worker_note(client: SyncPrefectClient, pool: str) -> str | None:
     )
 
 
+def _cancel(client: SyncPrefectClient, children: dict[str, _Child]) -> None:
+    from prefect.states import Cancelled
+
+    for c in children.values():
+        if c.final is None and c.attempts and c.attempts[-1]["state"] not in _FINAL:
+            try:
+                client.set_flow_run_state(
+                    UUID(c.attempts[-1]["flow_run_id"]),
+                    Cancelled(message="the nightly gave up waiting for it"),
+                    force=True,
+                )
+            except Exception:  # best effort: the nightly's own error is the one to report
+                pass
+
+
+def _wait(
+    client: SyncPrefectClient,
+    children: dict[str, _Child],
+    config: NightlyConfig,
+    submit: Any,
+    logger: Any,
+) -> None:
+    """Poll the children until each has a final outcome (see `dispatch`)."""
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    start = time.monotonic()
+    no_worker_since: float | None = None
+    last_note = -1e9
+    while True:
+        now = time.monotonic()
+        for child in children.values():
+            if child.final is None and child.retry_at is not None and now >= child.retry_at:
+                submit(child)
+        waiting = {
+            UUID(c.attempts[-1]["flow_run_id"]): c
+            for c in children.values()
+            if c.final is None and c.attempts and c.retry_at is None
+        }
+        if not waiting and all(c.final is not None for c in children.values()):
+            break
+        runs = (
+            client.read_flow_runs(
+                flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=list(waiting)))
+            )
+            if waiting
+            else []
+        )
+        queued = False
+        for run in runs:
+            child = waiting[run.id]
+            state = run.state
+            kind = state.type.value if state is not None else "SCHEDULED"
+            child.attempts[-1]["state"] = kind
+            if kind in {"SCHEDULED", "PENDING"}:
+                queued = True
+            if kind not in _FINAL:
+                continue
+            msg = " ".join(str(state.message or "").split()) if state is not None else ""
+            child.attempts[-1]["message"] = msg
+            tries = len(child.attempts)
+            if kind == "CRASHED" and tries <= config.retries:
+                delay = config.retry_delay_s[min(tries - 1, len(config.retry_delay_s) - 1)]
+                _say(
+                    f"{child.parent_run}: attempt {tries} crashed ({msg or 'no message'});"
+                    f" attempt {tries + 1} in {delay:g} s",
+                    logger,
+                )
+                child.retry_at = time.monotonic() + delay
+            else:
+                child.final = {"state": kind, "message": msg}
+        now = time.monotonic()
+        if queued:
+            note = _worker_note(client, str(config.pool))
+            if note is None:
+                no_worker_since = None
+            else:
+                no_worker_since = no_worker_since if no_worker_since is not None else now
+                waited = now - no_worker_since
+                if waited >= config.worker_wait_s:
+                    raise InputError(f"{note}; gave up after {waited:.0f} s (worker_wait_s)")
+                if now - last_note >= config.note_every_s:
+                    _say(f"{note} (waiting {waited:.0f} of {config.worker_wait_s:g} s)", logger)
+                    last_note = now
+        if now - start > config.timeout_s:
+            raise InputError(f"nightly runs not finished after {config.timeout_s:g} s (timeout_s)")
+        time.sleep(POLL_S)
+
+
 def dispatch(
     config: NightlyConfig, store_root: str, nightly_id: str, stamp: str, parents: list[str]
 ) -> dict[str, dict[str, Any]]:
     """Run one child flow run per parent run on the pool; per parent, its attempts and the
     outcome of the last (`{"attempts": [...], "state": ..., "message": ...}`)."""
-    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
     from prefect.deployments import run_deployment
     from prefect.logging import get_run_logger
 
     logger = get_run_logger()
     children = {p: _Child(p, retry_at=0.0) for p in parents}
     settings = config.model_dump(mode="json")
-    start = time.monotonic()
-    no_worker_since: float | None = None
-    last_note = -1e9
 
     def submit(child: _Child) -> None:
         n = len(child.attempts) + 1
@@ -200,64 +284,9 @@ def dispatch(
         child.retry_at = None
 
     with get_client(sync_client=True) as client:
-        while True:
-            now = time.monotonic()
-            for child in children.values():
-                if child.final is None and child.retry_at is not None and now >= child.retry_at:
-                    submit(child)
-            waiting = {
-                UUID(c.attempts[-1]["flow_run_id"]): c
-                for c in children.values()
-                if c.final is None and c.attempts and c.retry_at is None
-            }
-            if not waiting and all(c.final is not None for c in children.values()):
-                break
-            runs = (
-                client.read_flow_runs(
-                    flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=list(waiting)))
-                )
-                if waiting
-                else []
-            )
-            queued = False
-            for run in runs:
-                child = waiting[run.id]
-                state = run.state
-                kind = state.type.value if state is not None else "SCHEDULED"
-                child.attempts[-1]["state"] = kind
-                if kind in {"SCHEDULED", "PENDING"}:
-                    queued = True
-                if kind not in _FINAL:
-                    continue
-                msg = " ".join(str(state.message or "").split()) if state is not None else ""
-                child.attempts[-1]["message"] = msg
-                tries = len(child.attempts)
-                if kind == "CRASHED" and tries <= config.retries:
-                    delay = config.retry_delay_s[min(tries - 1, len(config.retry_delay_s) - 1)]
-                    _say(
-                        f"{child.parent_run}: attempt {tries} crashed ({msg or 'no message'});"
-                        f" attempt {tries + 1} in {delay:g} s",
-                        logger,
-                    )
-                    child.retry_at = time.monotonic() + delay
-                else:
-                    child.final = {"state": kind, "message": msg}
-            now = time.monotonic()
-            if queued:
-                note = _worker_note(client, str(config.pool))
-                if note is None:
-                    no_worker_since = None
-                else:
-                    no_worker_since = no_worker_since if no_worker_since is not None else now
-                    waited = now - no_worker_since
-                    if waited >= config.worker_wait_s:
-                        raise InputError(f"{note}; gave up after {waited:.0f} s (worker_wait_s)")
-                    if now - last_note >= config.note_every_s:
-                        _say(f"{note} (waiting {waited:.0f} of {config.worker_wait_s:g} s)", logger)
-                        last_note = now
-            if now - start > config.timeout_s:
-                raise InputError(
-                    f"nightly runs not finished after {config.timeout_s:g} s (timeout_s)"
-                )
-            time.sleep(POLL_S)
+        try:
+            _wait(client, children, config, submit, logger)
+        except BaseException:  # given up (or interrupted): no child may run for a dead night
+            _cancel(client, children)
+            raise
     return {p: {"attempts": c.attempts, **(c.final or {})} for p, c in children.items()}
