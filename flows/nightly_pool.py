@@ -20,10 +20,11 @@ import sys
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
-from typing import Any
+from typing import Any, cast
 from uuid import UUID
 
 from prefect.client.orchestration import SyncPrefectClient, get_client
+from prefect.client.schemas.objects import FlowRun
 from prefect.exceptions import ObjectNotFound
 
 from flows.nightly_config import CHILD_DEPLOYMENT_NAME, CHILD_FLOW_NAME, NightlyConfig
@@ -88,18 +89,21 @@ def _ensure_automation(config: NightlyConfig, deployment_id: UUID) -> None:
         ),
         actions=[
             ChangeFlowRunState(
+                name="Crashed",
                 state=StateType.CRASHED,
+                force=False,
                 message=f"no heartbeat for {config.crash_after_s:.0f} s: its worker died",
             )
         ],
     )
     try:
-        existing = Automation.read(name=ZOMBIE_AUTOMATION)
+        existing = cast(Automation, Automation.read(name=ZOMBIE_AUTOMATION))
     except (ObjectNotFound, ValueError):
         existing = None
     if existing is not None:
-        if existing.trigger == wanted.trigger:
-            return
+        same = [(a.trigger, a.actions) for a in (existing, wanted)]
+        if same[0] == same[1]:
+            return  # recreating would drop the trigger's pending expectations
         existing.delete()
     wanted.create()
 
@@ -266,19 +270,22 @@ def dispatch(
 
     def submit(child: _Child) -> None:
         n = len(child.attempts) + 1
-        run = run_deployment(
-            name=CHILD_DEPLOYMENT,
-            parameters={
-                "store_root": store_root,
-                "nightly_id": nightly_id,
-                "stamp": stamp,
-                "parent_run": child.parent_run,
-                "settings": settings,
-            },
-            timeout=0,  # return at once; this loop waits for all of them
-            flow_run_name=f"{child.parent_run}-attempt{n}",
-            idempotency_key=f"{nightly_id}/{child.parent_run}/{n}",
-            tags=["ivmp-nightly"],
+        run = cast(
+            FlowRun,
+            run_deployment(
+                name=CHILD_DEPLOYMENT,
+                parameters={
+                    "store_root": store_root,
+                    "nightly_id": nightly_id,
+                    "stamp": stamp,
+                    "parent_run": child.parent_run,
+                    "settings": settings,
+                },
+                timeout=0,  # return at once; this loop waits for all of them
+                flow_run_name=f"{child.parent_run}-attempt{n}",
+                idempotency_key=f"{nightly_id}/{child.parent_run}/{n}",
+                tags=["ivmp-nightly"],
+            ),
         )
         child.attempts.append({"flow_run_id": str(run.id), "state": "SCHEDULED"})
         child.retry_at = None

@@ -38,25 +38,38 @@ for i in range(int(sys.argv[2])):
 print(json.dumps(ids))
 """
 
-# The states of one flow run and its infrastructure pid, or the running children of a pool.
+# `held PID`: waits for a child flow run that process PID's flow-run subprocess is running
+# and prints it; `FLOW_RUN_ID`: that flow run's states.
 _QUERY = """
-import json, sys
+import json, sys, time
+from pathlib import Path
 from uuid import UUID
 from prefect.client.orchestration import get_client
 from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterName
 from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterState
 from prefect.client.schemas.filters import FlowRunFilterStateType
 
+def ppid(pid):
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
 with get_client(sync_client=True) as c:
-    if sys.argv[1] == "running":
-        runs = c.read_flow_runs(
-            flow_run_filter=FlowRunFilter(
-                state=FlowRunFilterState(type=FlowRunFilterStateType(any_=["RUNNING"]))
-            ),
-            deployment_filter=DeploymentFilter(name=DeploymentFilterName(any_=["rerun"])),
+    if sys.argv[1] == "held":
+        running = FlowRunFilter(
+            state=FlowRunFilterState(type=FlowRunFilterStateType(any_=["RUNNING"]))
         )
-        print(json.dumps([{"id": str(r.id), "pid": r.infrastructure_pid,
-                           "parent_run": r.parameters.get("parent_run")} for r in runs]))
+        deployment = DeploymentFilter(name=DeploymentFilterName(any_=["rerun"]))
+        deadline = time.monotonic() + 900
+        while time.monotonic() < deadline:
+            for r in c.read_flow_runs(flow_run_filter=running, deployment_filter=deployment):
+                if r.infrastructure_pid and ppid(int(r.infrastructure_pid)) == int(sys.argv[2]):
+                    print(json.dumps({"id": str(r.id), "pid": int(r.infrastructure_pid),
+                                      "parent_run": r.parameters.get("parent_run")}))
+                    sys.exit(0)
+            time.sleep(0.5)
+        sys.exit("no run of that worker seen running")
     else:
         states = c.read_flow_run_states(UUID(sys.argv[1]))
         print(json.dumps([{"type": s.type.value, "message": s.message,
@@ -75,7 +88,7 @@ def _query(env: dict[str, str], *args: str) -> Any:
         env=_api_env(env),
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=1000,
     )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -270,18 +283,14 @@ def test_killed_worker_run_is_crashed_and_retried_and_every_run_recorded_once(
         text=True,
     )
     try:
-        held: dict = {}
-        deadline = time.monotonic() + 600
-        while not held and time.monotonic() < deadline:  # a run of the victim's, mid-run
-            mine = set(_descendants(victim.pid))
-            held = next((r for r in _query(store_env, "running") if r["pid"] in mine), {})
-            time.sleep(1)
-        assert held, logs["wa"].read_text()[-3000:]
+        held = _query(store_env, "held", str(victim.pid))  # a run of the victim's, mid-run
         _stop(victim)  # SIGKILL: the worker and its flow-run process, as a machine dies
         killed_unix = time.time()
         stdout, _ = nightly.communicate(timeout=1800)
     finally:
-        _stop(survivor)
+        for worker in (victim, survivor):
+            if worker.poll() is None:
+                _stop(worker)
         if nightly.poll() is None:
             nightly.kill()
     assert nightly.returncode == 0, (tmp_path / "nightly.log").read_text()[-3000:]
