@@ -264,6 +264,7 @@ def test_two_workers_rerun_each_stored_run_once(store_env: dict[str, str], tmp_p
 
 @pytest.mark.slow
 @pytest.mark.server
+@pytest.mark.timeout(3600)  # 30 runs stored, then reprocessed by two workers on 2 shared cores
 def test_killed_worker_run_is_crashed_and_retried_and_every_run_recorded_once(
     store_env: dict[str, str], tmp_path: Path
 ) -> None:
