@@ -136,6 +136,7 @@ def main() -> int:
         results = [
             ("in-process (no pool)", *_run_now(env, _config(tmp / "c0.toml", args.runs, 0, None)))
         ]
+        print(f"{results[-1][0]}: {results[-1][1]:.1f} s", file=sys.stderr, flush=True)
         for seed, n in enumerate(counts, start=1):
             cfg = _config(tmp / f"c{seed}.toml", args.runs, seed, "bench-pool")
             subprocess.run(
@@ -144,6 +145,7 @@ def main() -> int:
             procs = _workers(env, cfg, n, tmp)
             try:
                 results.append((f"pool, {n} worker(s)", *_run_now(env, cfg)))
+                print(f"{results[-1][0]}: {results[-1][1]:.1f} s", file=sys.stderr, flush=True)
             finally:
                 _stop(procs)
     finally:

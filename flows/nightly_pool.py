@@ -34,6 +34,7 @@ CHILD_DEPLOYMENT = f"{CHILD_FLOW_NAME}/{CHILD_DEPLOYMENT_NAME}"
 CHILD_ENTRYPOINT = "flows.nightly_child:nightly_child_flow"
 ZOMBIE_AUTOMATION = "ivmp-nightly: mark flow runs without heartbeats Crashed"
 POLL_S = 2.0
+SUBMIT_TRIES = 4  # a flow run the server will not create is tried again after 5, 10, 20 s
 _FINAL = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
 
 
@@ -141,6 +142,7 @@ class _Child:
     attempts: list[dict[str, Any]] = field(default_factory=list)  # {flow_run_id, state, ...}
     retry_at: float | None = None  # monotonic time of the next attempt
     final: dict[str, Any] | None = None  # the last attempt's outcome once no retry is left
+    submit_errors: int = 0  # the server refused to create an attempt's flow run
 
 
 def _say(message: str, logger: Any) -> None:
@@ -208,13 +210,19 @@ def _wait(
         }
         if not waiting and all(c.final is not None for c in children.values()):
             break
-        runs = (
-            client.read_flow_runs(
-                flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=list(waiting)))
+        try:
+            runs = (
+                client.read_flow_runs(
+                    flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=list(waiting)))
+                )
+                if waiting
+                else []
             )
-            if waiting
-            else []
-        )
+        except Exception as exc:  # a loaded server: ask again next round, the runs go on
+            _say(
+                f"could not read the children's states ({' '.join(str(exc).split())[:200]})", logger
+            )
+            runs = []
         queued = False
         for run in runs:
             child = waiting[run.id]
@@ -240,7 +248,10 @@ def _wait(
                 child.final = {"state": kind, "message": msg}
         now = time.monotonic()
         if queued:
-            note = _worker_note(client, str(config.pool))
+            try:
+                note = _worker_note(client, str(config.pool))
+            except Exception:  # a loaded server: no verdict this round
+                note = None
             if note is None:
                 no_worker_since = None
             else:
@@ -269,6 +280,19 @@ def dispatch(
     settings = config.model_dump(mode="json")
 
     def submit(child: _Child) -> None:
+        try:
+            start_attempt(child)
+        except Exception as exc:  # the server refused for now (a loaded SQLite: 503)
+            child.submit_errors += 1
+            msg = " ".join(str(exc).split())[:200]
+            if child.submit_errors > SUBMIT_TRIES:
+                child.final = {"state": "FAILED", "message": f"could not be started: {msg}"}
+                return
+            delay = 5.0 * 2 ** (child.submit_errors - 1)
+            _say(f"{child.parent_run}: not started ({msg}); trying again in {delay:g} s", logger)
+            child.retry_at = time.monotonic() + delay
+
+    def start_attempt(child: _Child) -> None:
         n = len(child.attempts) + 1
         run = cast(
             FlowRun,
