@@ -28,7 +28,14 @@ PHOTOGRAMMETRY = ("acquire", "calibrate", "extract")
 _PLAN = Step(
     plan.SPEC,
     plan.plan_task,
-    lambda cfg, src: plan.PlanStageParams(scene=cfg.scene, rig=cfg.rig, plan=cfg.plan),
+    lambda cfg, src: plan.PlanStageParams(
+        scene=cfg.scene,
+        rig=cfg.rig,
+        plan=cfg.plan,
+        kinematics=plan.kinematics_from(cfg.acquire.devices),
+        plate=cfg.calibrate.plate,
+        views=cfg.calibrate.views,
+    ),
 )
 _ACQUIRE = Step(
     acquire.SPEC,

@@ -306,7 +306,7 @@ EXTRACTION_STATUS = TableSchema(
 
 STATIONS = TableSchema(
     "stations",
-    1,
+    2,
     (
         _c("station_id", I64, "station number, in route order"),
         _c("stop_id", I64, "AGV stop the station belongs to"),
@@ -323,6 +323,7 @@ STATIONS = TableSchema(
         _c("move_s", F64, "predicted motion + settling time from the previous station"),
         _c("n_main", I64, "targets predicted visible in the main camera"),
         _c("n_assistant", I64, "targets predicted visible in the assistant camera"),
+        _c("reason", STR, "why the station is in the plan (paper's plan, or the design move)"),
     ),
     "planned stations in route order",
     allow_extra=True,
@@ -339,6 +340,22 @@ PLAN_IMAGES = TableSchema(
         _c("n_coded", I64, "coded targets predicted visible"),
     ),
     "the planned images",
+)
+
+PREDICTED_POINTS = TableSchema(
+    "predicted_points",
+    1,
+    (
+        _c("target_id", STR, "panel target"),
+        _c("x_mm", F64, "design position x, antenna datum (along the panel)"),
+        _c("y_mm", F64, "design position y, antenna datum (across the panel)"),
+        _c("sx_mm", F64, "predicted 1-sigma x, antenna datum"),
+        _c("sy_mm", F64, "predicted 1-sigma y, antenna datum"),
+        _c("sz_mm", F64, "predicted 1-sigma z (panel normal), antenna datum"),
+        _c("mode_mm", F64, "the weakest mode's 1-sigma normal displacement (plane removed)"),
+        _c("n_obs", I64, "predicted observations of the target"),
+    ),
+    "predicted precision per panel target before any image (network design)",
 )
 
 COVERAGE = TableSchema(

@@ -45,7 +45,10 @@ from ivmp_core.geometry.kinematics import PlatformMount, invert, world_from_rig
 from ivmp_core.params import Params
 from ivmp_core.simulation.scene import Scene
 
-Attitude = Literal["horizontal", "vertical"]
+Attitude = Literal["horizontal", "vertical", "rolled"]
+# Roll of the rig about its optical axis per attitude; "rolled" (45 deg) is network design's
+# third attitude (`network_design`), never in the paper's default plan.
+ROLL_DEG = {"horizontal": 0.0, "vertical": 90.0, "rolled": 45.0}
 
 LIFT_LIMITS_MM = (450.0, 2500.0)
 PLATFORM_SPEED_LIMITS_DEG_S = (0.05, 30.0)
@@ -59,6 +62,10 @@ class PlanParams(Params):
     overlap: float = Field(default=0.6, ge=0.0, lt=1.0)
     attitudes: tuple[Attitude, ...] = ("horizontal", "vertical")
     lift_heights_mm: tuple[float, ...] | None = None
+    n_lift_heights: int | None = Field(default=None, ge=1, le=20)
+    """None: as many heights as cover the panel's width (the paper's); more: network design."""
+    extra_axis_angles_deg: tuple[float, ...] = ()
+    """Further convergence sets: every stop also looks at these axis angles (network design)."""
     lift_range_mm: tuple[float, float] = LIFT_LIMITS_MM
     yaw_range_deg: tuple[float, float] = (-180.0, 180.0)
     pitch_range_deg: tuple[float, float] = (-60.0, 60.0)
@@ -77,6 +84,11 @@ class PlanParams(Params):
     min_angle_deg: float = Field(default=30.0, ge=0.0, le=180.0)
     start_x_mm: float | None = None
     start_y_mm: float | None = None
+    # Network design (`design_search`): the paper's plan unless a target is given.
+    target_flatness_u_mm: float | None = Field(default=None, allow_inf_nan=False)
+    max_campaign_s: float = Field(default=14400.0, gt=0.0, allow_inf_nan=False)
+    design_moves: tuple[str, ...] = ()
+    """What the design added to the paper's plan, in order (`design_search.MOVES`)."""
 
     @model_validator(mode="after")
     def _check(self) -> PlanParams:
@@ -87,6 +99,8 @@ class PlanParams(Params):
             raise ValueError(f"lift_range_mm must lie within the slide's {LIFT_LIMITS_MM} mm")
         if not self.attitudes:
             raise ValueError("attitudes must name at least one detection attitude")
+        if any(not 0.0 < a < 90.0 for a in self.extra_axis_angles_deg):
+            raise ValueError("extra_axis_angles_deg must lie strictly between 0 and 90 deg")
         return self
 
 
@@ -116,7 +130,7 @@ def footprint_mm(rig: Rig, params: PlanParams) -> tuple[float, float]:
     return params.standoff_mm * np.tan(near_angle), params.standoff_mm * np.tan(far_angle)
 
 
-def _lift_heights(scene: Scene, rig: Rig, params: PlanParams) -> list[float]:
+def lift_heights(scene: Scene, rig: Rig, params: PlanParams) -> list[float]:
     if params.lift_heights_mm is not None:
         heights = list(params.lift_heights_mm)
     else:
@@ -124,6 +138,7 @@ def _lift_heights(scene: Scene, rig: Rig, params: PlanParams) -> list[float]:
         axis_range = params.standoff_mm / np.cos(np.radians(params.axis_angle_deg))
         extent = 2.0 * axis_range * rig.main.height_px / 2.0 / rig.main.fy_px
         n = int(np.ceil(ant.width_mm / extent))
+        n = max(n, params.n_lift_heights or n)
         heights = [ant.bottom_mm + ant.width_mm * (k + 0.5) / n for k in range(n)]
     lo, hi = params.lift_range_mm
     bad = [h for h in heights if not lo <= h <= hi]
@@ -162,9 +177,11 @@ def view_visibility(
     return out
 
 
-def _attitude_angles(attitude: str, look: int, params: PlanParams) -> tuple[float, float, float]:
-    yaw = 90.0 - look * params.axis_angle_deg
-    roll = 90.0 if attitude == "vertical" else 0.0
+def _attitude_angles(
+    attitude: str, look: int, params: PlanParams, axis_deg: float | None = None
+) -> tuple[float, float, float]:
+    yaw = 90.0 - look * (params.axis_angle_deg if axis_deg is None else axis_deg)
+    roll = ROLL_DEG[attitude]
     for name, value, (lo, hi) in (
         ("yaw", yaw, params.yaw_range_deg),
         ("roll", roll, params.roll_range_deg),
@@ -260,41 +277,40 @@ def plan_stations(
     n_stops = int(np.ceil((x_b - x_a) / spacing)) + 1
     xs = np.linspace(x_a, x_b, n_stops)
     agv_y = -params.standoff_mm - mount.mast_y_mm
-    heights = _lift_heights(scene, rig, params)
+    heights = lift_heights(scene, rig, params)
 
     rows = []
-    for attitude in params.attitudes:
-        for look in (1, -1):
-            yaw, pitch, roll = _attitude_angles(attitude, look, params)
-            for h in heights:
-                for k, x in enumerate(xs):
-                    pose = world_from_rig(
-                        x - mount.mast_x_mm, agv_y, 0.0, h, yaw, pitch, roll, mount
+    for attitude, axis_deg, look in itertools.product(
+        params.attitudes, (params.axis_angle_deg, *params.extra_axis_angles_deg), (1, -1)
+    ):
+        yaw, pitch, roll = _attitude_angles(attitude, look, params, axis_deg)
+        for h in heights:
+            for k, x in enumerate(xs):
+                pose = world_from_rig(x - mount.mast_x_mm, agv_y, 0.0, h, yaw, pitch, roll, mount)
+                vis = view_visibility(scene, rig, pose, params)
+                nm, na = int(vis["main"].sum()), int(vis["assistant"].sum())
+                if min(nm, na) < params.min_targets_per_image:
+                    continue
+                n_coded = [int((vis[c] & (scene.code_id > 0)).sum()) for c in CAMERAS]
+                if min(n_coded) < params.min_coded_per_image:
+                    continue
+                rows.append(
+                    dict(
+                        stop=k,
+                        attitude=attitude,
+                        look="+x" if look > 0 else "-x",
+                        agv_x_mm=x - mount.mast_x_mm,
+                        agv_y_mm=agv_y,
+                        agv_heading_deg=0.0,
+                        lift_mm=h,
+                        yaw_deg=yaw,
+                        pitch_deg=pitch,
+                        roll_deg=roll,
+                        n_main=nm,
+                        n_assistant=na,
+                        vis=vis,
                     )
-                    vis = view_visibility(scene, rig, pose, params)
-                    nm, na = int(vis["main"].sum()), int(vis["assistant"].sum())
-                    if min(nm, na) < params.min_targets_per_image:
-                        continue
-                    n_coded = [int((vis[c] & (scene.code_id > 0)).sum()) for c in CAMERAS]
-                    if min(n_coded) < params.min_coded_per_image:
-                        continue
-                    rows.append(
-                        dict(
-                            stop=k,
-                            attitude=attitude,
-                            look="+x" if look > 0 else "-x",
-                            agv_x_mm=x - mount.mast_x_mm,
-                            agv_y_mm=agv_y,
-                            agv_heading_deg=0.0,
-                            lift_mm=h,
-                            yaw_deg=yaw,
-                            pitch_deg=pitch,
-                            roll_deg=roll,
-                            n_main=nm,
-                            n_assistant=na,
-                            vis=vis,
-                        )
-                    )
+                )
     if not rows:
         raise InputError(
             f"no station sees {params.min_targets_per_image} targets: standoff {params.standoff_mm:.0f} mm "
