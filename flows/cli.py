@@ -103,6 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     _runner_args(p)
     _store_arg(p)
 
+    p = sub.add_parser("plan", help="the plan, its predicted flatness u and campaign time")
+    p.add_argument("--scene", metavar="FILE")
+    p.add_argument("--target-u-mm", type=float, default=None, metavar="U")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+
     p = sub.add_parser("reprocess", help="run the pipeline on stored images (replay acquisition)")
     p.add_argument("folder", metavar="FOLDER")
     p.add_argument(
@@ -228,6 +234,7 @@ def _json_default(o: Any) -> Any:
 VERBS: dict[str, tuple[str, str]] = {
     "flatness": ("flows.commands", "flatness_command"),
     "demo": ("flows.commands", "demo_command"),
+    "plan": ("flows.plan_command", "plan_command"),
     "rerun": ("flows.commands", "rerun_command"),
     "reprocess": ("flows.commands", "reprocess_command"),
     "runs": ("flows.commands", "runs_command"),
