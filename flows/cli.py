@@ -97,6 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quick", action="store_true", help="reduced camera resolution (well under a minute)"
     )
+    p.add_argument(
+        "--target-u-mm",
+        type=float,
+        default=None,
+        metavar="U",
+        help="design the plan to this predicted flatness uncertainty first (network design)",
+    )
     p.add_argument("--json", action="store_true")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--refresh", action="store_true", help="recompute every stage (no cache)")

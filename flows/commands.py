@@ -299,6 +299,9 @@ def demo_config(args: argparse.Namespace) -> Any:
         "acquire": {"seed": args.seed},
         "extract": {"code_bits": scene.targets.code_bits},  # read the codes the scene carries
     }
+    sets = list(args.set)
+    if getattr(args, "target_u_mm", None) is not None:  # network design (flows.plan_command)
+        sets.append(f"plan.target_flatness_u_mm={args.target_u_mm!r}")
     if args.quick:
         # Reduced resolution = binned pixels; targets scaled by the binning image at the same
         # size in pixels as at full resolution, so extraction sees the same problem.
@@ -314,15 +317,15 @@ def demo_config(args: argparse.Namespace) -> Any:
 
     if DEFAULT_CONFIG_DIR.is_dir():  # the vendor register maps and wiring of configs/devices/
         data["acquire"]["devices"] = load_devices_config(DEFAULT_CONFIG_DIR).model_dump(mode="json")
-    data = apply_overrides(data, args.set)
-    source = f"{args.scene or 'default scene'}" + (
-        f" with --set {' '.join(args.set)}" if args.set else ""
-    )
+    data = apply_overrides(data, sets)
+    source = f"{args.scene or 'default scene'}" + (f" with --set {' '.join(sets)}" if sets else "")
     config = build(InspectionConfig, data, source)
     # The demo's devices are simulated: run their clock fast (physics x time_scale) with driver
     # timeouts to match, whatever the camera resolution.
     config = config.model_copy(update={"acquire": config.acquire.fast_simulation()})
-    return config.resolved()
+    from flows.plan_command import apply_design
+
+    return apply_design(config.resolved())
 
 
 def _flow_with_runner(args: argparse.Namespace) -> Any:
@@ -373,7 +376,11 @@ def demo_command(args: argparse.Namespace) -> int:
         from flows.campaign import demo_campaign  # --repeat N, --reference-out FILE
 
         return demo_campaign(args)
-    summary = stage_summary(run_demo(args), "flatness")
+    record = run_demo(args)
+    summary = stage_summary(record, "flatness")
+    from flows.plan_command import run_keys
+
+    summary.update(run_keys(record))
     (_print_json if args.json else _print_flatness)(summary)
     return 0
 

@@ -60,19 +60,32 @@ _DOWNSTREAM: tuple[Step, ...] = (
         lambda cfg, src: cfg.flatness,
         inputs=("adjust",),
     ),
-    Step(
+)
+
+
+def _report(inputs: tuple[str, ...]) -> Step:
+    return Step(
         report_stage.SPEC,
         report_stage.report_task,
         lambda cfg, src: report_stage.stage_params(cfg, dict(src)),
-        inputs=("acquire", "calibrate", "reconstruct", "adjust", "flatness"),
-    ),
-)
+        inputs=inputs,
+    )
 
-INSPECTION_PIPELINE: tuple[Step, ...] = (_PLAN, _ACQUIRE, *_DOWNSTREAM)
+
+_REPORT_INPUTS = ("acquire", "calibrate", "reconstruct", "adjust", "flatness")
+
+# The inspection's report also shows the plan's prediction beside the result (network design).
+INSPECTION_PIPELINE: tuple[Step, ...] = (
+    _PLAN,
+    _ACQUIRE,
+    *_DOWNSTREAM,
+    _report(("plan", *_REPORT_INPUTS)),
+)
 
 # Reprocessing stored images: the acquisition replays them (no plan, no devices); the rig comes
 # from `calibrate.rig_file`.
 REPLAY_PIPELINE: tuple[Step, ...] = (
     Step(acquire.SPEC, acquire.acquire_task, lambda cfg, src: cfg.acquire),
     *_DOWNSTREAM,
+    _report(_REPORT_INPUTS),
 )

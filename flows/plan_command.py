@@ -6,19 +6,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 
-def plan_stage_params(args: argparse.Namespace) -> Any:
-    """The plan stage's parameters as `ivmp demo` would resolve them, designed to the target."""
-    from flows.commands import demo_config
+def stage_params(cfg: Any) -> Any:
+    """The plan stage's parameters of a resolved inspection config (as the pipeline builds them)."""
     from tasks import plan
 
-    demo_args = argparse.Namespace(scene=args.scene, seed=0, quick=False, set=list(args.set))
-    if args.target_u_mm is not None:
-        demo_args.set.append(f"plan.target_flatness_u_mm={args.target_u_mm!r}")
-    cfg = demo_config(demo_args)
-    params = plan.PlanStageParams(
+    return plan.PlanStageParams(
         scene=cfg.scene,
         rig=cfg.rig,
         plan=cfg.plan,
@@ -26,10 +22,51 @@ def plan_stage_params(args: argparse.Namespace) -> Any:
         plate=cfg.calibrate.plate,
         views=cfg.calibrate.views,
     )
-    if cfg.plan.target_flatness_u_mm is not None:
-        design = plan.design_config(params)
-        params = params.model_copy(update={"plan": design.params, "views": design.views})
-    return params
+
+
+def apply_design(cfg: Any) -> Any:
+    """``cfg`` designed to its ``plan.target_flatness_u_mm`` (unchanged without one): the plan's
+    design moves and the calibration's plate views, so the whole run follows the design."""
+    if cfg.plan.target_flatness_u_mm is None:
+        return cfg
+    from tasks import plan
+
+    design = plan.design_config(stage_params(cfg))
+    calibrate = cfg.calibrate.model_copy(update={"views": design.views})
+    return cfg.model_copy(update={"plan": design.params, "calibrate": calibrate})
+
+
+def plan_stage_params(args: argparse.Namespace) -> Any:
+    """The plan stage's parameters as `ivmp demo` would resolve them, designed to the target."""
+    from flows.commands import demo_config
+
+    demo_args = argparse.Namespace(
+        scene=args.scene, seed=0, quick=False, set=list(args.set), target_u_mm=args.target_u_mm
+    )
+    return stage_params(demo_config(demo_args))
+
+
+def run_keys(record: dict[str, Any]) -> dict[str, Any]:
+    """The demo JSON's prediction keys (contract 15): ``predicted_flatness_u_mm``,
+    ``predicted_campaign_s`` from the plan stage, ``campaign_s`` = the simulated clock at the
+    acquisition's last trigger (physical seconds since the simulators started)."""
+    from tasks.schemas import IMAGES
+    from tasks.store import Store
+
+    store = Store()
+    out: dict[str, Any] = {}
+    if "plan" in record["stages"]:
+        ref = store.ref_from_run(record, "plan")
+        summary = json.loads((Path(ref.dir) / "plan.json").read_text())
+        out["predicted_flatness_u_mm"] = summary.get("predicted_flatness_u_mm")
+        out["predicted_campaign_s"] = summary.get("predicted_campaign_s")
+        if "target_flatness_u_mm" in summary:
+            out["target_flatness_u_mm"] = summary["target_flatness_u_mm"]
+    if "acquire" in record["stages"]:
+        images = store.read_table(store.ref_from_run(record, "acquire"), IMAGES)
+        if "trigger_device_time_us" in images:
+            out["campaign_s"] = float(images["trigger_device_time_us"].max()) / 1e6
+    return out
 
 
 def plan_command(args: argparse.Namespace) -> int:

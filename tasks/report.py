@@ -21,7 +21,7 @@ import numpy as np
 from prefect import task
 
 from ivmp_core.params import Params
-from tasks import compute_pool
+from tasks import compute_pool, report_design
 from tasks import report_figures as rf
 from tasks.report_content import ReportContent, collect
 from tasks.report_html import render_page
@@ -30,7 +30,7 @@ from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import ReportParams
 from tasks.store import StageRef, StageWriter, Store, code_version
 
-SPEC = StageSpec("report", 2)
+SPEC = StageSpec("report", 3)
 
 
 class ReportStageParams(Params):
@@ -88,7 +88,13 @@ def _compute(
     for name, data in figs.items():
         writer.file(f"figures/{name}.png").write_bytes(data)
     software = code_version()
-    writer.file("report.html").write_text(render_page(content, figs, software, p.max_table_rows))
+    page = render_page(content, figs, software, p.max_table_rows)
+    block, design_figs = report_design.section(
+        store, inputs, content.points, content.summary, p.figure_dpi
+    )
+    for name, data in design_figs.items():
+        writer.file(f"figures/{name}.png").write_bytes(data)
+    writer.file("report.html").write_text(report_design.insert(page, block))
     assert content.verdict is not None
     writer.write_json(
         "report.json",

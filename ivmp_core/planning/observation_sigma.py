@@ -31,6 +31,8 @@ class SigmaModel(Params):
     floor_at_px: float = Field(default=6.0, gt=0.0)
     major_factor: float = Field(default=2.0, ge=1.0)
     scale: float = Field(default=1.0, gt=0.0)
+    constant_px: float | None = Field(default=None, gt=0.0)
+    """Set: every dot this precise whatever its size (a simulation with one noise level)."""
 
 
 def centre_covariance(
@@ -52,7 +54,8 @@ def centre_covariance(
     ratio = np.asarray(semi_major_px, dtype=float) / np.maximum(semi_minor_px, 1e-9)
     small = m.small_px * np.exp(-(d - m.small_at_px) / m.decay_px)
     floor = m.floor_px * np.sqrt(m.floor_at_px / np.maximum(d, 1e-9))
-    s_minor = np.maximum(small, floor) * m.scale
+    s_minor = np.maximum(small, floor) if m.constant_px is None else np.full(len(d), m.constant_px)
+    s_minor = s_minor * m.scale
     s_major = s_minor * (1.0 + np.clip(ratio - 1.0, 0.0, 1.0) * (m.major_factor - 1.0))
     a = np.radians(np.asarray(angle_deg, dtype=float))
     c, s = np.cos(a), np.sin(a)
