@@ -435,11 +435,7 @@ def route_length_mm(stations: pd.DataFrame, start_xy_mm: np.ndarray | None = Non
 
 def _coverage(scene: Scene, rig: Rig, ordered: list[dict], mount: PlatformMount) -> pd.DataFrame:
     n = len(scene.target_id)
-    rays: list[list[np.ndarray]] = [[] for _ in range(n)]
-    stations: list[set[int]] = [set() for _ in range(n)]
-    stops: list[set[int]] = [set() for _ in range(n)]
-    n_img = np.zeros(n, dtype=np.int64)
-    min_inc = np.full(n, np.nan)
+    tgt, rays, sta, stp = [], [], [], []
     for si, r in enumerate(ordered):
         pose = world_from_rig(
             r["agv_x_mm"],
@@ -453,27 +449,38 @@ def _coverage(scene: Scene, rig: Rig, ordered: list[dict], mount: PlatformMount)
         )
         for cam in CAMERAS:
             centre = (pose @ invert(rig.cam_from_rig(cam)))[:3, 3]
-            for t in np.flatnonzero(r["vis"][cam]).tolist():
-                ray = centre - scene.centre_mm[t]
-                ray /= np.linalg.norm(ray)
-                rays[t].append(ray)
-                stations[t].add(si)
-                stops[t].add(r["stop_id"])
-                n_img[t] += 1
-                inc = np.degrees(np.arccos(np.clip(ray @ scene.normal[t], -1, 1)))
-                min_inc[t] = inc if np.isnan(min_inc[t]) else min(min_inc[t], inc)
+            t = np.flatnonzero(r["vis"][cam])
+            ray = centre - scene.centre_mm[t]
+            tgt.append(t)
+            rays.append(ray / np.linalg.norm(ray, axis=1, keepdims=True))
+            sta.append(np.full(len(t), si))
+            stp.append(np.full(len(t), r["stop_id"]))
+    t_all = np.concatenate(tgt)
+    ray_all = np.concatenate(rays)
+    s_all, p_all = np.concatenate(sta), np.concatenate(stp)
+    n_img = np.bincount(t_all, minlength=n).astype(np.int64)
+    n_sta = np.bincount(np.unique(np.stack([t_all, s_all], 1), axis=0)[:, 0], minlength=n)
+    n_stp = np.bincount(np.unique(np.stack([t_all, p_all], 1), axis=0)[:, 0], minlength=n)
+    inc = np.degrees(
+        np.arccos(np.clip(np.einsum("ij,ij->i", ray_all, scene.normal[t_all]), -1.0, 1.0))
+    )
+    min_inc = np.full(n, np.inf)
+    np.minimum.at(min_inc, t_all, inc)
+    min_inc[np.isinf(min_inc)] = np.nan
     best = np.zeros(n)
+    order = np.argsort(t_all, kind="stable")
+    bounds = np.searchsorted(t_all[order], np.arange(n + 1))
     for t in range(n):
-        if len(rays[t]) > 1:
-            d = np.asarray(rays[t])
+        d = ray_all[order[bounds[t] : bounds[t + 1]]]
+        if len(d) > 1:
             best[t] = np.degrees(np.arccos(np.clip((d @ d.T).min(), -1.0, 1.0)))
     return pd.DataFrame(
         {
             "target_id": scene.target_id.astype(np.int64),
             "kind": pd.array(scene.kind.astype(str), dtype=str),
             "n_images": n_img,
-            "n_stations": np.array([len(s) for s in stations], dtype=np.int64),
-            "n_stops": np.array([len(s) for s in stops], dtype=np.int64),
+            "n_stations": n_sta.astype(np.int64),
+            "n_stops": n_stp.astype(np.int64),
             "best_angle_deg": best,
             "min_incidence_deg": min_inc,
             "covered": np.zeros(n, dtype=bool),
