@@ -87,6 +87,15 @@ def main() -> None:
         f"flatness u vs std of corrected (mm)    {pred.flatness_u_mm:9.4f}  {std_corr:9.4f}"
         f"  {pred.flatness_u_mm / std_corr:8.2f}"
     )
+    rms_corr = float(np.sqrt(np.mean(np.square(corr))))
+    print(
+        f"flatness u vs RMS corrected error (mm) {pred.flatness_u_mm:9.4f}  {rms_corr:9.4f}"
+        f"  {pred.flatness_u_mm / rms_corr:8.2f}   <- u's definition: about the truth"
+    )
+    print(
+        f"adjust's own u (mean) vs RMS corr (mm) {np.mean(u_run):9.4f}  {rms_corr:9.4f}"
+        f"  {np.mean(u_run) / rms_corr:8.2f}"
+    )
     print(
         f"adjust's own u (mean) vs std raw (mm)  {np.mean(u_run):9.4f}  {std_flat:9.4f}"
         f"  {np.mean(u_run) / std_flat:8.2f}"
