@@ -127,7 +127,8 @@ def _key(row: object) -> tuple[float, ...]:
 
 def poses_of(stations: pd.DataFrame) -> dict[int, np.ndarray]:
     """station_id -> planned ``world_from_rig`` (4, 4) of a STATIONS table."""
-    return {int(r["station_id"]): planned_pose(r) for r in stations.to_dict(orient="records")}
+    rows = stations.to_dict(orient="records")
+    return {int(r["station_id"]): planned_pose({str(k): v for k, v in r.items()}) for r in rows}
 
 
 @dataclass(frozen=True)

@@ -115,7 +115,10 @@ def expected_calibration_covariance(
     n_res = 2 * 2 * len(obj) * views.n_views
     n_par = 2 * 9 + 6 + 6 * views.n_views
     size = sigma_px * np.sqrt((n_res - n_par) / n_res)
-    main_px, asst_px, rvecs, tvecs = [], [], [], []
+    main_px: list[np.ndarray] = []
+    asst_px: list[np.ndarray] = []
+    rvecs: list[np.ndarray] = []
+    tvecs: list[np.ndarray] = []
     signs = np.where(np.arange(2 * len(obj)).reshape(-1, 2) % 2 == 0, 1.0, -1.0)
     for view in plate_views(rig, plate, views):
         rig_from_world = invert(view.world_from_rig)
@@ -390,7 +393,7 @@ def predict(
             "n_obs": pc.n_obs,
         }
     )
-    worst = {
+    worst: dict[str, float | str] = {
         "target_id": str(scene.target_id[panel][k]),
         "x_mm": float(xyz[k, 0]),
         "y_mm": float(xyz[k, 1]),

@@ -470,10 +470,10 @@ def _coverage(scene: Scene, rig: Rig, ordered: list[dict], mount: PlatformMount)
     best = np.zeros(n)
     order = np.argsort(t_all, kind="stable")
     bounds = np.searchsorted(t_all[order], np.arange(n + 1))
-    for t in range(n):
-        d = ray_all[order[bounds[t] : bounds[t + 1]]]
+    for k in range(n):
+        d = ray_all[order[bounds[k] : bounds[k + 1]]]
         if len(d) > 1:
-            best[t] = np.degrees(np.arccos(np.clip((d @ d.T).min(), -1.0, 1.0)))
+            best[k] = np.degrees(np.arccos(np.clip((d @ d.T).min(), -1.0, 1.0)))
     return pd.DataFrame(
         {
             "target_id": scene.target_id.astype(np.int64),
