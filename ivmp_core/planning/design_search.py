@@ -100,22 +100,26 @@ def replay_design(
     scene: Scene, rig: Rig, params: PlanParams, views: ViewParams
 ) -> tuple[Plan, ViewParams, list[str]]:
     """The plan of ``params`` (its ``design_moves`` applied in order to the rest) and why each
-    station is in it (the first move whose plan contains its pose, else the paper's plan)."""
+    station is in it (the first move whose plan contains its pose, else the paper's plan).
+
+    ``views`` is the campaign as designed (plate-view moves already in it, as the calibrate
+    stage runs it); it is returned unchanged."""
     base = params.model_copy(update={"design_moves": ()})
     plan = plan_stations(scene, rig, base)
     reason_of = {_key(r): DEFAULT_REASON for r in plan.stations.itertuples()}
-    cur, cur_views = base, views
+    cur = base
     for move in params.design_moves:
-        step = apply_move(scene, rig, cur, cur_views, move)
+        if move == "plate_views":  # already in ``views``
+            continue
+        step = apply_move(scene, rig, cur, views, move)
         if step is None:
             raise InputError(f"design move {move!r} is beyond the platform's limits here")
-        cur, cur_views = step
-        if move != "plate_views":
-            plan = plan_stations(scene, rig, cur)
-            for r in plan.stations.itertuples():
-                reason_of.setdefault(_key(r), REASONS[move])
+        cur = step[0]
+        plan = plan_stations(scene, rig, cur)
+        for r in plan.stations.itertuples():
+            reason_of.setdefault(_key(r), REASONS[move])
     reasons = [reason_of.get(_key(r), DEFAULT_REASON) for r in plan.stations.itertuples()]
-    return plan, cur_views, reasons
+    return plan, views, reasons
 
 
 def _key(row: object) -> tuple[float, ...]:
@@ -133,7 +137,8 @@ def poses_of(stations: pd.DataFrame) -> dict[int, np.ndarray]:
 
 @dataclass(frozen=True)
 class Design:
-    """The designed ``params`` (with ``design_moves``) and ``views``; its Monte Carlo
+    """The designed ``params`` (the given ones plus ``design_moves``) and ``views`` (the plate
+    campaign with its added views); its Monte Carlo
     ``flatness_u_mm`` and ``campaign_s``; ``log``: one row per round (move, proxy, u estimate,
     campaign seconds); ``seconds`` spent designing."""
 
@@ -246,7 +251,7 @@ def design_plan(
         if progress is not None:
             progress(f"design: + {move}: u ~ {u:.4f} mm, campaign {secs:.0f} s")
     return Design(
-        params=cur.model_copy(update={"design_moves": tuple(applied)}),
+        params=params.model_copy(update={"design_moves": tuple(applied)}),
         views=cur_views,
         flatness_u_mm=u,
         campaign_s=secs,

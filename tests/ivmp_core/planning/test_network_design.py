@@ -98,8 +98,31 @@ def test_replayed_design_records_why_each_station_is_there() -> None:
     params = PlanParams(design_moves=("rolled_attitude", "plate_views"))
     plan, views, reasons = replay_design(scene, rig, params, ViewParams())
     base = plan_stations(scene, rig, PlanParams())
-    assert views.n_views == ViewParams().n_views + 8
+    assert views == ViewParams()  # the campaign as designed, plate views already in it
     assert reasons.count("paper's plan") == len(base.stations)
     assert set(reasons) == {"paper's plan", "third attitude (rolled 45 deg)"}
     rolled = plan.stations["roll_deg"].to_numpy() == 45.0
     assert [r != "paper's plan" for r in reasons] == rolled.tolist()
+
+
+@pytest.mark.slow
+def test_design_meets_a_reachable_target_and_says_why() -> None:
+    scene = build_scene(SceneParams())
+    rig = default_rig()
+    pp = PredictionParams()
+    base = predict(
+        scene,
+        rig,
+        poses_of(plan_stations(scene, rig, PlanParams()).stations),
+        pp,
+        PlateParams(),
+        ViewParams(),
+    )
+    target = 0.9 * base.flatness_u_mm
+    args = (ViewParams(), PlateParams(), CampaignKinematics(), pp)
+    design = design_plan(scene, rig, PlanParams(target_flatness_u_mm=target), *args)
+    assert design.params.design_moves and design.flatness_u_mm <= target
+    plan, views, reasons = replay_design(scene, rig, design.params, design.views)
+    again = predict(scene, rig, poses_of(plan.stations), pp, PlateParams(), views)
+    assert again.flatness_u_mm == pytest.approx(design.flatness_u_mm, rel=1e-9)  # replayable
+    assert design.campaign_s > 0 and design.log[-1]["monte_carlo"]
