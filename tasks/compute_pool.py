@@ -11,7 +11,8 @@ are bit-identical with and without the pool.
 
 The workers are spawned on first use (never at import or for a flow without per-item work),
 one per core, and kept for the life of the process: a CLI command pays their start (~1 s of
-imports each) once. They ignore Ctrl-C (the parent stops them) and import only what the work
+imports each) once. They ignore Ctrl-C (the parent stops them), exit within a second when the parent dies (even by
+SIGKILL) and import only what the work
 needs (`tasks.cpu_work`: no Prefect).
 """
 
@@ -20,8 +21,10 @@ from __future__ import annotations
 import atexit
 import importlib
 import multiprocessing
+import os
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -38,8 +41,21 @@ class ComputePoolError(RuntimeError):
     """A worker process died (killed, or out of memory); one-line message."""
 
 
-def _ignore_interrupt() -> None:
+def _init_worker(parent_pid: int) -> None:
+    """Ignore Ctrl-C (the parent stops the pool) and die with the parent, even a SIGKILLed one.
+
+    A watchdog thread rather than Linux's PR_SET_PDEATHSIG: that signal fires when the *thread*
+    that spawned the worker ends, and the executor spawns workers on demand from whichever
+    thread submits (a Prefect task thread that ends long before the process). When the last
+    worker has gone, the resource tracker reads EOF on its pipe and exits too."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _watch_parent(parent_pid: int, period_s: float = 0.5) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(period_s)
+    os._exit(1)  # orphaned: reparented to init (or a subreaper)
 
 
 def enable(workers: int) -> None:
@@ -71,7 +87,8 @@ def executor() -> Executor | None:
             _pool = ProcessPoolExecutor(
                 max_workers=_workers,
                 mp_context=multiprocessing.get_context("spawn"),
-                initializer=_ignore_interrupt,
+                initializer=_init_worker,
+                initargs=(os.getpid(),),
             )
         return _pool
 

@@ -73,3 +73,60 @@ def test_extraction_and_monte_carlo_are_bit_identical_in_the_pool(pool, tmp_path
     b = flatness_uncertainty(pts, p, sigmas_mm=sigmas, map_blocks=pool.map_in_order)
     assert a == b
     assert a.figures[0].u_mm > 0
+
+
+_OWNER = """
+import os, sys, threading
+from tasks import compute_pool
+compute_pool.enable(2)
+# Submit from a short-lived thread, as a Prefect task thread does: the workers must outlive it.
+t = threading.Thread(target=lambda: compute_pool.run(os.getpid))
+t.start(); t.join()
+print(compute_pool.run(os.getpid), flush=True)  # the workers are alive after the thread ended
+threading.Event().wait(60)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _children(pid: int) -> list[int]:
+    from pathlib import Path
+
+    found = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found += [int(c) for c in (task / "children").read_text().split()]
+    return found
+
+
+def test_workers_and_resource_tracker_die_with_a_killed_parent():
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    owner = subprocess.Popen(
+        [sys.executable, "-c", _OWNER], cwd=root, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert owner.stdout.readline().strip().isdigit()
+        pids = _children(owner.pid)
+        # at least one worker and the resource tracker
+        assert len(pids) >= 2 and all(_alive(p) for p in pids)
+    finally:
+        owner.send_signal(signal.SIGKILL)
+        owner.wait()
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.1)
+    survivors = [p for p in pids if _alive(p)]
+    for p in survivors:
+        os.kill(p, signal.SIGKILL)
+    assert not survivors, f"orphaned pool processes {survivors}"
