@@ -10,7 +10,8 @@ cameras are only the simulator's camera model here, as in `acquire`; nothing rea
 
 Writes: `rig.json` (the `ivmp calibrate --json` form: rms_px, main/assistant {fx, fy, cx, cy,
 dist, std, width_px, height_px}, assistant_from_main {R, t_mm, t_mm_std, ...}), a copy of the
-source file for file runs (`source_rig.json`), `calibration_quality.parquet` (every parameter
+source file for file runs (`source_rig.json`), `calibration_uncertainty` ("present" or
+"absent": a file without covariance; the adjustment then cannot propagate it), `calibration_quality.parquet` (every parameter
 with its sigma and the fit statistics) and `calibration_views.parquet` (one row per pair).
 `read_rig(stage_dir)` gives the `Rig` that reconstruct and adjust use.
 """
@@ -29,6 +30,7 @@ from prefect import task
 
 from ivmp_core.calibration.binocular import (
     INTRINSIC_NAMES,
+    PIXEL_CONVENTION,
     RigCalibration,
     calibrate_rig_from_views,
 )
@@ -47,6 +49,7 @@ from tasks.calibrate_params import CalibrateParams, CalibrateStageParams, Simula
 from tasks.cpu_work import plate_view_boards
 from tasks.fan_out import map_items
 from tasks.progress import Progress
+from tasks.rig_file import DISTORTION_MODEL, check_conventions, covariance_status
 from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import OutsideInput, StageRef, StageWriter, Store, sha256_file
@@ -86,7 +89,9 @@ def _outside(params: CalibrateStageParams, runtime: Mapping[str, Any]) -> list[O
     return [OutsideInput("rig_file", params.rig_file, params.rig_file_sha256)]
 
 
-SPEC = StageSpec("calibrate", 2, outside=_outside)
+# v3: refuses a rig file's foreign pixel convention / distortion model or invalid covariance;
+# rig.json records calibration_uncertainty (present | absent).
+SPEC = StageSpec("calibrate", 3, outside=_outside)
 
 
 # -- the calibration JSON ------------------------------------------------------------------------
@@ -284,6 +289,7 @@ def _simulate(writer: StageWriter, params: CalibrateStageParams) -> None:
     for cam, (w, h) in zip(CAMERAS, sizes, strict=True):
         out[cam]["width_px"], out[cam]["height_px"] = int(w), int(h)
     out["source"] = "simulated plate campaign"
+    out["calibration_uncertainty"] = "absent" if out.get("covariance") is None else "present"
     writer.write_json(RIG_FILE, out)
     writer.write_table(CALIBRATION_QUALITY, pd.DataFrame(_quality_rows(out)))
     writer.write_table(CALIBRATION_VIEWS, _view_rows(cal, views, found))
@@ -306,7 +312,12 @@ def _from_file(writer: StageWriter, params: CalibrateStageParams) -> None:
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise InputError(f"{where}: not JSON, so not an `ivmp calibrate --json` result") from None
     rig = rig_from_calibration(obj, where)
+    assumed = check_conventions(obj, where)
     out = dict(obj)
+    out["calibration_uncertainty"] = covariance_status(obj, where)
+    out["pixel_convention"], out["distortion_model"] = PIXEL_CONVENTION, DISTORTION_MODEL
+    if assumed:
+        out["conventions_assumed"] = assumed  # the file does not say: IVMP's are assumed
     for cam in CAMERAS:
         intr = rig.intrinsics(cam)
         out[cam] = {**obj[cam], "width_px": intr.width_px, "height_px": intr.height_px}

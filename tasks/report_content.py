@@ -280,6 +280,7 @@ def collect(
     if acquire is not None and (Path(acquire.dir) / "truth_targets.parquet").is_file():
         truth = store.read_table(acquire, TRUTH_TARGETS)
         content.truth_errors, content.truth_check = simulation_check(points, truth, summary)
+    _note_calibration_uncertainty(content)
     content.lineage = lineage(store, inputs)
     failed: list[str] = []
     if "qa" in content.adjust:  # the adjustment's gates include its scale-bar check
@@ -297,3 +298,14 @@ def collect(
         failed,
     )
     return content
+
+
+def _note_calibration_uncertainty(content: ReportContent) -> None:
+    """Show beside the uncertainty's method when the calibration's own uncertainty is not in u
+    (a rig file without covariance, or propagation switched off): u then understates."""
+    how = (content.adjust_summary or {}).get("calibration_uncertainty")
+    if isinstance(how, str) and how != "propagated":
+        method = content.summary.get("uncertainty")
+        method = dict(method) if isinstance(method, dict) else {}
+        method["calibration uncertainty"] = f"{how}; u omits the rig calibration's share"
+        content.summary["uncertainty"] = method

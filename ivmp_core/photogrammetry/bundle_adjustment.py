@@ -458,7 +458,7 @@ def adjust(
         "calibration_uncertainty": (
             "propagated"
             if rig_covariance is not None and params.propagate_calibration
-            else "not propagated (the calibration carries no covariance)"
+            else "absent: not propagated (the rig calibration carries no covariance)"
             if rig_covariance is None
             else "not propagated (adjust.propagate_calibration = false)"
         ),

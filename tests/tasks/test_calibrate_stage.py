@@ -164,3 +164,80 @@ def test_real_images_without_a_calibration_file_are_refused() -> None:
             0,
             False,
         )
+
+
+def _file_run(store: Store, tmp_path: Path, obj: dict) -> Path:
+    path = tmp_path / "rig_cal.json"
+    path.write_text(json.dumps(obj))
+    params = calibrate.stage_params(
+        calibrate.CalibrateParams(rig_file=str(path)), TRUE_RIG, RenderParams(), 1, False
+    )
+    return Path(run_stage(store, calibrate.SPEC, params, {}, calibrate._compute).ref.dir)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("pixel_convention", "corner of the first pixel = (0, 0)", "pixel_convention .* not impl"),
+        ("distortion_model", "OpenCV fisheye k1, k2, k3, k4", "distortion_model .* not impl"),
+        ("covariance", {"parameters": ["fx"], "matrix": [[1.0]]}, "covariance needs 'parameters'"),
+    ],
+)
+def test_a_foreign_convention_model_or_covariance_is_refused(
+    simulated: tuple[Store, Path], tmp_path: Path, key: str, value: object, message: str
+) -> None:
+    obj = json.loads((simulated[1] / "rig.json").read_text())
+    obj[key] = value
+    store = Store(tmp_path / "store")
+    with pytest.raises(InputError, match=message) as err:
+        _file_run(store, tmp_path, obj)
+    assert "rig_cal.json" in str(err.value) and "\n" not in str(err.value)
+    assert not list((tmp_path / "store" / "stages" / "calibrate").glob("[0-9a-f]*"))
+
+
+def test_a_covariance_that_is_not_psd_is_refused_by_calibrate(
+    simulated: tuple[Store, Path], tmp_path: Path
+) -> None:
+    obj = json.loads((simulated[1] / "rig.json").read_text())
+    cov = np.asarray(obj["covariance"]["matrix"])
+    assert np.linalg.eigvalsh(cov)[0] >= 0  # the calibration's own covariance is valid
+    # A correlation above 1 between two parameters: symmetric, each variance positive, not PSD.
+    i, j = 0, 1
+    cov[i, j] = cov[j, i] = 1.5 * np.sqrt(cov[i, i] * cov[j, j])
+    obj["covariance"]["matrix"] = cov.tolist()
+    with pytest.raises(InputError, match="rig_cal.json: covariance .*positive semi-definite"):
+        _file_run(Store(tmp_path / "store"), tmp_path, obj)
+    # Through the stage task's wrapper the message names the stage as well.
+    params = calibrate.stage_params(
+        calibrate.CalibrateParams(rig_file=str(tmp_path / "rig_cal.json")),
+        TRUE_RIG,
+        RenderParams(),
+        1,
+        False,
+    )
+    from tasks.stage import run_stage_naming_errors
+
+    with pytest.raises(InputError, match="^stage calibrate: calibrate.rig_file .*rig_cal.json"):
+        run_stage_naming_errors(
+            Store(tmp_path / "store"), calibrate.SPEC, params, {}, calibrate._compute
+        )
+
+
+def test_a_file_without_covariance_records_the_uncertainty_as_absent(
+    simulated: tuple[Store, Path], tmp_path: Path
+) -> None:
+    store, stage = simulated
+    assert json.loads((stage / "rig.json").read_text())["calibration_uncertainty"] == "present"
+    obj = json.loads((stage / "rig.json").read_text())
+    del obj["covariance"], obj["pixel_convention"]
+    out = json.loads((_file_run(store, tmp_path, obj) / "rig.json").read_text())
+    assert out["calibration_uncertainty"] == "absent"
+    assert out["conventions_assumed"] == ["pixel_convention"]
+    # "center" spelled the American way is the same convention.
+    obj["pixel_convention"] = "Center of the first (top-left) pixel = (0, 0); u right, v down"
+    assert (
+        json.loads((_file_run(store, tmp_path, obj) / "rig.json").read_text())[
+            "calibration_uncertainty"
+        ]
+        == "absent"
+    )

@@ -147,3 +147,22 @@ def test_page_is_self_contained_and_names_what_is_missing() -> None:
     assert "Not available: DE-PSO was not run" in page
     assert "<h3>runs</h3>" in page and "flatness_std_mm" in page
     assert 'id="simulation"' not in page  # not a simulated run
+
+
+def test_the_report_says_when_the_calibration_uncertainty_is_absent():
+    import pandas as pd
+
+    from tasks.report_content import ReportContent, _note_calibration_uncertainty
+
+    empty = pd.DataFrame()
+    content = ReportContent("t", None, None, {"uncertainty": {"draws": 1000}}, *[empty] * 4)
+    content.adjust_summary = {"calibration_uncertainty": "propagated"}
+    _note_calibration_uncertainty(content)
+    assert content.summary["uncertainty"] == {"draws": 1000}
+    content.adjust_summary = {
+        "calibration_uncertainty": "absent: not propagated (the rig calibration carries no "
+        "covariance)"
+    }
+    _note_calibration_uncertainty(content)
+    assert content.summary["uncertainty"]["calibration uncertainty"].startswith("absent")
+    assert content.summary["uncertainty"]["draws"] == 1000
