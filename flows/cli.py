@@ -269,6 +269,18 @@ def _is_user_error(exc: BaseException) -> bool:
     return any(c.__name__ in _USER_ERRORS for c in type(exc).__mro__)
 
 
+def _server_lost(exc: BaseException, msg: str) -> str | None:
+    """One line for a Prefect API that stopped answering (`ivmp server stop` during a verb,
+    before its run's server watch was on: `flows.server_watch`), else None."""
+    if "Failed to reach API" not in msg and type(exc).__name__ not in ("ConnectError",):
+        return None
+    url = os.environ.get("PREFECT_API_URL", "the Prefect server")
+    return (
+        f"the Prefect server at {url} stopped answering; what is stored is kept: "
+        "`ivmp server start`, then `ivmp runs` and `ivmp rerun RUN --from STAGE` to finish a run"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -297,6 +309,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         if _is_user_error(exc):
             print(f"ivmp: error: {msg}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if (lost := _server_lost(exc, msg)) is not None:
+            print(f"ivmp: error: {lost}", file=sys.stderr)
             return EXIT_BAD_INPUT
         print(
             f"ivmp: internal error: {type(exc).__name__}: {msg} (IVMP_DEBUG=1 shows the traceback)",

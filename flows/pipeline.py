@@ -8,6 +8,7 @@ cached. run.json is rewritten after every stage, so an interrupted run shows how
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import os
 import socket
@@ -24,6 +25,7 @@ from prefect import flow
 
 from flows.run_config import config_model
 from flows.server import flow_run_link
+from flows.server_watch import ServerWatch
 from flows.step import Step
 from ivmp_core.params import Params
 from tasks import flatness as flatness_stage
@@ -179,8 +181,14 @@ def run_flow(
             _progress(f"[{i}/{len(steps)}] {step.name:<12} {result.ref.key}  {tag}")
         return result.ref
 
+    def server_lost() -> str:
+        return record_server_lost(store, run_id, record, steps, lock)
+
+    api_url = os.environ.get("PREFECT_API_URL")
+    watch = ServerWatch(api_url, server_lost) if api_url else contextlib.nullcontext()
     try:
-        run_concurrently(steps, run_step)
+        with watch:
+            run_concurrently(steps, run_step)
     except BaseException as exc:
         record["status"] = "failed"
         record["error"] = f"{type(exc).__name__}: {exc}"
@@ -190,6 +198,32 @@ def run_flow(
     record["finished_utc"] = datetime.now(UTC).isoformat()
     store.write_run(run_id, record)
     return record
+
+
+def record_server_lost(
+    store: Store,
+    run_id: str,
+    record: dict[str, Any],
+    steps: tuple[Step, ...],
+    lock: threading.Lock,
+) -> str:
+    """Record the run as interrupted by the loss of its Prefect server; the line to print."""
+    held = lock.acquire(timeout=5)  # a stage may be writing run.json this moment
+    try:
+        record["status"] = "interrupted"
+        record["error"] = "the Prefect server stopped during the run"
+        store.write_run(run_id, record)
+    finally:
+        if held:
+            lock.release()
+    todo = [s.name for s in steps if s.name not in record["stages"]]
+    line = (
+        f"the Prefect server at {os.environ.get('PREFECT_API_URL')} stopped during run "
+        f"{run_id}; its {len(record['stages'])} finished stages are kept"
+    )
+    if todo:
+        line += f"; to finish it: `ivmp server start`, then `ivmp rerun {run_id} --from {todo[0]}`"
+    return line
 
 
 def run_concurrently(
