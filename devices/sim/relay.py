@@ -208,7 +208,9 @@ class PtyRelay:
         framer = self._framers[direction]
         if len(buf) < framer.MIN_SIZE:
             return False
-        cls = framer.decoder.lookupPduClass(buf)
+        # pymodbus 3.16.3 renamed the lookup to a private name; 3.16.0-3.16.2 have the public one.
+        lookup = getattr(framer.decoder, "lookupPduClass", None) or framer.decoder._lookupPduClass
+        cls = lookup(buf)
         if cls is None:
             return False
         try:
