@@ -178,8 +178,19 @@ def audit_run(
     problems = [f"{rpath}: {p}" for p in store.run_record_problems(run_id, run, strict=True)]
     if problems:
         return problems, 0
-    if run.get("status") != "complete":
-        problems.append(f"run {run_id}: status is {run.get('status')!r}, not 'complete'")
+    from flows.commands import run_status  # "interrupted" for a run whose process is gone
+
+    if (status := run_status(run)) != "complete":
+        stale = len(store.stale_tmp_dirs()) if status == "interrupted" else 0
+        problems.append(
+            f"run {run_id}: status is {status!r}, not 'complete'"
+            + (
+                f" ({stale} unfinished stage folder(s) of dead processes in the store, removed"
+                " by the next run)"
+                if stale
+                else ""
+            )
+        )
 
     from flows.pipeline import pipeline_steps
     from flows.run_config import config_model

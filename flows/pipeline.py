@@ -192,7 +192,8 @@ def run_flow(
     except BaseException as exc:
         record["status"] = "failed"
         record["error"] = f"{type(exc).__name__}: {exc}"
-        store.write_run(run_id, record)
+        with contextlib.suppress(StoreError):  # a full disk: the stage's own error says it
+            store.write_run(run_id, record)
         raise
     record["status"] = "complete"
     record["finished_utc"] = datetime.now(UTC).isoformat()

@@ -63,6 +63,7 @@ from tasks.stage_files import (
     sha256_file,
     verify_stage_dir,
 )
+from tasks.store_write_errors import store_write_error
 
 RUN_FILE = "run.json"
 STORE_ENV = "IVMP_STORE"
@@ -159,11 +160,15 @@ def _fsync_dir(path: Path) -> None:
 
 def write_json_atomic(path: Path, obj: Any, sort_keys: bool = True) -> None:
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    with tmp.open("w") as f:
-        json.dump(obj, f, indent=2, sort_keys=sort_keys, default=str, allow_nan=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with tmp.open("w") as f:
+            json.dump(obj, f, indent=2, sort_keys=sort_keys, default=str, allow_nan=True)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk must not leave a half-written file
+        raise
 
 
 def _pid_alive(pid: int) -> bool:
@@ -195,9 +200,18 @@ class Store:
     def lock(self, stage: str, key: str, timeout_s: float = -1) -> Iterator[None]:
         """Exclusive per-key lock across processes (released by the OS if the holder dies)."""
         locks = self.root / "locks"
-        locks.mkdir(parents=True, exist_ok=True)
-        with FileLock(str(locks / f"{validate_stage_name(stage)}-{key}.lock"), timeout=timeout_s):
+        lock = FileLock(str(locks / f"{validate_stage_name(stage)}-{key}.lock"), timeout=timeout_s)
+        try:
+            locks.mkdir(parents=True, exist_ok=True)
+            lock.acquire()
+        except OSError as exc:
+            if (err := store_write_error(exc, f"stage {stage}", self.root)) is not None:
+                raise err from None
+            raise
+        try:
             yield
+        finally:
+            lock.release()
 
     # -- verification --------------------------------------------------------------------------
     def verify_stage_dir(self, path: Path, key: str | None = None, deep: bool = True) -> list[str]:
@@ -218,15 +232,21 @@ class Store:
             raise StoreError(f"stage {ref.stage} {ref.key}: manifest unreadable ({exc})") from None
 
     # -- writing -------------------------------------------------------------------------------
-    def _sweep_stale_tmp(self, stage: str, key: str) -> None:
-        parent = self.root / "stages" / stage
-        for tmp in parent.glob(f".tmp-{key}-*"):
+    def stale_tmp_dirs(self, stage: str = "*") -> list[Path]:
+        """`.tmp-*` stage folders whose writing process is gone (killed mid-stage)."""
+        stale = []
+        for tmp in sorted((self.root / "stages").glob(f"{stage}/.tmp-*")):
             try:
                 pid = int(tmp.name.split("-")[2])
             except (IndexError, ValueError):
                 continue
             if not _pid_alive(pid):
-                shutil.rmtree(tmp, ignore_errors=True)
+                stale.append(tmp)
+        return stale
+
+    def _sweep_stale_tmp(self, stage: str = "*") -> None:
+        for tmp in self.stale_tmp_dirs(stage):
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def partial_dir(self, stage: str, key: str) -> Path:
         """Stable scratch directory for a resumable stage (survives a killed process)."""
@@ -255,53 +275,58 @@ class Store:
         place; a resumable stage keeps its partial directory for the next attempt.
         """
         final = self.stage_dir(stage, key)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if resumable:
-            work = self.partial_dir(stage, key)
-            work.mkdir(exist_ok=True)
-        else:
-            self._sweep_stale_tmp(stage, key)
-            work = final.parent / f".tmp-{key}-{os.getpid()}-{secrets.token_hex(4)}"
-            work.mkdir()
-        writer = StageWriter(work)
-        started = time.time()
+        work: Path | None = None
         try:
+            final.parent.mkdir(parents=True, exist_ok=True)
+            if resumable:
+                work = self.partial_dir(stage, key)
+                work.mkdir(exist_ok=True)
+            else:
+                self._sweep_stale_tmp(stage)
+                work = final.parent / f".tmp-{key}-{os.getpid()}-{secrets.token_hex(4)}"
+                work.mkdir()
+            writer = StageWriter(work)
+            started = time.time()
             yield writer
-        except BaseException:
-            if not resumable:
+            files = {}
+            for fpath in sorted(p for p in work.rglob("*") if p.is_file()):
+                rel = fpath.relative_to(work).as_posix()
+                if rel == MANIFEST:
+                    continue
+                files[rel] = {"sha256": sha256_file(fpath), "bytes": fpath.stat().st_size}
+            finished = time.time()
+            manifest = {
+                "stage": stage,
+                "key": key,
+                "stage_version": version,
+                "parameters": dict(params),
+                "inputs": dict(inputs),
+                "files": files,
+                "schemas": writer.schemas,
+                "outside_inputs": dict(sorted(writer.outside.items())),
+                "code_version": code_version(),
+                "timings": {
+                    "started_utc": datetime.fromtimestamp(started, UTC).isoformat(),
+                    "finished_utc": datetime.fromtimestamp(finished, UTC).isoformat(),
+                    "seconds": round(finished - started, 6),
+                },
+                **dict(extra or {}),
+            }
+            # The manifest is written last: a directory without one never looks complete.
+            write_json_atomic(work / MANIFEST, manifest)
+            _fsync_dir(work)
+            if final.exists() and not self._replace_existing(
+                stage, key, final, work, volatile_files
+            ):
+                return  # the stored directory already holds this content: keep it
+            os.rename(work, final)
+            _fsync_dir(final.parent)
+        except BaseException as exc:
+            if work is not None and not resumable:
                 shutil.rmtree(work, ignore_errors=True)
+            if (err := store_write_error(exc, f"stage {stage}", self.root)) is not None:
+                raise err from None
             raise
-        files = {}
-        for fpath in sorted(p for p in work.rglob("*") if p.is_file()):
-            rel = fpath.relative_to(work).as_posix()
-            if rel == MANIFEST:
-                continue
-            files[rel] = {"sha256": sha256_file(fpath), "bytes": fpath.stat().st_size}
-        finished = time.time()
-        manifest = {
-            "stage": stage,
-            "key": key,
-            "stage_version": version,
-            "parameters": dict(params),
-            "inputs": dict(inputs),
-            "files": files,
-            "schemas": writer.schemas,
-            "outside_inputs": dict(sorted(writer.outside.items())),
-            "code_version": code_version(),
-            "timings": {
-                "started_utc": datetime.fromtimestamp(started, UTC).isoformat(),
-                "finished_utc": datetime.fromtimestamp(finished, UTC).isoformat(),
-                "seconds": round(finished - started, 6),
-            },
-            **dict(extra or {}),
-        }
-        # The manifest is written last: a directory without one never looks complete.
-        write_json_atomic(work / MANIFEST, manifest)
-        _fsync_dir(work)
-        if final.exists() and not self._replace_existing(stage, key, final, work, volatile_files):
-            return  # the stored directory already holds this content: keep it
-        os.rename(work, final)
-        _fsync_dir(final.parent)
 
     def _replace_existing(
         self, stage: str, key: str, final: Path, work: Path, volatile_files: tuple[str, ...]
@@ -359,9 +384,18 @@ class Store:
 
     def write_run(self, run_id: str, record: Mapping[str, Any]) -> Path:
         rdir = self.run_dir(run_id)
-        rdir.mkdir(parents=True, exist_ok=True)
         path = rdir / RUN_FILE
-        write_json_atomic(path, dict(record), sort_keys=False)  # stages stay in pipeline order
+        new = not rdir.exists()
+        try:
+            rdir.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(path, dict(record), sort_keys=False)  # stages stay in pipeline order
+        except OSError as exc:
+            if new:  # never an empty run folder
+                with contextlib.suppress(OSError):
+                    rdir.rmdir()
+            if (err := store_write_error(exc, f"run {run_id}", self.root)) is not None:
+                raise err from None
+            raise
         return path
 
     def read_run(self, run_id: str) -> dict[str, Any]:

@@ -365,3 +365,17 @@ def test_damaged_reused_stage_met_by_rerun_is_one_line_and_records_nothing(
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "damaged" in lines[0] and "points" in lines[0], out.stderr
     assert [p.name for p in (store / "runs").iterdir()] == [run["run_id"]]
+
+
+def test_audit_of_a_killed_run_says_interrupted_and_counts_its_leftovers(tmp_path: Path) -> None:
+    from flows.audit import audit_run
+    from tasks.store import Store
+
+    store = tmp_path / "store"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    record = {"pipeline": "points", "config": {}, "stages": {}, "host": None}
+    _fake_run(store, "r-dead", {**record, "run_id": "r-dead", "status": "running", "pid": dead.pid})
+    (store / "stages" / "flatness" / f".tmp-{'a' * 20}-{dead.pid}-beef").mkdir(parents=True)
+    problems, _ = audit_run(Store(store), "r-dead")
+    assert problems[0].startswith("run r-dead: status is 'interrupted', not 'complete' (1 unfin")

@@ -244,3 +244,91 @@ def test_schema_rejects_missing_extra_and_null_columns() -> None:
     table = POINTS3D.to_arrow(df)
     POINTS3D.check(table)
     assert table.schema.metadata[b"ivmp_schema_version"] == b"1"
+
+
+def _enospc(path: object) -> OSError:
+    import errno
+
+    return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+
+def test_a_full_disk_is_one_line_naming_stage_and_path_and_leaves_nothing(tmp_path: Path) -> None:
+    store = Store(tmp_path)
+    with (
+        pytest.raises(StoreError, match=r"^stage flatness: cannot write .*summary\.json: no space"),
+        store.write_stage("flatness", "k3", version=1, params={}, inputs={}) as w,
+    ):
+        raise _enospc(w.file("summary.json"))
+    assert not list((tmp_path / "stages" / "flatness").iterdir())
+    # pyarrow's writer says the OS message without an errno or a path.
+    with (
+        pytest.raises(StoreError, match=f"^stage flatness: cannot write {tmp_path}: no space"),
+        store.write_stage("flatness", "k3", version=1, params={}, inputs={}),
+    ):
+        raise OSError("IOError: [Errno 28] No space left on device")
+    assert not list((tmp_path / "stages" / "flatness").iterdir())
+    # A file outside the store that cannot be read is not the store's problem.
+    with (
+        pytest.raises(PermissionError),
+        store.write_stage("flatness", "k3", version=1, params={}, inputs={}),
+    ):
+        raise PermissionError(13, "Permission denied", "/etc/shadow")
+
+
+def test_a_full_disk_at_the_manifest_or_run_record_leaves_no_tmp_and_no_empty_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import tasks.store as store_module
+
+    store = Store(tmp_path)
+
+    def full(fd: int) -> None:
+        raise _enospc(tmp_path / "x")
+
+    monkeypatch.setattr(store_module.os, "fsync", full)
+    with pytest.raises(StoreError, match="^stage flatness: cannot write"):
+        _write(store, "k4")
+    assert not list((tmp_path / "stages" / "flatness").iterdir())
+    with pytest.raises(StoreError, match="^run r1: cannot write .*no space left"):
+        store.write_run("r1", {"run_id": "r1"})
+    assert not (tmp_path / "runs" / "r1").exists()
+
+
+def test_a_read_only_store_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    real_mkdir = Path.mkdir
+
+    def read_only(self: Path, *args: object, **kwargs: object) -> None:
+        if not self.exists():
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+        real_mkdir(self, *args, **kwargs)  # type: ignore[arg-type]
+
+    store = Store(tmp_path)
+    monkeypatch.setattr(Path, "mkdir", read_only)
+    with pytest.raises(StoreError, match=r"^stage flatness: cannot write .*locks: .*read-only"):
+        _write(store, "k5")
+    with pytest.raises(
+        StoreError, match=r"^run r2: cannot write .*r2: the store is on a read-only"
+    ):
+        store.write_run("r2", {"run_id": "r2"})
+
+
+def test_stale_tmp_folders_of_dead_processes_are_listed_and_swept(tmp_path: Path) -> None:
+    store = Store(tmp_path)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    ).stdout.strip()
+    stale = tmp_path / "stages" / "extract" / f".tmp-{'a' * 20}-{dead}-beef"
+    live = tmp_path / "stages" / "flatness" / f".tmp-{'b' * 20}-{os.getpid()}-cafe"
+    for d in (stale, live):
+        d.mkdir(parents=True)
+    assert store.stale_tmp_dirs() == [stale]
+    _write(store, "k6")  # writing any flatness key sweeps only the flatness folder
+    assert stale.exists() and live.exists()
+    with (
+        store.lock("extract", "c" * 20),
+        store.write_stage("extract", "c" * 20, version=1, params={}, inputs={}) as w,
+    ):
+        w.write_json("summary.json", {})
+    assert not stale.exists() and store.stale_tmp_dirs() == []
