@@ -48,7 +48,7 @@ from ivmp_core.geometry.camera_model import CAMERAS, Rig
 from ivmp_core.geometry.kinematics import PlatformMount, pose_record, world_from_rig
 from ivmp_core.simulation.scene import SceneParams, build_scene
 from tasks import compute_pool
-from tasks.image_files import write_image
+from tasks.image_files import refuse_duplicate_images, write_image
 from tasks.progress import Progress
 from tasks.schemas import (
     DEVICE_LOG,
@@ -250,6 +250,7 @@ def _replay(writer: StageWriter, replay: ReplaySource, params: AcquireParams) ->
                     }
                 )
     table = pd.DataFrame(rows).sort_values(["station_id", "camera"], ignore_index=True)
+    _refuse_duplicates(table, "source_sha256")
     writer.write_table(IMAGES, table)
 
 
@@ -354,10 +355,21 @@ def _cut_off_attempts(marker: Path) -> int:
         return 1
 
 
+def _refuse_duplicates(images: pd.DataFrame, column: str) -> None:
+    where = images.get("source_path", images["path"])
+    refuse_duplicate_images(
+        (str(sha), f"station {st} {cam} ({p})")
+        for sha, st, cam, p in zip(
+            images[column], images["station_id"], images["camera"], where, strict=True
+        )
+    )
+
+
 def _consolidate(writer: StageWriter, done_dir: Path, scene: Any | None) -> None:
     """Turn the per-station records into the stage's tables and remove the scratch files."""
     records = [json.loads(p.read_text()) for p in sorted(done_dir.glob("*.json"))]
     images = pd.DataFrame([img for r in records for img in r["images"]])
+    _refuse_duplicates(images, "sha256")  # a camera that served a stale frame
     logs = [pd.read_parquet(p) for p in sorted(done_dir.glob("*_log.parquet"))]
     writer.write_table(IMAGES, images)
     writer.write_table(DEVICE_LOG, pd.concat(logs, ignore_index=True))

@@ -6,6 +6,7 @@ are (`cv2.IMREAD_UNCHANGED`); the core decides whether a colour array is accepta
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
@@ -76,4 +77,20 @@ def replay_source(folder: Path | str, main_glob: str, assistant_glob: str) -> Re
         for cam, paths in by_camera
         for k, p in enumerate(paths)
     ]
+    refuse_duplicate_images(
+        [(f.sha256, f"station {f.station_id} {f.camera} {f.path}") for f in files]
+    )
     return ReplaySource(files=tuple(files))
+
+
+def refuse_duplicate_images(images: Iterable[tuple[str, str]]) -> None:
+    """Raise InputError when two (sha256, description) entries have the same content: one image
+    at two stations (or both cameras) would be counted as two independent views."""
+    seen: dict[str, str] = {}
+    for sha, what in images:
+        if sha in seen:
+            raise InputError(
+                f"the same image (sha256 {sha[:12]}) is {seen[sha]} and {what}: a duplicated "
+                "image would count as an independent view; replace or remove one"
+            )
+        seen[sha] = what

@@ -123,6 +123,32 @@ def _rms(res: np.ndarray) -> float:
     return float(np.sqrt(np.nanmean((res**2).sum(axis=1)))) if len(res) else float("nan")
 
 
+@dataclass(frozen=True)
+class _StereoFit:
+    """One station's coded targets triangulated by the rig alone, and how well they reproject."""
+
+    rows: np.ndarray  # (M,) observation rows used
+    points: dict[int, np.ndarray]  # code -> (3,) point, mm, in the station's rig frame
+    rms_px: float
+    sigma_px: float
+    limit_px: float
+
+
+def _stereo_fit(
+    views: Views, coded: np.ndarray, codes: np.ndarray, s: int, rig: Rig, params: ReconstructParams
+) -> _StereoFit:
+    rows = coded[(views.station[coded] == s) & np.isin(views.code[coded], codes)]
+    poses: Poses = {s: np.eye(4)}
+    points, _, _ = triangulate_codes(views, rows, rig, poses, 0.0)
+    cfw = cams_from_world(views, rig, poses)
+    res = reprojection_px(
+        views, rows, np.array([points[int(c)] for c in views.code[rows]]), rig, cfw
+    )
+    sigma = float(np.median(views.sigma_px[rows]))
+    limit = max(params.rig_fit_min_px, params.rig_fit_sigma_factor * sigma)
+    return _StereoFit(rows, points, _rms(res), sigma, limit)
+
+
 def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registration:
     """Register every station that its coded targets alone can place (see the module doc).
 
@@ -149,22 +175,32 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
             f"no station sees {params.min_first_station_targets} coded targets in both cameras "
             f"(best: station {first} with {len(both[first])})"
         )
-    poses: Poses = {first: np.eye(4)}
-    rows0 = coded[(station[coded] == first) & np.isin(views.code[coded], both[first])]
-    points, _, _ = triangulate_codes(views, rows0, rig, poses, 0.0)
-    cfw = cams_from_world(views, rig, poses)
-    res = reprojection_px(
-        views, rows0, np.array([points[int(c)] for c in views.code[rows0]]), rig, cfw
-    )
-    fit_rms = _rms(res)
-    sigma = float(np.median(views.sigma_px[rows0]))
-    limit = max(params.rig_fit_min_px, params.rig_fit_sigma_factor * sigma)
-    if not fit_rms <= limit:
+    fits = {
+        s: _stereo_fit(views, coded, both[s], s, rig, params)
+        for s in views.stations.tolist()
+        if len(both[s]) >= params.min_first_station_targets
+    }
+    fit0 = fits[first]
+    if not fit0.rms_px <= fit0.limit_px:
+        bad = [s for s, f in fits.items() if not f.rms_px <= f.limit_px]
+        good = [s for s in fits if s not in bad]
+        if len(good) >= 2 and len(good) > len(bad):
+            # The rig fits most stations: the calibration is right; these pairs are not.
+            worst = ", ".join(f"{s} ({fits[s].rms_px:.1f} px)" for s in bad[:5])
+            more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+            raise InputError(
+                f"station(s) {worst}{more} do not fit the rig while {len(good)} other stations do"
+                f" (median RMS {np.median([fits[s].rms_px for s in good]):.2f} px, limit "
+                f"{fit0.limit_px:.2f} px): the pairing of main and assistant images may be wrong "
+                "there (images of different stations, or a camera's files sorted differently)"
+            )
         raise InputError(
             f"the rig does not fit the images: station {first}'s {len(both[first])} coded targets "
-            f"reproject with RMS {fit_rms:.2f} px (limit {limit:.2f} px, sigma {sigma:.3f} px); "
-            "is the calibration from these cameras?"
+            f"reproject with RMS {fit0.rms_px:.2f} px (limit {fit0.limit_px:.2f} px, sigma "
+            f"{fit0.sigma_px:.3f} px); is the calibration from these cameras?"
         )
+    poses: Poses = {first: np.eye(4)}
+    rows0, points, fit_rms = fit0.rows, fit0.points, fit0.rms_px
     reg = Registration(
         poses=poses,
         method={first: "stereo"},

@@ -99,3 +99,27 @@ def test_a_station_with_scrambled_codes_is_reported_not_dropped(sim: Sim) -> Non
     assert 10 not in reg.poses
     assert "RANSAC" in reg.reasons[10] or "inconsistent" in reg.reasons[10]
     assert len(reg.poses) == 21  # 24 - station 10 - the two collinear ones
+
+
+def test_mispaired_images_are_named_as_a_pairing_problem_not_the_calibration(sim: Sim) -> None:
+    from ivmp_core.errors import InputError
+
+    both = _coded_in_both(sim)
+    first = max(both, key=lambda s: (both[s], -s))  # the station registration starts from
+    other = first + 1 if first + 1 in both else first - 1
+    images = sim.images.copy()
+    assistant = images["camera"] == "assistant"
+    # Its assistant image swapped with a neighbour's (a camera's files sorted differently).
+    for a, b in ((first, other), (other, first)):
+        images.loc[assistant & (sim.images["station_id"] == a), "station_id"] = b
+    views = prepare_views(sim.observations, images, RIG, 0.05)
+    with pytest.raises(InputError, match=r"^station\(s\) .* do not fit the rig while") as e:
+        register_coded(views, RIG, PARAMS)
+    assert "pairing of main and assistant images may be wrong" in str(e.value)
+    assert f"{first} (" in str(e.value) and f"{other} (" in str(e.value)
+    assert "calibration" not in str(e.value)
+    # A rig from other cameras fits no station: that is still the calibration's message.
+    tilt = rotation_from_rotvec(np.radians([1.0, 0.0, 0.0])) @ np.asarray(RIG.R)
+    wrong = RIG.model_copy(update={"R": tuple(tuple(float(v) for v in r) for r in tilt)})
+    with pytest.raises(InputError, match="is the calibration from these cameras"):
+        register_coded(prepare_views(sim.observations, sim.images, wrong, 0.05), wrong, PARAMS)
