@@ -5,9 +5,11 @@
 
 Any run with a points3d stage (`adjust` of an inspection, `points` of `ivmp flatness --store`)
 can be compared. Targets are matched by ID, uncoded ('u...') ones by position after a rigid fit
-on the coded ones (`ivmp_core.flatness.comparison`). Runs must be of one panel (same simulated
-scene when both record one; in any case >= 4 coded targets in common) and of one points3d schema
-version; a reference file must have unique IDs, none unknown to the run, and >= 4 in common.
+on the coded ones (`ivmp_core.flatness.comparison`). Runs must be of one panel, judged by what
+they measured: >= 4 coded targets in common whose shapes agree within 2 mm after the best
+similarity (IDs alone are shared by every panel with the same coded targets), in one unit (mm),
+and of one points3d schema version; a reference file must have unique IDs, none unknown to the
+run, >= 4 in common, and the same shape and unit by the same test.
 """
 
 from __future__ import annotations
@@ -23,7 +25,14 @@ import pandas as pd
 
 from flows.cli import _print_json
 from ivmp_core.errors import InputError
-from ivmp_core.flatness.comparison import fit_rigid, match_targets, repeatability
+from ivmp_core.flatness.comparison import (
+    MIN_COMMON,
+    fit_rigid,
+    match_targets,
+    repeatability,
+    shape_agreement,
+    unit_hint,
+)
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
 from tasks.covariance_table import covariance_from_table
@@ -68,15 +77,58 @@ def load_run(store: Store, run_id: str) -> RunPoints:
     return RunPoints(run_id, ref, points, int(version), record.get("config", {}).get("scene"), flat)
 
 
+# Two measurements of one panel agree in shape (after the best similarity) to the measurement
+# error, well under a millimetre; two panels whose coded targets share IDs disagree by the
+# targets' placement, tens of mm. A scale outside [1/2, 2] is a unit, not a measurement.
+SAME_PANEL_MM = 2.0
+MAX_SCALE_RATIO = 2.0
+SAME_SHAPE_RELATIVE = 0.05  # median residual / spread: one shape in another unit is ~1e-5
+
+
+def _coded_pairs(ids_a: list[str], ids_b: list[str]) -> tuple[list[int], list[int]]:
+    pos = {t: k for k, t in enumerate(ids_b)}
+    pairs = [(i, pos[t]) for i, t in enumerate(ids_a) if not t.startswith("u") and t in pos]
+    return [a for a, _ in pairs], [b for _, b in pairs]
+
+
+def check_same_panel(
+    a_xyz: np.ndarray, b_xyz: np.ndarray, a_ids: list[str], b_ids: list[str], a: str, b: str
+) -> None:
+    """Refuse, by what was measured, two point sets (named ``a``, ``b``) that are not of one
+    panel in one unit. Fewer than MIN_COMMON coded targets in common are left to
+    `match_targets`' own message."""
+    ia, ib = _coded_pairs(a_ids, b_ids)
+    if len(ia) < MIN_COMMON:
+        return
+    agree = shape_agreement(a_xyz[ia], b_xyz[ib])
+    if agree.relative_residual <= SAME_SHAPE_RELATIVE and not (
+        1 / MAX_SCALE_RATIO <= agree.scale <= MAX_SCALE_RATIO
+    ):
+        raise InputError(
+            f"{b}: its coordinates are {agree.scale:.4g} x those of {a} over the {len(ia)} "
+            f"targets in common, in the same shape ({unit_hint(agree.scale)}); give them in mm"
+        )
+    if not agree.median_residual <= SAME_PANEL_MM or not (
+        agree.relative_residual <= SAME_SHAPE_RELATIVE
+    ):
+        raise InputError(
+            f"{a} and {b} are of different panels: their {len(ia)} common coded targets disagree "
+            f"in shape by a median {agree.median_residual:.1f} mm after the best fit (one panel "
+            f"measured twice agrees within {SAME_PANEL_MM:g} mm)"
+        )
+
+
 def _check_same_panel(runs: list[RunPoints]) -> None:
     first = runs[0]
     for r in runs[1:]:
-        if first.scene is not None and r.scene is not None and first.scene != r.scene:
-            keys = sorted(k for k in first.scene if first.scene.get(k) != r.scene.get(k))
-            raise InputError(
-                f"runs {first.run_id} and {r.run_id} are of different panels "
-                f"(scene {', '.join(keys)} differ)"
-            )
+        check_same_panel(
+            first.points[_XYZ].to_numpy(),
+            r.points[_XYZ].to_numpy(),
+            _ids(first.points),
+            _ids(r.points),
+            f"run {first.run_id}",
+            f"run {r.run_id}",
+        )
 
 
 def _ids(df: pd.DataFrame) -> list[str]:
@@ -136,6 +188,12 @@ def read_reference(path: Path) -> pd.DataFrame:
             row = int(np.flatnonzero(~np.isfinite(values.to_numpy(dtype=float)))[0])
             raise InputError(f"{path}: column {c} row {row + 1} is not a finite number")
         ref[c] = values.astype(float)
+        if c in _SIG and (ref[c] < 0).any():
+            row = int(np.flatnonzero((ref[c] < 0).to_numpy())[0])
+            raise InputError(
+                f"{path}: column {c} row {row + 1} is negative ({ref[c].iloc[row]:g}); a sigma "
+                "is >= 0"
+            )
     ref["target_id"] = ref["target_id"].astype(str).str.strip()
     dup = sorted(set(ref["target_id"][ref["target_id"].duplicated()]))
     if dup:
@@ -170,6 +228,14 @@ def compare_reference(
         raise InputError(
             f"{path}: {len(unknown)} target ID(s) unknown to run {run_id}: {', '.join(unknown[:10])}"
         )
+    check_same_panel(
+        run.points[_XYZ].to_numpy(),
+        ref[_XYZ].to_numpy(),
+        _ids(run.points),
+        ref["target_id"].tolist(),
+        f"run {run_id}",
+        f"reference {path}",
+    )
     ri, pi = match_targets(
         ref["target_id"].tolist(),
         ref[_XYZ].to_numpy(),

@@ -63,6 +63,53 @@ def fit_rigid(source_mm: FloatArray, target_mm: FloatArray) -> RigidFit:
     return RigidFit(R=rot, t_mm=t, residuals_mm=res, rmse_mm=np.sqrt(np.mean(res**2, axis=0)))
 
 
+@dataclass(frozen=True)
+class ShapeAgreement:
+    """How two point sets of the same target IDs relate by the best similarity (Umeyama).
+
+    Attributes:
+        scale: target / source (0.001: the target is in metres where the source is in mm).
+        median_residual: median distance after scaling, rotating and shifting the source, in the
+            target's unit: sub-mm for two measurements of one panel in mm, tens of mm for two
+            panels whose coded targets merely share IDs.
+        relative_residual: median_residual / the target's RMS distance from its centroid: near 0
+            for one shape (in any unit), order 1 for unrelated shapes.
+    """
+
+    scale: float
+    median_residual: float
+    relative_residual: float
+
+
+def shape_agreement(source: FloatArray, target: FloatArray) -> ShapeAgreement:
+    """The best similarity from (n, 3) `source` onto (n, 3) `target`, n >= 3."""
+    src = np.asarray(source, dtype=np.float64)
+    dst = np.asarray(target, dtype=np.float64)
+    cs, cd = src - src.mean(axis=0), dst - dst.mean(axis=0)
+    var_src, spread = float(np.sum(cs**2)), float(np.sqrt(np.mean(np.sum(cd**2, axis=1))))
+    if not (var_src > 0.0 and spread > 0.0):
+        return ShapeAgreement(float("nan"), float("nan"), float("nan"))
+    u, sv, vt = np.linalg.svd(cs.T @ cd)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    scale = float((sv[0] + sv[1] + d * sv[2]) / var_src)
+    median = float(np.median(np.linalg.norm(cd - scale * cs @ rot.T, axis=1)))
+    return ShapeAgreement(scale, median, median / spread)
+
+
+def unit_hint(scale: float) -> str:
+    """What a similarity scale (target / source, target in mm) suggests about the target's unit."""
+    for factor, unit in (
+        (1e-3, "metres"),
+        (1e-1, "centimetres"),
+        (1 / 25.4, "inches"),
+        (1e3, "micrometres"),
+    ):
+        if abs(np.log(scale / factor)) < 0.05:
+            return f"it looks like {unit}"
+    return "not a unit the coordinates could have been written in"
+
+
 def _is_uncoded(ids: Sequence[str]) -> NDArray[np.bool_]:
     return np.array([str(i).startswith(UNCODED_PREFIX) for i in ids], dtype=bool)
 

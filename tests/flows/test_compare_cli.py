@@ -198,14 +198,49 @@ def POINTS3D_writer(table: pd.DataFrame, path: Path) -> None:  # noqa: N802
     pq.write_table(POINTS3D.to_arrow(table), path)
 
 
-def test_runs_of_different_panels_are_refused() -> None:
-    def run(run_id: str, scene: dict) -> RunPoints:
-        return RunPoints(run_id, None, pd.DataFrame(), 1, scene, {})  # type: ignore[arg-type]
+def test_runs_are_judged_one_panel_by_what_they_measured_not_by_their_scene() -> None:
+    truth = deformed_panel("waves", n=N, amplitude_mm=0.3, seed=7, noise_mm=0.02)
+    rng = np.random.default_rng(2)
 
-    scene = {"antenna": {"length_mm": 10000}, "seed": 0}
-    _check_same_panel([run("a", scene), run("b", dict(scene))])
-    with pytest.raises(InputError, match="runs a and c are of different panels.*seed"):
-        _check_same_panel([run("a", scene), run("c", {**scene, "seed": 1})])
+    def run(run_id: str, xyz: np.ndarray, scene: dict | None) -> RunPoints:
+        rot = Rotation.from_euler("xyz", rng.normal(0, 5, 3), degrees=True).as_matrix()
+        pts = (xyz + rng.normal(0, SIGMA, xyz.shape)) @ rot.T + rng.normal(0, 100, 3)
+        frame = pd.DataFrame(pts, columns=["x_mm", "y_mm", "z_mm"]).assign(target_id=_ids())
+        return RunPoints(run_id, None, frame, 1, scene, {})  # type: ignore[arg-type]
+
+    # A replay of a demo's images records no scene (or another one): still the same panel.
+    _check_same_panel([run("demo", truth, {"seed": 0}), run("replay", truth, None)])
+    _check_same_panel([run("demo", truth, {"seed": 0}), run("replay", truth, {"seed": 1})])
+    # Two real panels whose coded targets carry the same IDs (no scene recorded): refused.
+    other = deformed_panel("waves", n=N, amplitude_mm=0.3, seed=8, noise_mm=0.02)
+    with pytest.raises(
+        InputError, match="run a and run b are of different panels: their 20 common"
+    ):
+        _check_same_panel([run("a", truth, None), run("b", other, None)])
+    # A 0.5 % scale error is a measurement error that must show, not another panel.
+    _check_same_panel([run("a", truth, None), run("b", truth * 1.005, None)])
+
+
+def test_a_reference_in_metres_or_with_a_negative_sigma_is_one_line(tmp_path: Path) -> None:
+    store = Store(tmp_path / "store")
+    truth = deformed_panel("waves", n=N, amplitude_mm=0.3, seed=7, noise_mm=0.02)
+    run_id = _stored_points_run(store, _inspection(truth, 0, tmp_path / "r0.csv"))
+    ref = pd.DataFrame(truth / 1000.0, columns=["x_mm", "y_mm", "z_mm"]).assign(
+        target_id=_ids(), sx_mm=0.005, sy_mm=0.005, sz_mm=0.005
+    )
+    ref.to_csv(tmp_path / "metres.csv", index=False)
+    params = UncertaintyParams(draws=50)
+    with pytest.raises(InputError, match=r"0\.001 x those of run .*it looks like metres") as e:
+        compare_reference(store, run_id, tmp_path / "metres.csv", params)
+    assert "metres.csv" in str(e.value)
+    ref = ref.assign(x_mm=truth[:, 0], y_mm=truth[:, 1], z_mm=truth[:, 2])
+    ref.loc[6, "sy_mm"] = -0.005
+    ref.to_csv(tmp_path / "neg.csv", index=False)
+    with pytest.raises(InputError) as e:
+        compare_reference(store, run_id, tmp_path / "neg.csv", params)
+    assert str(e.value) == (
+        f"{tmp_path / 'neg.csv'}: column sy_mm row 7 is negative (-0.005); a sigma is >= 0"
+    )
 
 
 def test_nightly_artifact_names_what_changed() -> None:
