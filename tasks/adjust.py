@@ -43,7 +43,8 @@ from tasks.schemas import (
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("adjust", 3)
+# v4: rejection bounded by adjust.max_reject_fraction (summary: rejection_bounded).
+SPEC = StageSpec("adjust", 4)
 
 
 class AdjustStageParams(Params):

@@ -89,6 +89,11 @@ class AdjustParams(Params):
     loss_scale_sigmas: float = Field(default=3.0, gt=0.0, le=1000.0, allow_inf_nan=False)
     reject_k: float = Field(default=5.0, ge=2.0, le=100.0, allow_inf_nan=False)
     max_rejection_rounds: int = Field(default=10, ge=0, le=100)
+    # Never reject more than this fraction of the observations in all (the worst first): a
+    # small reject_k would otherwise shed ~13 % of good observations per round (the Rayleigh
+    # tail beyond 2 sigma) until nothing determines the network. The QA gate
+    # max_rejected_fraction (2 %) still fails a run that rejects this much.
+    max_reject_fraction: float = Field(default=0.1, gt=0.0, le=0.5, allow_inf_nan=False)
     max_solver_iterations: int = Field(default=100, ge=1, le=10000)
     weighted_steps: int = Field(default=3, ge=0, le=20)
     fixed_station: int | None = Field(default=None, ge=0)
@@ -220,8 +225,12 @@ def _reject(
 ) -> tuple[list[dict[str, Any]], float]:
     """The worst observation per target whose residual exceeds ``k`` robust sigma0."""
     w = np.linalg.norm(whitened(net, residuals_px(net)), axis=1) / net.sigma
-    s0 = float(np.median(w)) / _RAYLEIGH_MEDIAN
-    bad = np.flatnonzero(w > k * max(s0, 1e-12))
+    s0 = float(np.median(w)) / _RAYLEIGH_MEDIAN if len(w) else 0.0
+    if not s0 > 1e-12:
+        # Residuals all ~0: an exactly determined network, where no residual can tell an
+        # outlier (and w / s0 would divide by zero).
+        return [], s0
+    bad = np.flatnonzero(w > k * s0)
     out: list[dict[str, Any]] = []
     seen: set[int] = set()
     for i in bad[np.argsort(-w[bad])]:
@@ -295,6 +304,8 @@ def adjust(
     cur_rig, cur_poses, cur_points = rig, poses, points
     model: ColmapModel | None = None
     rounds = 0
+    n_rejected = 0  # rejections by residual (not targets lost for too few rays)
+    bounded: str | None = None  # why rejection stopped early
     img_station = dict(zip(images["image_id"], images["station_id"].astype(int), strict=True))
     loss_px = params.loss_scale_sigmas * float(np.median(observations["sigma_px"]))
     for round_no in range(1, params.max_rejection_rounds + 2):
@@ -322,11 +333,20 @@ def adjust(
         net, _, _ = to_network(
             model, cur_rig, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
         )
-        if round_no > params.max_rejection_rounds:
+        if round_no > params.max_rejection_rounds or bounded is not None:
             break
         new, _ = _reject(net, model.obs, params.reject_k, round_no)
+        allowance = int(params.max_reject_fraction * len(tracks)) - n_rejected
+        if len(new) > allowance:  # `new` is worst first; one more solve without them, then stop
+            new = new[: max(allowance, 0)]
+            bounded = (
+                f"stopped in round {round_no} at {n_rejected + len(new)} rejections "
+                f"(max_reject_fraction {params.max_reject_fraction:g} of {len(tracks)} "
+                f"observations; reject_k {params.reject_k:g})"
+            )
         if not new:
             break
+        n_rejected += len(new)
         excluded.update({r["obs_index"]: r for r in new})
         cur_points = read_points(model)
         cur_poses = read_poses(model)
@@ -455,6 +475,7 @@ def adjust(
         "rig_used": "self-calibrated" if free else "calibrated",
         "refine_sensor_from_rig": params.refine_sensor_from_rig,
         "eccentricity": _eccentricity_summary(ecc, params.eccentricity_passes),
+        "rejection_bounded": bounded,
         "calibration_uncertainty": (
             "propagated"
             if rig_covariance is not None and params.propagate_calibration

@@ -179,7 +179,9 @@ def network_covariance(
     redundancy = len(res) - m + defect
     if redundancy <= 0:
         raise InputError(
-            f"{len(res) // 2} observations cannot determine {m} unknowns (no redundancy)"
+            f"{len(res) // 2} observations cannot determine {m} unknowns (no redundancy): too "
+            "few observations are left (too few targets seen, or too many rejected: see "
+            "adjust.reject_k and adjust.max_reject_fraction)"
         )
     sigma0 = float(np.sqrt(res @ res / redundancy))
     diag = np.diag(n_mat).copy()

@@ -218,3 +218,20 @@ def test_calibration_of_another_camera_same_size_fails_sigma0_gate(case: Case) -
     assert not _qa(r)["sigma0"]
     assert r.summary["sigma0"] > 2.0
     assert not _qa(r)["rejected_fraction"]  # and the rejections pile up
+
+
+def test_a_small_reject_k_is_bounded_and_fails_the_gate_instead_of_the_network(case: Case) -> None:
+    # reject_k = 2 flags ~13 % of good observations per round (the Rayleigh tail beyond 2
+    # sigma); unbounded, the rounds shed them until the network is undetermined.
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no numpy warning on stderr
+        r = _run(case, reject_k=2.0, max_rejection_rounds=10)
+    n = len(case.tracks)
+    assert len(r.rejected) <= int(0.1 * n)
+    assert r.summary["rejection_bounded"].startswith("stopped in round ")
+    assert not _qa(r)["rejected_fraction"]
+    rmse = np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0))
+    assert (rmse < 0.01).all()
+    assert _run(case).summary["rejection_bounded"] is None
