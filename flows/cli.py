@@ -194,8 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="run-now: print one JSON object")
     _store_arg(p)
 
-    p = sub.add_parser("server", help="the local Prefect server: start | stop | status")
-    p.add_argument("action", choices=["start", "stop", "status"])
+    p = sub.add_parser(
+        "server", help="the local Prefect server: start | stop | status | reset (corrupt database)"
+    )
+    p.add_argument("action", choices=["start", "stop", "status", "reset"])
     p.add_argument(
         "--no-ui", action="store_true", help="start: API only, no Prefect web UI (default: UI on)"
     )

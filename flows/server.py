@@ -23,6 +23,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from flows.server_database import (
+    corrupt_database_message,
+    database_problem,
+    move_aside,
+    sqlite_path,
+)
 from flows.server_identity import describe_port_holder, is_home_server, port_holder, process_info
 
 HOME_ENV = "IVMP_HOME"
@@ -171,6 +177,7 @@ def launch(progress: bool = True, ui: bool = True) -> PendingServer:
     # The UI's pages call the API at this URL; unset, it would be Prefect's default port.
     env["PREFECT_UI_API_URL"] = url
     database = env.get("PREFECT_SERVER_DATABASE_CONNECTION_URL") or f"sqlite:{home / 'prefect.db'}"
+    _refuse_corrupt_database(database, deep=False)  # instant; the deep check when it fails
     log = (home / "server.log").open("ab")
     proc = subprocess.Popen(
         [
@@ -206,6 +213,7 @@ def _wait_started(
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
+            _refuse_corrupt_database(database, deep=True)
             held = (
                 f"; port {port} is held by {describe_port_holder(port)}"
                 if _port_in_use(port)
@@ -229,6 +237,37 @@ def _wait_started(
     proc.terminate()
     raise ServerError(
         f"Prefect server did not answer within {START_TIMEOUT_S:.0f} s; see {home / 'server.log'}"
+    )
+
+
+def _refuse_corrupt_database(database: str, deep: bool) -> None:
+    path = sqlite_path(database)
+    if path is not None and (problem := database_problem(path, deep=deep)) is not None:
+        raise ServerError(corrupt_database_message(path, problem))
+
+
+def reset() -> str:
+    """`ivmp server reset`: stop the server and move its corrupt SQLite database aside."""
+    database = os.environ.get("PREFECT_SERVER_DATABASE_CONNECTION_URL") or (
+        f"sqlite:{prefect_home() / 'prefect.db'}"
+    )
+    path = sqlite_path(database)
+    if path is None:
+        raise ServerError(
+            "server reset handles the managed SQLite database only, not " + _redact(database)
+        )
+    if not path.exists():
+        return f"no Prefect database at {path}: nothing to reset"
+    problem = database_problem(path)
+    if problem is None:
+        raise ServerError(
+            f"the Prefect database {path} is not corrupt; nothing moved (to start a new history "
+            "anyway: `ivmp server stop` and move the file aside)"
+        )
+    stop()
+    moved = move_aside(path)
+    return (
+        f"Prefect database {path} ({problem}) moved to {moved}; `ivmp server start` makes a new one"
     )
 
 
@@ -336,7 +375,7 @@ def _ui_note(api_url: str) -> str:
 
 
 def server_command(args: argparse.Namespace) -> int:
-    """`ivmp server start|stop|status`."""
+    """`ivmp server start|stop|status|reset`."""
     action = args.action
     if action == "start":
         info = start(ui=not getattr(args, "no_ui", False))
@@ -344,6 +383,8 @@ def server_command(args: argparse.Namespace) -> int:
             f"Prefect server running at {info.api_url} (pid {info.pid}, database {info.database});"
             f" {_ui_note(info.api_url)}"
         )
+    elif action == "reset":
+        print(reset())
     elif action == "stop":
         print(
             "Prefect server stopped" if stop() else "no Prefect server started by ivmp is running"
