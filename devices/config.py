@@ -25,7 +25,7 @@ from pydantic import Field, ValidationError, model_validator
 from devices.registers import COORDINATES, MotionMap, TriggerMap, parse_register_map
 from devices.sim.config import SimulatorConfig, merge_defaults
 from ivmp_core.errors import InputError
-from ivmp_core.params import Params
+from ivmp_core.params import Params, describe_validation_error
 
 # Device names the platform facade composes, and the register-map kind each must use.
 ROLES: dict[str, str] = {
@@ -264,16 +264,6 @@ def load_devices_config(directory: Path | str) -> DevicesConfig:
         return parse_devices_config(files)
     except ValidationError as exc:
         raise InputError(f"{directory}: {describe_validation_error(exc)}") from None
-
-
-def describe_validation_error(exc: ValidationError) -> str:
-    """One line: the dotted key and the problem of the first error (and how many more)."""
-    errors = exc.errors()
-    first = errors[0]
-    key = ".".join(str(p) for p in first["loc"] if not str(p).startswith("function-")) or "(top)"
-    what = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
-    more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
-    return f"{key}: {what}{more}"
 
 
 def load_register_map(path: Path | str) -> MotionMap | TriggerMap:

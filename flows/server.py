@@ -176,6 +176,9 @@ def launch(progress: bool = True, ui: bool = True) -> PendingServer:
     env.pop("PREFECT_API_URL", None)
     # The UI's pages call the API at this URL; unset, it would be Prefect's default port.
     env["PREFECT_UI_API_URL"] = url
+    # No "Join the Community" sign-up dialog over the first page, no upgrade banners: a
+    # metrology user opens the UI to see runs (Prefect >= 3.6 setting, default true).
+    env.setdefault("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", "false")
     database = env.get("PREFECT_SERVER_DATABASE_CONNECTION_URL") or f"sqlite:{home / 'prefect.db'}"
     _refuse_corrupt_database(database, deep=False)  # instant; the deep check when it fails
     log = (home / "server.log").open("ab")

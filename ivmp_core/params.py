@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, model_validator
+from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
 MAX_PARAMETER_MAGNITUDE = 1e15
 
@@ -43,3 +43,14 @@ class Params(BaseModel):
                     f"{name}: {getattr(self, name)!r} is beyond +-{MAX_PARAMETER_MAGNITUDE:.0e}"
                 )
         return self
+
+
+def describe_validation_error(exc: ValidationError) -> str:
+    """One line: the dotted key and the problem of the first error (and how many more), never
+    pydantic's multi-line text with its documentation URL."""
+    errors = exc.errors()
+    first = errors[0]
+    key = ".".join(str(p) for p in first["loc"] if not str(p).startswith("function-")) or "(top)"
+    what = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+    more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{key}: {what}{more}"

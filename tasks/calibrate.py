@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import pandas as pd
 from prefect import task
+from pydantic import ValidationError
 
 from ivmp_core.calibration.binocular import (
     INTRINSIC_NAMES,
@@ -38,6 +39,7 @@ from ivmp_core.calibration.board import BoardNotFound, BoardView
 from ivmp_core.calibration.rig_quality import COVARIANCE_PARAMETERS
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
+from ivmp_core.params import describe_validation_error
 from ivmp_core.simulation.calibration_views import (
     CalibrationView,
     campaign_exposure,
@@ -111,6 +113,8 @@ def _camera(obj: Any, name: str, where: str) -> CameraIntrinsics:
             cy_px=float(obj["cy"]),
             dist=tuple(float(d) for d in obj["dist"]),  # type: ignore[arg-type]
         )
+    except ValidationError as exc:  # a value out of range: name the field, in one line
+        raise InputError(f"{where}: camera '{name}': {describe_validation_error(exc)}") from None
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(
             f"{where}: camera '{name}' lacks a valid {exc} (fx, fy, cx, cy, dist with 5 terms, "
@@ -140,6 +144,8 @@ def rig_from_calibration(obj: Any, where: str) -> Rig:
             R=tuple(tuple(float(v) for v in row) for row in rot),  # type: ignore[arg-type]
             t_mm=tuple(float(v) for v in t),  # type: ignore[arg-type]
         )
+    except ValidationError as exc:
+        raise InputError(f"{where}: {describe_validation_error(exc)}") from None
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, InputError):
             raise

@@ -241,3 +241,15 @@ def test_a_file_without_covariance_records_the_uncertainty_as_absent(
         ]
         == "absent"
     )
+
+
+def test_a_rig_value_out_of_range_is_one_line_naming_the_field(
+    simulated: tuple[Store, Path], tmp_path: Path
+) -> None:
+    obj = json.loads((simulated[1] / "rig.json").read_text())
+    obj["main"]["fx"] = -5.0
+    with pytest.raises(InputError) as err:
+        _file_run(Store(tmp_path / "store"), tmp_path, obj)
+    msg = str(err.value)
+    assert msg.endswith("rig_cal.json: camera 'main': fx_px: Input should be greater than 0")
+    assert "\n" not in msg and "pydantic" not in msg and "http" not in msg
