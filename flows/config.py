@@ -6,6 +6,7 @@ rejected. Every error is one line naming the file, the dotted key and the expect
 
 from __future__ import annotations
 
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -87,6 +88,9 @@ def build(model: type[M], data: Mapping[str, Any], source: str) -> M:
         raise ConfigError(f"{source}: {format_validation_error(exc)}") from None
 
 
+_FIELD_MESSAGE = re.compile(r"^([a-z_][a-z0-9_]*): (.+)$")
+
+
 def format_validation_error(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors():
@@ -95,6 +99,10 @@ def format_validation_error(exc: ValidationError) -> str:
             parts.append(f"unknown key {key}")
         elif err["type"] == "missing":
             parts.append(f"missing key {key}")
+        elif err["type"] == "value_error" and (m := _FIELD_MESSAGE.match(str(err["ctx"]["error"]))):
+            # A model-level check that names its field ("draws: '100' is text, ..."): one key.
+            field = m.group(1) if key == "(top level)" else f"{key}.{m.group(1)}"
+            parts.append(f"{field}: {m.group(2)}")
         else:
             got = err.get("input")
             got_txt = f", got {got!r}" if not isinstance(got, dict) else ""

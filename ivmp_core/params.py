@@ -11,7 +11,8 @@ overflow or allocate without limit). Fields add their own, tighter bounds (`Fiel
 
 from __future__ import annotations
 
-from typing import Any
+from types import UnionType
+from typing import Any, Union, get_args, get_origin
 
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
@@ -28,12 +29,39 @@ def _too_large(value: Any) -> bool:
     return False
 
 
+def _is_number_type(annotation: Any) -> bool:
+    """int, float or bool, or an optional / union of them without str."""
+    if annotation in (int, float, bool):
+        return True
+    args = get_args(annotation)
+    if get_origin(annotation) in (Union, UnionType) and str not in args:
+        return any(a in (int, float, bool) for a in args)
+    return False
+
+
 class Params(BaseModel):
     """Frozen, strict-keyed parameter model; subclass it for each configurable thing."""
 
     model_config = ConfigDict(
         extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _numbers_are_not_text(cls, data: Any) -> Any:
+        # pydantic's lax mode reads the TOML string "1.2" as 1.2; a quoted number in a config
+        # is a typo or a unit-less paste, so a numeric field refuses text (strict numbers)
+        # while tuples still come from TOML arrays and paths from strings.
+        if not isinstance(data, dict):
+            return data
+        for name, field in cls.model_fields.items():
+            value = data.get(name)
+            if isinstance(value, str) and _is_number_type(field.annotation):
+                args = get_args(field.annotation) or (field.annotation,)
+                kind = "an integer" if int in args and float not in args else "a number"
+                kind = "true or false" if args[0] is bool else kind
+                raise ValueError(f"{name}: {value!r} is text, not {kind} (write it without quotes)")
+        return data
 
     @model_validator(mode="after")
     def _bounded_numbers(self) -> Params:

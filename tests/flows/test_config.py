@@ -90,3 +90,15 @@ def test_missing_and_invalid_toml_files(tmp_path: Path) -> None:
     bad.write_text("[inner\n")
     with pytest.raises(ConfigError, match="invalid TOML"):
         load_model(Outer, bad)
+
+
+def test_a_quoted_number_in_a_config_is_refused_naming_the_key(tmp_path) -> None:
+    from flows.config import ConfigError, load_model
+    from flows.run_config import config_model
+
+    path = tmp_path / "c.toml"
+    path.write_text('[flatness.uncertainty]\ndraws = "100"\n')
+    with pytest.raises(ConfigError, match=r"flatness\.uncertainty\.draws: .*'100' is text, not a"):
+        load_model(config_model("points"), path)
+    path.write_text("[flatness.uncertainty]\ndraws = 100\n")
+    assert load_model(config_model("points"), path).flatness.uncertainty.draws == 100
