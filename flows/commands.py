@@ -406,19 +406,37 @@ def reprocess_command(args: argparse.Namespace) -> int:
     record = _flow_with_runner(args)(
         str(store.root), run_id, "replay", config, {"folder": str(args.folder)}, quiet=args.json
     )
-    out = {
-        "run_id": run_id,
-        "run_dir": str(store.run_dir(run_id)),
-        "stages": record["stages"],
-        "n_images": len(replay.files),
-    }
+    out = reprocess_output(record, len(replay.files))
     if args.json:
         _print_json(out)
     else:
         print(
             f"run {run_id}: {len(replay.files)} images replayed; stages {', '.join(record['stages'])}"
         )
+        if "flatness_mm" in out:
+            print(f"flatness (exact MZ) {out['flatness_mm']:.6f} mm; report {out.get('report')}")
     return 0
+
+
+def reprocess_output(record: dict[str, Any], n_images: int) -> dict[str, Any]:
+    """What `reprocess --json` prints: the run, and (when it got that far) its flatness, the
+    verdict and the report's path, as `demo --json` does."""
+    from tasks.store import Store
+
+    store = Store()
+    out: dict[str, Any] = {
+        "run_id": record["run_id"],
+        "run_dir": str(store.run_dir(record["run_id"])),
+        "stages": record["stages"],
+        "n_images": n_images,
+    }
+    if "flatness" in record["stages"]:
+        summary = stage_summary(record, "flatness")
+        out["flatness_mm"] = summary["flatness_mm"]
+        for key in ("flatness_u_mm", "report", "verdict", "decision_rule"):
+            if key in summary:
+                out[key] = summary[key]
+    return out
 
 
 def extract_command(args: argparse.Namespace) -> int:

@@ -379,3 +379,25 @@ def test_audit_of_a_killed_run_says_interrupted_and_counts_its_leftovers(tmp_pat
     (store / "stages" / "flatness" / f".tmp-{'a' * 20}-{dead.pid}-beef").mkdir(parents=True)
     problems, _ = audit_run(Store(store), "r-dead")
     assert problems[0].startswith("run r-dead: status is 'interrupted', not 'complete' (1 unfin")
+
+
+def test_reprocess_json_carries_flatness_verdict_and_report(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from flows.commands import reprocess_output
+
+    store = tmp_path / "store"
+    monkeypatch.setenv("IVMP_STORE", str(store))
+    keys = {"flatness": "a" * 20, "report": "b" * 20}
+    flat = store / "stages" / "flatness" / keys["flatness"]
+    report = store / "stages" / "report" / keys["report"]
+    for d in (flat, report):
+        d.mkdir(parents=True)
+    (flat / "summary.json").write_text(json.dumps({"flatness_mm": 1.04, "flatness_u_mm": 0.02}))
+    (report / "report.json").write_text(json.dumps({"verdict": {"status": "pass"}}))
+    record = {"run_id": "r1", "stages": {s: {"key": k} for s, k in keys.items()}}
+    out = reprocess_output(record, 48)
+    assert out["flatness_mm"] == 1.04 and out["flatness_u_mm"] == 0.02
+    assert out["verdict"] == "pass" and out["report"] == str(report / "report.html")
+    assert out["n_images"] == 48 and out["run_id"] == "r1"
+    assert "flatness_mm" not in reprocess_output({"run_id": "r2", "stages": {}}, 2)
