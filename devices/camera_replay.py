@@ -15,6 +15,9 @@ import numpy as np
 
 from devices.camera import Camera, CameraError, Frame
 
+# How a colour file becomes the grey frame a metrology camera would deliver.
+GREY_CONVERSION = "luma (ITU-R BT.601 weights, OpenCV) of a colour replay file, on acquisition"
+
 
 class ReplayCamera(Camera):
     """Serves ``paths`` in the given order; the n-th trigger yields ``paths[n]``."""
@@ -73,14 +76,16 @@ class ReplayCamera(Camera):
             image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:
             raise CameraError(self.name, f"cannot decode replay image {path}")
+        grey = "none"
         if image.ndim == 3:
             image = cv2.cvtColor(
                 image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
             )
+            grey = GREY_CONVERSION  # recorded: the stored image no longer shows it was colour
         return Frame(
             image=np.ascontiguousarray(image),
             camera=self.name,
             frame_id=frame_id,
             timestamp_ns=timestamp_ns,
-            meta={"path": str(path)},
+            meta={"path": str(path), "grey_conversion": grey},
         )

@@ -80,7 +80,8 @@ def _outside(params: AcquireParams, runtime: Any) -> list[OutsideInput]:
     ]
 
 
-SPEC = StageSpec("acquire", 1, outside=_outside, volatile_files=("device_log.parquet",))
+# v2: replayed images record their grey_conversion (a colour file is converted on acquisition).
+SPEC = StageSpec("acquire", 2, outside=_outside, volatile_files=("device_log.parquet",))
 
 
 def _station_seed(seed: int, station_id: int) -> int:
@@ -247,6 +248,7 @@ def _replay(writer: StageWriter, replay: ReplaySource, params: AcquireParams) ->
                         "bit_depth": int(frame.image.dtype.itemsize * 8),
                         "source_path": f.path,
                         "source_sha256": f.sha256,
+                        "grey_conversion": str(frame.meta.get("grey_conversion", "none")),
                     }
                 )
     table = pd.DataFrame(rows).sort_values(["station_id", "camera"], ignore_index=True)

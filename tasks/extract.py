@@ -76,9 +76,14 @@ def _compute(
         else empty_targets_table().assign(image_id="")
     )
     writer.write_table(OBSERVATIONS, obs[OBSERVATIONS.column_names])
+    statuses = [s for _, s in results]
+    if "grey_conversion" in images.columns:  # a colour replay file was made grey on acquisition
+        upstream = dict(zip(images["image_id"], images["grey_conversion"], strict=True))
+        for status in statuses:
+            if status["grey_conversion"] == "none" and upstream.get(status["image_id"]) != "none":
+                status["grey_conversion"] = str(upstream[status["image_id"]])
     writer.write_table(
-        EXTRACTION_STATUS,
-        pd.DataFrame([s for _, s in results], columns=EXTRACTION_STATUS.column_names),
+        EXTRACTION_STATUS, pd.DataFrame(statuses, columns=EXTRACTION_STATUS.column_names)
     )
 
 

@@ -45,3 +45,28 @@ def test_acquired_images_with_one_content_are_refused() -> None:
     with pytest.raises(InputError, match=r"station 0 assistant .* and station 1 assistant"):
         _refuse_duplicates(table, "sha256")
     _refuse_duplicates(table.iloc[:3], "sha256")
+
+
+def test_a_colour_replay_says_it_was_made_grey_on_acquisition(tmp_path: Path) -> None:
+    from tasks import acquire, extract
+    from tasks.schemas import EXTRACTION_STATUS, IMAGES
+    from tasks.stage import run_stage
+    from tasks.stage_params import AcquireParams
+    from tasks.store import Store
+
+    (tmp_path / "imgs").mkdir()
+    folder = _folder(tmp_path / "imgs")
+    colour = np.random.default_rng(5).integers(0, 255, (24, 32, 3), np.uint8)
+    cv2.imwrite(str(folder / "s1_main.png"), colour)
+    store = Store(tmp_path / "store")
+    params = AcquireParams(replay=replay_source(folder, "*main*.png", "*assistant*.png"))
+    acq = run_stage(store, acquire.SPEC, params, {}, acquire._compute, resumable=True).ref
+    images = store.read_table(acq, IMAGES).set_index("image_id")
+    assert images.loc["s001_main", "grey_conversion"].startswith("luma")
+    assert images.loc["s000_main", "grey_conversion"] == "none"
+    ext = run_stage(
+        store, extract.SPEC, extract.ExtractionParams(), {"acquire": acq}, extract._compute
+    ).ref
+    status = store.read_table(ext, EXTRACTION_STATUS).set_index("image_id")["grey_conversion"]
+    assert status["s001_main"].startswith("luma") and status["s001_main"].endswith("acquisition")
+    assert status["s000_main"] == "none"
