@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from devices.camera import Camera, CameraError, Frame
+from devices.image_bytes import decode_image
 
 # How a colour file becomes the grey frame a metrology camera would deliver.
 GREY_CONVERSION = "luma (ITU-R BT.601 weights, OpenCV) of a colour replay file, on acquisition"
@@ -69,11 +70,8 @@ class ReplayCamera(Camera):
             raise CameraError(self.name, "grab() without a pending trigger")
         frame_id, timestamp_ns = self._pending.popleft()
         path = self._paths[frame_id]
-        if self._data is not None:
-            buf = np.frombuffer(self._data[frame_id], dtype=np.uint8)
-            image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
-        else:
-            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        data = self._data[frame_id] if self._data is not None else Path(path).read_bytes()
+        image = decode_image(data)
         if image is None:
             raise CameraError(self.name, f"cannot decode replay image {path}")
         grey = "none"

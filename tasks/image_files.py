@@ -13,6 +13,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from devices.image_bytes import decode_image, truncated_png
 from ivmp_core.errors import InputError
 from tasks.stage_params import ReplayFile, ReplaySource
 from tasks.store import sha256_file
@@ -27,8 +28,10 @@ def read_image(path: Path | str) -> np.ndarray:
         raise InputError(f"{path}: image file not found")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: image file is empty")
-    data = np.fromfile(path, dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    data = path.read_bytes()
+    if truncated_png(data):
+        raise InputError(f"{path}: truncated PNG (the file ends before its IEND chunk)")
+    image = decode_image(data)
     if image is None:
         raise InputError(f"{path}: not a readable image (truncated or unsupported format)")
     if image.ndim == 3:

@@ -70,3 +70,24 @@ def test_a_colour_replay_says_it_was_made_grey_on_acquisition(tmp_path: Path) ->
     status = store.read_table(ext, EXTRACTION_STATUS).set_index("image_id")["grey_conversion"]
     assert status["s001_main"].startswith("luma") and status["s001_main"].endswith("acquisition")
     assert status["s000_main"] == "none"
+
+
+def test_a_truncated_png_is_one_line_and_libpng_stays_silent(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    from devices.camera import CameraError
+    from devices.camera_replay import ReplayCamera
+    from tasks.image_files import read_image
+
+    img = np.random.default_rng(0).integers(0, 255, (300, 400), np.uint8)
+    data = cv2.imencode(".png", img)[1].tobytes()
+    path = tmp_path / "cut.png"
+    path.write_bytes(data[: len(data) - 12])  # what libpng calls "input buffer is incomplete"
+    with pytest.raises(InputError, match=r"cut\.png: truncated PNG"):
+        read_image(path)
+    with ReplayCamera([path], "main") as cam, pytest.raises(CameraError, match="cannot decode"):
+        cam.trigger()
+        cam.grab()
+    assert capfd.readouterr().err == ""
+    path.write_bytes(data)
+    assert (read_image(path) == img).all()
