@@ -374,7 +374,7 @@ def _ui_note(api_url: str) -> str:
     state = _read_state()
     if state and state.get("api_url") == api_url and not state.get("ui", False):
         return "UI off: `ivmp server stop`, then start without --no-ui"
-    return f"UI {api_url.rstrip('/').removesuffix('/api')}/v2"
+    return f"UI {api_url.rstrip('/').removesuffix('/api')}/v2/runs"
 
 
 def server_command(args: argparse.Namespace) -> int:

@@ -216,3 +216,26 @@ def test_prefect_ui_shows_summary_and_report_link(points_run: dict[str, Any], br
     page.screenshot(path=str(shot))
     print(f"Prefect UI link screenshot: {shot}")
     page.close()
+
+
+def test_prefect_ui_lands_on_the_runs_without_promotion(
+    prefect_server: dict[str, str], browser: Any
+) -> None:
+    base = f"http://127.0.0.1:{prefect_server['IVMP_PREFECT_PORT']}"
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    page.goto(f"{base}/v2/runs", wait_until="domcontentloaded", timeout=120_000)
+    page.get_by_text("Runs", exact=True).first.wait_for(timeout=60_000)
+    page.get_by_text("Settings", exact=True).first.wait_for(timeout=60_000)  # sidebar drawn
+    # The sidebar shows the promotion until the UI has read the server's settings.
+    promos = ("Ready to scale?", "Upgrade", "Join the community", "Join the Community")
+    for _ in range(60):
+        body = page.inner_text("body")
+        if not any(p in body for p in promos):
+            break
+        page.wait_for_timeout(1000)
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SCREENSHOTS / "prefect-ui-runs.png"))
+    page.close()
+    # PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT=false: no sign-up, upgrade or community prompt.
+    for promo in promos:
+        assert promo not in body, promo
