@@ -26,6 +26,38 @@ def _harvester_class() -> Any:
     return Harvester
 
 
+# SFNC features IVMP sets on every camera; TriggerSoftware too for software triggering.
+REQUIRED_FEATURES = ("ExposureTime", "Gain", "TriggerMode", "TriggerSource")
+MONO_FORMATS = ("Mono16", "Mono12", "Mono8")  # preferred first: the most bits
+
+
+def _set_mono_format(nodes: Any) -> None:
+    """Switch the device to a grey pixel format (a colour default such as RGBa8 is not one)."""
+    if not nodes.has_node("PixelFormat"):
+        return
+    current = str(nodes.PixelFormat.value)
+    if current.startswith("Mono"):
+        return
+    available = set(nodes.PixelFormat.symbolics)
+    choice = next((f for f in MONO_FORMATS if f in available), None)
+    if choice is None:
+        raise CameraError("genicam", f"pixel format {current}: no grey format offered")
+    nodes.PixelFormat.value = choice
+
+
+def copy_mono_frame(component: Any) -> np.ndarray:
+    """The (H, W) grey image of a harvesters buffer component, copied out of the buffer (which
+    the acquirer reuses once released); refuses a colour or packed component."""
+    height, width = int(component.height), int(component.width)
+    data = np.asarray(component.data)
+    if data.size != height * width:
+        raise CameraError(
+            "genicam",
+            f"frame of {data.size} samples for {width} x {height} px: not a grey pixel format",
+        )
+    return np.array(data.reshape(height, width), copy=True)
+
+
 class GenICamCamera(Camera):
     """The device with ``serial`` (or the first one) found through the producer ``cti``."""
 
@@ -36,6 +68,7 @@ class GenICamCamera(Camera):
         self._harvester: Any = None
         self._acquirer: Any = None
         self._pending: collections.deque[tuple[int, int]] = collections.deque()
+        self._configured = False
 
     def _open_backend(self) -> None:
         harvester = _harvester_class()()
@@ -54,12 +87,26 @@ class GenICamCamera(Camera):
             raise CameraError(self.name, f"GenICam open failed: {err}") from err
         self._harvester = harvester
         self._pending.clear()
+        self._configured = False
 
     def _configure_backend(self, settings: CameraSettings) -> None:
         nodes = self._acquirer.remote_device.node_map
+        needed = [
+            *REQUIRED_FEATURES,
+            *(["TriggerSoftware"] if settings.trigger == "software" else []),
+        ]
+        missing = [f for f in needed if not nodes.has_node(f)]
+        if missing:
+            # Without them the exposure and the trigger instant are the device's, not ours.
+            raise CameraError(
+                self.name,
+                f"the GenICam device lacks the feature(s) {', '.join(missing)} (SFNC) that "
+                "inspection needs to set exposure and trigger each frame",
+            )
         try:
             if self._acquirer.is_acquiring():
                 self._acquirer.stop()
+            _set_mono_format(nodes)
             nodes.ExposureTime.value = float(settings.exposure_us)
             nodes.Gain.value = float(settings.gain_db)
             nodes.TriggerMode.value = "On"
@@ -67,8 +114,11 @@ class GenICamCamera(Camera):
             self._acquirer.start()
         except Exception as err:
             raise CameraError(self.name, f"GenICam configure failed: {err}") from err
+        self._configured = True
 
     def _trigger_backend(self, frame_id: int, timestamp_ns: int) -> None:
+        if not self._configured:
+            raise CameraError(self.name, "configure() a GenICam camera before trigger()")
         if not self._acquirer.is_acquiring():
             self._acquirer.start()
         if self.settings.trigger == "software":
@@ -81,10 +131,9 @@ class GenICamCamera(Camera):
         frame_id, timestamp_ns = self._pending.popleft()
         try:
             with self._acquirer.fetch(timeout=timeout_s) as buffer:
-                component = buffer.payload.components[0]
-                image = np.array(
-                    component.data.reshape(component.height, component.width), copy=True
-                )
+                image = copy_mono_frame(buffer.payload.components[0])
+        except CameraError:
+            raise
         except Exception as err:
             raise CameraError(self.name, f"no GenICam frame within {timeout_s} s: {err}") from err
         return Frame(image, self.name, frame_id, timestamp_ns)
