@@ -23,7 +23,7 @@ import tty
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pymodbus.framer import FramerRTU
@@ -210,7 +210,7 @@ class PtyRelay:
             return False
         # pymodbus 3.16.3 renamed the lookup to a private name; 3.16.0-3.16.2 have the public one.
         lookup = getattr(framer.decoder, "lookupPduClass", None) or framer.decoder._lookupPduClass
-        cls = lookup(buf)
+        cls: Any = lookup(buf)
         if cls is None:
             return False
         try:
