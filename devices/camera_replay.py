@@ -14,6 +14,10 @@ import cv2
 import numpy as np
 
 from devices.camera import Camera, CameraError, Frame
+from devices.image_bytes import decode_image
+
+# How a colour file becomes the grey frame a metrology camera would deliver.
+GREY_CONVERSION = "luma (ITU-R BT.601 weights, OpenCV) of a colour replay file, on acquisition"
 
 
 class ReplayCamera(Camera):
@@ -66,21 +70,20 @@ class ReplayCamera(Camera):
             raise CameraError(self.name, "grab() without a pending trigger")
         frame_id, timestamp_ns = self._pending.popleft()
         path = self._paths[frame_id]
-        if self._data is not None:
-            buf = np.frombuffer(self._data[frame_id], dtype=np.uint8)
-            image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
-        else:
-            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        data = self._data[frame_id] if self._data is not None else Path(path).read_bytes()
+        image = decode_image(data)
         if image is None:
             raise CameraError(self.name, f"cannot decode replay image {path}")
+        grey = "none"
         if image.ndim == 3:
             image = cv2.cvtColor(
                 image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
             )
+            grey = GREY_CONVERSION  # recorded: the stored image no longer shows it was colour
         return Frame(
             image=np.ascontiguousarray(image),
             camera=self.name,
             frame_id=frame_id,
             timestamp_ns=timestamp_ns,
-            meta={"path": str(path)},
+            meta={"path": str(path), "grey_conversion": grey},
         )

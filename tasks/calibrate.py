@@ -10,7 +10,8 @@ cameras are only the simulator's camera model here, as in `acquire`; nothing rea
 
 Writes: `rig.json` (the `ivmp calibrate --json` form: rms_px, main/assistant {fx, fy, cx, cy,
 dist, std, width_px, height_px}, assistant_from_main {R, t_mm, t_mm_std, ...}), a copy of the
-source file for file runs (`source_rig.json`), `calibration_quality.parquet` (every parameter
+source file for file runs (`source_rig.json`), `calibration_uncertainty` ("present" or
+"absent": a file without covariance; the adjustment then cannot propagate it), `calibration_quality.parquet` (every parameter
 with its sigma and the fit statistics) and `calibration_views.parquet` (one row per pair).
 `read_rig(stage_dir)` gives the `Rig` that reconstruct and adjust use.
 """
@@ -26,9 +27,11 @@ import cv2
 import numpy as np
 import pandas as pd
 from prefect import task
+from pydantic import ValidationError
 
 from ivmp_core.calibration.binocular import (
     INTRINSIC_NAMES,
+    PIXEL_CONVENTION,
     RigCalibration,
     calibrate_rig_from_views,
 )
@@ -36,6 +39,7 @@ from ivmp_core.calibration.board import BoardNotFound, BoardView
 from ivmp_core.calibration.rig_quality import COVARIANCE_PARAMETERS
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
+from ivmp_core.params import describe_validation_error
 from ivmp_core.simulation.calibration_views import (
     CalibrationView,
     campaign_exposure,
@@ -47,6 +51,7 @@ from tasks.calibrate_params import CalibrateParams, CalibrateStageParams, Simula
 from tasks.cpu_work import plate_view_boards
 from tasks.fan_out import map_items
 from tasks.progress import Progress
+from tasks.rig_file import DISTORTION_MODEL, check_conventions, covariance_status
 from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import OutsideInput, StageRef, StageWriter, Store, sha256_file
@@ -86,7 +91,9 @@ def _outside(params: CalibrateStageParams, runtime: Mapping[str, Any]) -> list[O
     return [OutsideInput("rig_file", params.rig_file, params.rig_file_sha256)]
 
 
-SPEC = StageSpec("calibrate", 2, outside=_outside)
+# v3: refuses a rig file's foreign pixel convention / distortion model or invalid covariance;
+# rig.json records calibration_uncertainty (present | absent).
+SPEC = StageSpec("calibrate", 3, outside=_outside)
 
 
 # -- the calibration JSON ------------------------------------------------------------------------
@@ -106,6 +113,8 @@ def _camera(obj: Any, name: str, where: str) -> CameraIntrinsics:
             cy_px=float(obj["cy"]),
             dist=tuple(float(d) for d in obj["dist"]),  # type: ignore[arg-type]
         )
+    except ValidationError as exc:  # a value out of range: name the field, in one line
+        raise InputError(f"{where}: camera '{name}': {describe_validation_error(exc)}") from None
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(
             f"{where}: camera '{name}' lacks a valid {exc} (fx, fy, cx, cy, dist with 5 terms, "
@@ -135,6 +144,8 @@ def rig_from_calibration(obj: Any, where: str) -> Rig:
             R=tuple(tuple(float(v) for v in row) for row in rot),  # type: ignore[arg-type]
             t_mm=tuple(float(v) for v in t),  # type: ignore[arg-type]
         )
+    except ValidationError as exc:
+        raise InputError(f"{where}: {describe_validation_error(exc)}") from None
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, InputError):
             raise
@@ -284,6 +295,7 @@ def _simulate(writer: StageWriter, params: CalibrateStageParams) -> None:
     for cam, (w, h) in zip(CAMERAS, sizes, strict=True):
         out[cam]["width_px"], out[cam]["height_px"] = int(w), int(h)
     out["source"] = "simulated plate campaign"
+    out["calibration_uncertainty"] = "absent" if out.get("covariance") is None else "present"
     writer.write_json(RIG_FILE, out)
     writer.write_table(CALIBRATION_QUALITY, pd.DataFrame(_quality_rows(out)))
     writer.write_table(CALIBRATION_VIEWS, _view_rows(cal, views, found))
@@ -306,7 +318,12 @@ def _from_file(writer: StageWriter, params: CalibrateStageParams) -> None:
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise InputError(f"{where}: not JSON, so not an `ivmp calibrate --json` result") from None
     rig = rig_from_calibration(obj, where)
+    assumed = check_conventions(obj, where)
     out = dict(obj)
+    out["calibration_uncertainty"] = covariance_status(obj, where)
+    out["pixel_convention"], out["distortion_model"] = PIXEL_CONVENTION, DISTORTION_MODEL
+    if assumed:
+        out["conventions_assumed"] = assumed  # the file does not say: IVMP's are assumed
     for cam in CAMERAS:
         intr = rig.intrinsics(cam)
         out[cam] = {**obj[cam], "width_px": intr.width_px, "height_px": intr.height_px}

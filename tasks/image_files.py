@@ -6,12 +6,14 @@ are (`cv2.IMREAD_UNCHANGED`); the core decides whether a colour array is accepta
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
 import cv2
 import numpy as np
 
+from devices.image_bytes import decode_image, truncated_png
 from ivmp_core.errors import InputError
 from tasks.stage_params import ReplayFile, ReplaySource
 from tasks.store import sha256_file
@@ -26,8 +28,10 @@ def read_image(path: Path | str) -> np.ndarray:
         raise InputError(f"{path}: image file not found")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: image file is empty")
-    data = np.fromfile(path, dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    data = path.read_bytes()
+    if truncated_png(data):
+        raise InputError(f"{path}: truncated PNG (the file ends before its IEND chunk)")
+    image = decode_image(data)
     if image is None:
         raise InputError(f"{path}: not a readable image (truncated or unsupported format)")
     if image.ndim == 3:
@@ -76,4 +80,20 @@ def replay_source(folder: Path | str, main_glob: str, assistant_glob: str) -> Re
         for cam, paths in by_camera
         for k, p in enumerate(paths)
     ]
+    refuse_duplicate_images(
+        [(f.sha256, f"station {f.station_id} {f.camera} {f.path}") for f in files]
+    )
     return ReplaySource(files=tuple(files))
+
+
+def refuse_duplicate_images(images: Iterable[tuple[str, str]]) -> None:
+    """Raise InputError when two (sha256, description) entries have the same content: one image
+    at two stations (or both cameras) would be counted as two independent views."""
+    seen: dict[str, str] = {}
+    for sha, what in images:
+        if sha in seen:
+            raise InputError(
+                f"the same image (sha256 {sha[:12]}) is {seen[sha]} and {what}: a duplicated "
+                "image would count as an independent view; replace or remove one"
+            )
+        seen[sha] = what
