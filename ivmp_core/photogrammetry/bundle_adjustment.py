@@ -46,13 +46,9 @@ from ivmp_core.photogrammetry.colmap_model import (
     to_network,
 )
 from ivmp_core.photogrammetry.colmap_rig import CAMERA_IDS, rig_from_colmap
-from ivmp_core.photogrammetry.covariance import (
-    add_bar_scale_uncertainty,
-    axis_sigmas,
-    network_covariance,
-)
 from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
 from ivmp_core.photogrammetry.eccentricity import Eccentricity, network_eccentricity
+from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
 from ivmp_core.photogrammetry.network import (
     Network,
     residuals_px,
@@ -66,6 +62,10 @@ from ivmp_core.photogrammetry.scale_bars import (
     bar_target_ids,
     check_bar_specs,
     evaluate_bars,
+)
+from ivmp_core.photogrammetry.sparse_covariance import (
+    add_bar_scale_uncertainty_factored,
+    sparse_network_covariance,
 )
 
 # Median of a 2-D standard normal vector's length (Rayleigh): sqrt(2 ln 2).
@@ -117,7 +117,9 @@ class AdjustResult:
     """Adjusted network; tables as agreed (COMMON.md / contract 3), all in the antenna datum.
 
     ``points3d``: target_id str, x_mm, y_mm, z_mm, sx_mm, sy_mm, sz_mm float64, n_obs int64,
-    coded bool (panel targets only). ``covariance_mm2``: (3N, 3N) in points3d row order.
+    coded bool (panel targets only). ``covariance``: the points' covariance in points3d row
+    order as factors (`factored_covariance`; None without `compute_covariance`);
+    ``covariance_mm2`` builds the dense (3N, 3N) from it, only when asked.
     ``scale_bars``: bar_id, target_id_a, target_id_b, length_mm, certified_length_mm,
     residual_mm, limit_mm, passed, detail. ``residuals``: obs_index, image_id, target_id, du_px,
     dv_px, residual_px, sigma_px, used. ``rejected``: obs_index, image_id, target_id, u_px,
@@ -126,7 +128,7 @@ class AdjustResult:
     """
 
     points3d: pd.DataFrame
-    covariance_mm2: np.ndarray
+    covariance: FactoredCovariance | None
     scale_bars: pd.DataFrame
     residuals: pd.DataFrame
     rejected: pd.DataFrame
@@ -135,6 +137,13 @@ class AdjustResult:
     summary: dict[str, Any]
     rig: Rig
     model: pycolmap.Reconstruction
+
+    @property
+    def covariance_mm2(self) -> np.ndarray:
+        """Dense (3N, 3N) covariance, mm^2 (NaN without one): O(N^2), small networks only."""
+        if self.covariance is None:
+            return np.full((3 * len(self.points3d),) * 2, np.nan)
+        return self.covariance.dense()
 
 
 def _free_intrinsics(p: AdjustParams) -> tuple[str, ...]:
@@ -372,13 +381,12 @@ def adjust(
     net.R = net.R @ ra.T
     apply_network(model, net, targets, stations)
 
-    cov_panel = np.full((3 * len(panel),) * 2, np.nan)
+    cov_panel: FactoredCovariance | None = None
     sigma0, calibration_share = float("nan"), float("nan")
     if params.compute_covariance:
         cal_cov = rig_covariance if params.propagate_calibration else None
-        cov = network_covariance(net, used, panel, params.refine_sensor_from_rig, cal_cov)
+        cov = sparse_network_covariance(net, used, panel, params.refine_sensor_from_rig, cal_cov)
         sigma0, calibration_share = cov.sigma0, cov.calibration_share
-        rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
         bar_rows = [
             (
                 point_of[b.target_id_a],
@@ -390,11 +398,11 @@ def adjust(
             if b.target_id_a in point_of and b.target_id_b in point_of
         ]
         if params.refine_sensor_from_rig and bar_rows:
-            cov_panel = add_bar_scale_uncertainty(cov.points_mm2, net.X, panel, bar_rows)
+            cov_panel = add_bar_scale_uncertainty_factored(cov.points, net.X, panel, bar_rows)
         else:
-            cov_panel = cov.points_mm2[np.ix_(rows, rows)]
+            cov_panel = cov.points.selected(panel)
     final_rig = _model_rig(model, rig, params)
-    sig = axis_sigmas(cov_panel)
+    sig = np.full((len(panel), 3), np.nan) if cov_panel is None else cov_panel.sigmas()
     coded_of = (
         dict(zip(points["target_id"].astype(str), points["coded"].astype(bool), strict=True))
         if "coded" in points
@@ -407,7 +415,6 @@ def adjust(
     ]
     pos_in_panel = {targets[i]: k for k, i in enumerate(panel)}
     perm = np.array([pos_in_panel[t] for t in order], dtype=int)
-    rows3 = (3 * perm[:, None] + np.arange(3)).reshape(-1)
     xyz = net.X[[point_of[t] for t in order]]
     points3d = pd.DataFrame(
         {
@@ -468,7 +475,7 @@ def adjust(
     qa = qa_table(params, summary, net, residuals, bars_df, points3d, poses, points, rig, final_rig)
     return AdjustResult(
         points3d=points3d,
-        covariance_mm2=cov_panel[np.ix_(rows3, rows3)],
+        covariance=None if cov_panel is None else cov_panel.selected(perm),
         scale_bars=bars_df,
         residuals=residuals,
         rejected=rejected,

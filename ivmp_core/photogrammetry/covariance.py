@@ -97,10 +97,14 @@ def _column_labels(net: Network) -> list[tuple[object, ...]]:
     return labels
 
 
-def _consider_covariance(
-    net: Network, used: np.ndarray, inverse_xx: np.ndarray, calibration_cov: np.ndarray
-) -> np.ndarray:
-    """``S C S^T`` on the points (3P, 3P) for the calibration parameters not being estimated."""
+def consider_normals(
+    net: Network, used: np.ndarray, calibration_cov: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(N_xc, C)`` of the calibration parameters not being estimated, or None when none are.
+
+    ``N_xc`` (n_params, r): the normal-matrix columns of the r consider parameters against the
+    network's unknowns (`network.jacobian` column order); ``C`` (r, r) their covariance.
+    """
     cal = network_calibration_covariance(calibration_cov, net.assistant_from_main)
     var = np.diag(cal)
     # Intrinsics the calibration determined (a held k3 has zero variance), or free here.
@@ -128,11 +132,20 @@ def _consider_covariance(
         consider += list(range(18, 24))
         c_cols += [where[("sensor", k)] for k in range(6)]
     if not consider:
-        return np.zeros((3 * len(net.X),) * 2)
+        return None
     n_xc = (jac[:, x_cols].T @ jac[:, c_cols]).toarray()
-    pts = slice(net.point_col0, len(x_cols))
-    sens = -inverse_xx[pts] @ n_xc  # (3P, n_consider)
-    c_mat = cal[np.ix_(consider, consider)]
+    return n_xc, cal[np.ix_(consider, consider)]
+
+
+def _consider_covariance(
+    net: Network, used: np.ndarray, inverse_xx: np.ndarray, calibration_cov: np.ndarray
+) -> np.ndarray:
+    """``S C S^T`` on the points (3P, 3P) for the calibration parameters not being estimated."""
+    parts = consider_normals(net, used, calibration_cov)
+    if parts is None:
+        return np.zeros((3 * len(net.X),) * 2)
+    n_xc, c_mat = parts
+    sens = -inverse_xx[net.point_col0 :] @ n_xc  # (3P, n_consider)
     return sens @ c_mat @ sens.T
 
 
