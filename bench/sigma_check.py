@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.accuracy import rendered_errors  # noqa: E402
-from tasks.covariance_table import covariance_from_table  # noqa: E402
+from tasks.covariance_table import read_points_covariance  # noqa: E402
 from tasks.store import Store  # noqa: E402
 
 AXES = "xyz"
@@ -221,10 +221,12 @@ def main() -> int:
     for rid, run in runs.items():
         adj = Path(store.ref_from_run(run, "adjust").dir)
         p3 = pd.read_parquet(adj / "points3d.parquet")
-        cov = covariance_from_table(
-            pd.read_parquet(adj / "points3d_covariance.parquet"),
+        cov = read_points_covariance(
+            adj,
+            lambda schema, adj=adj: pd.read_parquet(adj / f"{schema.name}.parquet"),
             p3["target_id"].astype(str).tolist(),
         )
+        cov = cov if isinstance(cov, np.ndarray) else cov.dense()
         proj = _quadratic_projector(poss[rid])
         cells = []
         for k, ax in enumerate(AXES):

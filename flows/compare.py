@@ -26,8 +26,8 @@ from ivmp_core.errors import InputError
 from ivmp_core.flatness.comparison import fit_rigid, match_targets, repeatability
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
-from tasks.covariance_table import covariance_from_table
-from tasks.schemas import POINTS3D, POINTS3D_COVARIANCE
+from tasks.covariance_table import read_points_covariance
+from tasks.schemas import POINTS3D
 from tasks.store import StageRef, Store, validate_run_id
 
 POINT_STAGES = ("adjust", "points")
@@ -147,10 +147,11 @@ def _run_uncertainty(
     store: Store, run: RunPoints, rows: np.ndarray, params: UncertaintyParams
 ) -> float | None:
     pts = run.points.iloc[rows]
-    cov_path = Path(run.ref.dir) / f"{POINTS3D_COVARIANCE.name}.parquet"
     xyz = pts[_XYZ].to_numpy()
-    if cov_path.is_file():
-        cov = covariance_from_table(store.read_table(run.ref, POINTS3D_COVARIANCE), _ids(pts))
+    cov = read_points_covariance(
+        run.ref.dir, lambda schema: store.read_table(run.ref, schema), _ids(pts)
+    )
+    if cov is not None:
         return flatness_uncertainty(xyz, params, covariance_mm2=cov).get().u_mm
     sig = pts[_SIG].to_numpy(dtype=float)
     if not np.isfinite(sig).all():

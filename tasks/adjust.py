@@ -7,8 +7,9 @@ stage parameters, from the scene's bar definitions in a simulation or the `[adju
 config list; never a truth table. Calls `ivmp_core.photogrammetry.bundle_adjustment.adjust`.
 
 Writes (read by flatness, report and the uncertainty tools): `points3d.parquet` (contract 3:
-panel targets, antenna datum, sx/sy/sz), `points3d_covariance.parquet` (long upper triangle of
-the full covariance, `tasks.covariance_table`), `scale_bars.parquet`, `residuals.parquet`,
+panel targets, antenna datum, sx/sy/sz), `points3d_covariance_factor.parquet` and
+`points3d_covariance_blocks.parquet` (the covariance factored, O(N), and its per-point blocks:
+`tasks.covariance_table`), `scale_bars.parquet`, `residuals.parquet`,
 `rejected_observations.parquet`, `adjusted_poses.parquet`, `qa.parquet`, `adjust_summary.json`
 (sigma0, iterations, counts, datum, the rig used) and the adjusted model in `colmap/`.
 """
@@ -26,12 +27,13 @@ from ivmp_core.params import Params
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from tasks.calibrate import read_rig, read_rig_covariance
-from tasks.covariance_table import covariance_to_table
+from tasks.covariance_table import blocks_to_table, factored_to_table
 from tasks.reconstruct import stage_inputs
 from tasks.schemas import (
     ADJUSTED_POSES,
     POINTS3D,
-    POINTS3D_COVARIANCE,
+    POINTS3D_COVARIANCE_BLOCKS,
+    POINTS3D_COVARIANCE_FACTOR,
     QA,
     RECON_POINTS,
     RECON_POSES,
@@ -43,7 +45,7 @@ from tasks.schemas import (
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("adjust", 3)
+SPEC = StageSpec("adjust", 4)  # 4: the covariance stored factored
 
 
 class AdjustStageParams(Params):
@@ -87,9 +89,10 @@ def _compute(
     )
     points = result.points3d.assign(panel=None)
     writer.write_table(POINTS3D, points[POINTS3D.column_names])
-    writer.write_table(
-        POINTS3D_COVARIANCE, covariance_to_table(list(points["target_id"]), result.covariance_mm2)
-    )
+    if result.covariance is not None:
+        ids = list(points["target_id"])
+        writer.write_table(POINTS3D_COVARIANCE_FACTOR, factored_to_table(ids, result.covariance))
+        writer.write_table(POINTS3D_COVARIANCE_BLOCKS, blocks_to_table(ids, result.covariance))
     writer.write_table(SCALE_BARS, result.scale_bars)
     writer.write_table(RESIDUALS, result.residuals)
     writer.write_table(REJECTED_OBSERVATIONS, result.rejected)

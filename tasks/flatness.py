@@ -1,7 +1,7 @@
 """Stage `flatness`: minimum-zone, least-squares and DE-PSO flatness of the measured points.
 
 Reads: `points3d.parquet` of the upstream `points` (import) or `adjust` stage, and the adjust
-stage's `points3d_covariance.parquet` when it has one.
+stage's covariance when it has one (`covariance_table.read_points_covariance`).
 Writes: `deviations.parquet` (per point), `flatness_summary.parquet` (per scope and method),
 `convergence.parquet` (DE-PSO history), `flatness_uncertainty.parquet` (Monte Carlo, per scope
 and method: from the full covariance when the input has it, else from the sx/sy/sz columns when
@@ -11,13 +11,12 @@ every point has them, else no rows), `summary.json` (the CLI's JSON object, with
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 from prefect import task
 
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult, evaluate_flatness
+from tasks.covariance_table import read_points_covariance
 from tasks.flatness_uncertainty import (
     points_uncertainty,
     summary_with_uncertainty,
@@ -30,7 +29,6 @@ from tasks.schemas import (
     FLATNESS_SUMMARY,
     FLATNESS_UNCERTAINTY,
     POINTS3D,
-    POINTS3D_COVARIANCE,
 )
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
@@ -126,8 +124,11 @@ def _compute(
     points = store.read_table(source, POINTS3D)
     result = evaluate_points_table(points, params)
     tables = flatness_tables(points, result)
-    has_cov = (Path(source.dir) / f"{POINTS3D_COVARIANCE.name}.parquet").is_file()
-    cov = store.read_table(source, POINTS3D_COVARIANCE) if has_cov else None
+    cov = read_points_covariance(
+        source.dir,
+        lambda schema: store.read_table(source, schema),
+        points["target_id"].astype(str).tolist(),
+    )
     bar = Progress("flatness uncertainty", params.uncertainty.draws, unit="draw")
     unc = points_uncertainty(points, params, cov, progress=lambda done, _total: bar.update(done))
     bar.close()

@@ -17,6 +17,7 @@ import pandas as pd
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult
 from ivmp_core.flatness.uncertainty import FlatnessUncertainty, flatness_uncertainty
+from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
 from tasks import compute_pool
 from tasks.covariance_table import covariance_from_table
 from tasks.schemas import FLATNESS_UNCERTAINTY
@@ -42,10 +43,13 @@ def point_sigmas(points: pd.DataFrame) -> np.ndarray | None:
 def points_uncertainty(
     points: pd.DataFrame,
     params: FlatnessParams,
-    covariance: pd.DataFrame | None = None,
+    covariance: pd.DataFrame | FactoredCovariance | np.ndarray | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> FlatnessUncertainty | None:
-    """Monte Carlo uncertainty from the covariance table, else the sigma columns, else None.
+    """Monte Carlo uncertainty from the covariance, else the sigma columns, else None.
+
+    ``covariance``: the dense long table (`covariance_table.covariance_to_table`), or what
+    `covariance_table.read_points_covariance` returns for the points' target IDs.
 
     `progress(done, total)` is called after each block of draws (the stage shows it)."""
     if not params.uncertainty.enabled:
@@ -59,7 +63,11 @@ def points_uncertainty(
         "map_blocks": compute_pool.map_in_order,
     }
     if covariance is not None:
-        cov = covariance_from_table(covariance, points["target_id"].astype(str).tolist())
+        cov = (
+            covariance_from_table(covariance, points["target_id"].astype(str).tolist())
+            if isinstance(covariance, pd.DataFrame)
+            else covariance
+        )
         return flatness_uncertainty(xyz, params.uncertainty, covariance_mm2=cov, **common)
     sigmas = point_sigmas(points)
     if sigmas is None:

@@ -136,6 +136,51 @@ POINTS3D_COVARIANCE = TableSchema(
     "full 3N x 3N covariance of the panel points, upper triangle incl. diagonal, long form",
 )
 
+# The adjustment's covariance in its factored form (`ivmp_core.photogrammetry.factored_covariance`):
+# O(N) rows, read back by `tasks.covariance_table.read_points_covariance`.
+POINTS3D_COVARIANCE_BLOCKS = TableSchema(
+    "points3d_covariance_blocks",
+    1,
+    (
+        _c("target_id", STR, "panel target (points3d order)"),
+        _c("cov_xx_mm2", F64, "marginal covariance xx"),
+        _c("cov_xy_mm2", F64, "marginal covariance xy"),
+        _c("cov_xz_mm2", F64, "marginal covariance xz"),
+        _c("cov_yy_mm2", F64, "marginal covariance yy"),
+        _c("cov_yz_mm2", F64, "marginal covariance yz"),
+        _c("cov_zz_mm2", F64, "marginal covariance zz"),
+    ),
+    "per-point 3 x 3 marginal covariance of the panel points",
+)
+
+POINTS3D_COVARIANCE_FACTOR = TableSchema(
+    "points3d_covariance_factor",
+    1,
+    (
+        _c(
+            "part",
+            STR,
+            "shape | output | point_factor | coupling | camera_factor | lowrank | "
+            "transform_a | transform_b | post",
+        ),
+        _c(
+            "row",
+            I64,
+            "3 x network point + axis (camera row for camera_factor; network point "
+            "for output; the row count for shape)",
+        ),
+        _c("col", I64, "column (output position for output; the column count for shape)"),
+        _c("value", F64, "entry: mm per unit draw on point rows (shape: 0)"),
+        _c(
+            "target_id",
+            STR,
+            "output target (output rows) or the part's name (shape rows)",
+            nullable=True,
+        ),
+    ),
+    "factored covariance of the panel points: nonzero entries of each factor, long form",
+)
+
 DEVIATIONS = TableSchema(
     "deviations",
     1,
@@ -627,6 +672,8 @@ TABLES: dict[str, TableSchema] = {
     for s in (
         POINTS3D,
         POINTS3D_COVARIANCE,
+        POINTS3D_COVARIANCE_BLOCKS,
+        POINTS3D_COVARIANCE_FACTOR,
         DEVIATIONS,
         FLATNESS_SUMMARY,
         FLATNESS_UNCERTAINTY,

@@ -45,7 +45,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -79,6 +79,19 @@ class UncertaintyParams(Params):
         le=1e-3,
         description="eigenvalues >= -psd_rel_tol * largest are round-off, not an error",
     )
+
+
+@runtime_checkable
+class PointSampler(Protocol):
+    """Joint draws of the n points' errors without a dense covariance (a large network's
+    factored covariance, `photogrammetry.factored_covariance`): ``draw(rng, m)`` -> (m, n, 3)
+    mm, from ``rng`` alone; ``rank`` and ``min_eigenvalue_mm2`` as reported."""
+
+    n_points: int
+    rank: int
+    min_eigenvalue_mm2: float
+
+    def draw(self, rng: np.random.Generator, n: int) -> np.ndarray: ...
 
 
 # Frozen, so one shared default instance is safe.
@@ -264,7 +277,7 @@ def flatness_uncertainty(
     points_mm: ArrayLike,
     params: UncertaintyParams = DEFAULT_UNCERTAINTY,
     *,
-    covariance_mm2: ArrayLike | None = None,
+    covariance_mm2: ArrayLike | PointSampler | None = None,
     sigmas_mm: ArrayLike | None = None,
     panel: ArrayLike | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -275,7 +288,8 @@ def flatness_uncertainty(
     Args:
         points_mm: (n, 3) float64 measured points, mm (validated as for evaluate_flatness).
         params: draws, seed, PSD tolerance.
-        covariance_mm2: (3n, 3n) covariance, mm^2, coordinates ordered x0, y0, z0, x1, ...
+        covariance_mm2: (3n, 3n) covariance, mm^2, coordinates ordered x0, y0, z0, x1, ...,
+            or a `PointSampler` of the n points (a large network's factored covariance).
         sigmas_mm: (n, 3) independent 1-sigma of x, y, z, mm (used when no covariance).
         panel: optional (n,) panel labels; each panel's figures are propagated too.
         progress: called as progress(done, total) after each block of draws.
@@ -293,7 +307,15 @@ def flatness_uncertainty(
         raise InputError("flatness uncertainty needs exactly one of a covariance or sigmas")
     factor: FloatArray | None = None
     scale: FloatArray | None = None
-    if covariance_mm2 is not None:
+    sampler: PointSampler | None = None
+    if isinstance(covariance_mm2, PointSampler):
+        if covariance_mm2.n_points != n:
+            raise InputError(
+                f"covariance is of {covariance_mm2.n_points} points, expected {n} points"
+            )
+        sampler = covariance_mm2
+        rank, lam_min, source = sampler.rank, sampler.min_eigenvalue_mm2, "covariance"
+    elif covariance_mm2 is not None:
         cov = np.asarray(covariance_mm2, dtype=np.float64)
         if cov.shape != (3 * n, 3 * n):
             raise InputError(
@@ -315,7 +337,9 @@ def flatness_uncertainty(
     blocks = []
     for start in starts:
         m = min(_BLOCK, params.draws - start)
-        if factor is not None:
+        if sampler is not None:
+            blocks.append(sampler.draw(rng, m).reshape(m, 3 * n))
+        elif factor is not None:
             blocks.append(rng.standard_normal((m, factor.shape[1])) @ factor.T)
         else:
             assert scale is not None

@@ -101,7 +101,8 @@ def test_demo_runs_every_stage_and_measures_the_panel(demo_run: dict) -> None:
     assert sorted(bars["bar_id"]) == [1, 2]
     assert (bars["residual_mm"].abs() < 0.05).all()
     assert (bars["passed"] == (bars["residual_mm"].abs() <= bars["limit_mm"])).all()
-    assert (adj / "points3d_covariance.parquet").is_file()
+    assert (adj / "points3d_covariance_factor.parquet").is_file()
+    assert (adj / "points3d_covariance_blocks.parquet").is_file()
     assert (_stage_dir(rec, "reconstruct") / "colmap_text" / "points3D.txt").is_file()
     # The rig came from the plate campaign, not from the simulator's cameras.
     rig = json.loads((_stage_dir(rec, "calibrate") / "rig.json").read_text())

@@ -12,13 +12,14 @@ from test_reconstruct_stage import Upstream, run_reconstruct, simulated_upstream
 
 from flows.inspection_config import InspectionConfig
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
+from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from tasks import adjust
-from tasks.covariance_table import covariance_from_table
+from tasks.covariance_table import read_points_covariance
 from tasks.schemas import (
     ADJUSTED_POSES,
     POINTS3D,
-    POINTS3D_COVARIANCE,
+    POINTS3D_COVARIANCE_BLOCKS,
     QA,
     REJECTED_OBSERVATIONS,
     RESIDUALS,
@@ -58,11 +59,17 @@ def test_adjust_stage_writes_the_agreed_files(adjusted: tuple[Upstream, dict]) -
     points = store.read_table(ref, POINTS3D)
     for schema in (SCALE_BARS, RESIDUALS, REJECTED_OBSERVATIONS, ADJUSTED_POSES, QA):
         store.read_table(ref, schema)
-    cov = covariance_from_table(
-        store.read_table(ref, POINTS3D_COVARIANCE), list(points["target_id"])
+    factored = read_points_covariance(
+        ref.dir, lambda schema: store.read_table(ref, schema), list(points["target_id"])
     )
+    assert isinstance(factored, FactoredCovariance)
+    cov = factored.dense()
     assert cov.shape == (3 * len(points), 3 * len(points))
     np.testing.assert_allclose(np.sqrt(np.diag(cov))[0::3], points["sx_mm"], rtol=1e-9)
+    blocks = store.read_table(ref, POINTS3D_COVARIANCE_BLOCKS)
+    assert list(blocks["target_id"]) == list(points["target_id"])
+    np.testing.assert_allclose(np.sqrt(blocks["cov_zz_mm2"]), points["sz_mm"], rtol=1e-9)
+    np.testing.assert_allclose(blocks["cov_xy_mm2"], np.diag(cov, 1)[0::3], rtol=1e-9, atol=1e-15)
     summary = json.loads((Path(ref.dir) / "adjust_summary.json").read_text())
     assert summary["n_points"] == len(points) and "rig_used" in summary
     assert (Path(ref.dir) / "colmap" / "points3D.bin").is_file()

@@ -4,10 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from ivmp_core.errors import InputError
-from tasks.covariance_table import covariance_from_table, covariance_to_table
-from tasks.schemas import POINTS3D_COVARIANCE
+from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
+from tasks.covariance_table import (
+    covariance_from_table,
+    covariance_to_table,
+    factored_from_table,
+    factored_to_table,
+)
+from tasks.schemas import POINTS3D_COVARIANCE, POINTS3D_COVARIANCE_FACTOR
 
 
 def _random_cov(n_targets: int, seed: int = 0) -> np.ndarray:
@@ -49,3 +56,53 @@ def test_missing_duplicate_and_bad_shape_are_input_errors() -> None:
         covariance_from_table(table, ["a", "b", "zz"])
     with pytest.raises(InputError, match="expected"):
         covariance_to_table(ids, np.eye(5))
+
+
+def _factored(seed: int = 0) -> FactoredCovariance:
+    """A small factored covariance with every part populated (5 network points, 3 outputs)."""
+    rng = np.random.default_rng(seed)
+    p, m = 5, 4
+    fac = np.tril(rng.normal(size=(p, 3, 3))) * 1e-3
+    coupling = sp.random(3 * p, m, density=0.5, random_state=seed, format="csr") * 1e-3
+    cam = np.tril(rng.normal(size=(m, m))) + 3 * np.eye(m)
+    fc = FactoredCovariance(
+        fac,
+        coupling,
+        cam,
+        rng.normal(size=(3 * p, 2)) * 1e-3,
+        np.zeros((3 * p, 0)),
+        np.zeros((3 * p, 0)),
+        np.zeros((3 * p, 0)),
+        np.arange(p),
+    )
+    fc = fc.transformed(rng.normal(size=(3 * p, 2)) * 0.1, rng.normal(size=(3 * p, 2)) * 0.1)
+    return fc.with_post(rng.normal(size=(3 * p, 1)) * 1e-3).selected([3, 0, 4])
+
+
+def test_factored_round_trip_subset_and_reorder() -> None:
+    fc = _factored()
+    ids = ["7", "u1", "12"]
+    table = factored_to_table(ids, fc)
+    POINTS3D_COVARIANCE_FACTOR.check(POINTS3D_COVARIANCE_FACTOR.to_arrow(table))
+    back = factored_from_table(table, ids)
+    np.testing.assert_allclose(back.dense(), fc.dense(), rtol=1e-12, atol=0)
+    sub = factored_from_table(table, ["12", "7"]).dense()
+    full = fc.dense()
+    rows = np.r_[6:9, 0:3]
+    np.testing.assert_allclose(sub, full[np.ix_(rows, rows)], rtol=1e-12, atol=0)
+    # The marginal blocks are the dense matrix's diagonal blocks.
+    blocks = fc.blocks()
+    for k in range(3):
+        np.testing.assert_allclose(blocks[k], full[3 * k : 3 * k + 3, 3 * k : 3 * k + 3])
+
+
+def test_factored_table_refuses_missing_targets_and_bad_entries() -> None:
+    table = factored_to_table(["7", "u1", "12"], _factored())
+    with pytest.raises(InputError, match="no covariance for 1 requested"):
+        factored_from_table(table, ["7", "99"])
+    bad = table.copy()
+    bad.loc[bad["part"] == "coupling", "value"] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        factored_from_table(bad, ["7"])
+    with pytest.raises(InputError, match="no shape"):
+        factored_from_table(table[table["part"] != "shape"], ["7"])
