@@ -138,30 +138,12 @@ def calibration(rig: Rig, seed: int | None) -> tuple[Rig, np.ndarray | None]:
     it (OpenCV mono + stereo, k3 estimated)."""
     if seed is None:
         return rig, None
-    from ivmp_core.calibration.binocular import calibrate_rig_from_views
-    from ivmp_core.calibration.board import BoardView
-    from ivmp_core.geometry.camera_model import project
-    from ivmp_core.geometry.kinematics import invert
-    from ivmp_core.simulation.calibration_views import (
-        PlateParams,
-        ViewParams,
-        plate_scene,
-        plate_views,
-    )
+    from ivmp_core.simulation.calibration_views import PlateParams, ViewParams
+    from ivmp_core.simulation.plate_observations import calibrate_projected_plates
 
-    plate = PlateParams()
-    dots = plate_scene(plate)
-    ij = np.column_stack([(dots.target_id - 1) % plate.cols, (dots.target_id - 1) // plate.cols])
-    rng = np.random.default_rng(5000 + seed)
-    found: dict[str, list[BoardView]] = {"main": [], "assistant": []}
-    for view in plate_views(rig, plate, ViewParams(seed=seed)):
-        for cam in ("main", "assistant"):
-            cam_from_world = rig.cam_from_rig(cam) @ invert(view.world_from_rig)
-            uv, _ = project(dots.centre_mm, cam_from_world, rig.intrinsics(cam))
-            uv = uv + rng.normal(0, CAL_NOISE_PX, uv.shape)
-            found[cam].append(BoardView(board_ij=ij.astype(np.int64), image_px=uv, method="sim"))
-    size = (rig.main.width_px, rig.main.height_px)
-    cal = calibrate_rig_from_views(found["main"], found["assistant"], plate.board(), size, size)
+    cal, _ = calibrate_projected_plates(
+        rig, PlateParams(), ViewParams(seed=seed), seed, CAL_NOISE_PX
+    )
     cams = {}
     for cam, c in (("main", cal.main), ("assistant", cal.assistant)):
         k = c.camera_matrix

@@ -97,6 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quick", action="store_true", help="reduced camera resolution (well under a minute)"
     )
+    p.add_argument(
+        "--simulate",
+        choices=("images", "observations"),
+        default="images",
+        help="images: render and extract (default); observations: projected target centres "
+        "with extraction's noise model, no rendering or extraction (large networks)",
+    )
     p.add_argument("--json", action="store_true")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--refresh", action="store_true", help="recompute every stage (no cache)")

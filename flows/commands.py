@@ -350,7 +350,10 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
 
     store = Store()
     run_id = store.new_run_id()
-    redo = tuple(stage_names("inspection")) if args.refresh else ()
+    pipeline = (
+        "observations" if getattr(args, "simulate", "images") == "observations" else "inspection"
+    )
+    redo = tuple(stage_names(pipeline)) if args.refresh else ()
     flow = _flow_with_runner(args)
     from tasks import compute_pool
 
@@ -359,9 +362,9 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     record = flow(
         str(store.root),
         run_id,
-        "inspection",
+        pipeline,
         config,
-        {"quiet": bool(args.json)},
+        {"quiet": bool(args.json), "simulation": getattr(args, "simulate", "images")},
         refresh=redo,
         quiet=args.json,
     )
@@ -374,6 +377,13 @@ def demo_command(args: argparse.Namespace) -> int:
 
         return demo_campaign(args)
     summary = stage_summary(run_demo(args), "flatness")
+    if getattr(args, "simulate", "images") == "observations":
+        from tasks.observe import LABEL
+
+        summary["simulation"] = "observations"
+        summary["simulation_label"] = LABEL
+        if not args.json:
+            print(f"simulation           {LABEL}")
     (_print_json if args.json else _print_flatness)(summary)
     return 0
 

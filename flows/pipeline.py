@@ -64,6 +64,10 @@ def pipeline_steps(pipeline: str) -> tuple[Step, ...]:
         from flows.inspection_pipeline import INSPECTION_PIPELINE, REPLAY_PIPELINE
 
         PIPELINES.update(inspection=INSPECTION_PIPELINE, replay=REPLAY_PIPELINE)
+    if base == "observations" and base not in PIPELINES:
+        from flows.observation_pipeline import OBSERVATION_PIPELINE
+
+        PIPELINES["observations"] = OBSERVATION_PIPELINE
     if base not in PIPELINES or variant not in ("", "sweep"):
         raise StoreError(f"unknown pipeline {pipeline!r}")
     steps = PIPELINES[base]

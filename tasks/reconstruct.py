@@ -31,8 +31,9 @@ IMAGE_COLUMNS = ["image_id", "station_id", "camera", "width_px", "height_px"]
 
 
 def stage_inputs(store: Store, inputs: dict[str, StageRef]) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(observations, images) of the run: the extract table as stored, the image index."""
-    observations = store.read_table(inputs["extract"], OBSERVATIONS)
+    """(observations, images) of the run: the extract table as stored (an observation-level
+    acquisition writes it itself, `tasks.observe`), the image index."""
+    observations = store.read_table(inputs.get("extract", inputs["acquire"]), OBSERVATIONS)
     images = store.read_table(inputs["acquire"], IMAGES)[IMAGE_COLUMNS]
     return observations, images
 

@@ -306,6 +306,9 @@ def _simulation(c: ReportContent, figures: dict[str, bytes]) -> str:
     ]
     if t.get("problem"):
         rows.insert(0, ("no comparison possible", t["problem"]))
+    if t.get("simulation"):  # `ivmp demo --simulate observations`
+        sim = t["simulation"]
+        rows.insert(0, ("simulation", f"{sim['label']}: {sim['description']}"))
     return (
         '<h2 id="simulation">Simulation check (simulated run: errors against truth)</h2>'
         '<div class="sim"><p>This run was simulated. The figures below compare the result with'
