@@ -1,0 +1,250 @@
+"""Scale: wall time and peak memory of reconstruct + adjust + uncertainty + flatness per network size.
+
+Observation level (bench/accuracy.py's chain: planned stations with platform positioning errors,
+0.014 px centre noise, the true rig; no rendering, no extraction) on the 20 m x 4 m reflector
+(configs/scenes/reflector_20m*.toml: 191, 1,000 and 5,000 targets), with the stations the planner
+gives. Each size runs in its own process (peak RSS = that process's ru_maxrss), one process per
+path:
+
+* ours: the adjustment's covariance factored (`sparse_covariance`: reduced camera system,
+  per-point blocks, never a dense 3N x 3N), the flatness Monte Carlo drawing from the factors;
+* dense (the baseline, the previous path): `covariance.network_covariance`, the bordered
+  (3P + m)^2 inverse, `add_bar_scale_uncertainty` and the Monte Carlo from an eigen-factor of
+  the dense 3N x 3N; run only where its predicted memory fits (`--dense-limit-gb`).
+
+Columns: seconds per step (the adjustment's own solve and the covariance apart), peak RSS, the
+stored covariance (numbers), the RMS over targets of error / sigma per axis against the truth
+(scoring only; 1 = honest), and the growth exponent of the total time and memory between sizes
+(log ratio over log size ratio). The 5,000-target targets: at most 120 s and 4 GB on 2 cores.
+
+Usage: .venv/bin/python bench/scale.py [--sizes 191,1000,5000] [--draws 1000] [--dense-limit-gb 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SCENES = {
+    191: ROOT / "configs/scenes/reflector_20m_191.toml",
+    1000: ROOT / "configs/scenes/reflector_20m_1000.toml",
+    5000: ROOT / "configs/scenes/reflector_20m.toml",
+}
+
+
+def _dense_bytes(n_unknowns: int) -> float:
+    """The dense path's peak: the bordered matrix, its inverse and the check product."""
+    return 3.0 * 8.0 * n_unknowns**2
+
+
+def one(size: int, path: str, draws: int) -> dict[str, Any]:
+    """One size, one path, in this process: the figures of one row."""
+    import pandas as pd
+
+    from bench.accuracy import noisy, simulate
+    from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
+    from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
+    from ivmp_core.photogrammetry import bundle_adjustment as ba
+    from ivmp_core.photogrammetry import covariance as dense_cov
+    from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
+    from ivmp_core.simulation.scene import SceneParams
+
+    scene = SceneParams.model_validate(tomllib.loads(SCENES[size].read_text()))
+    t0 = time.perf_counter()
+    truth = simulate(scene, 0, True)
+    obs = noisy(truth, 10_000)
+    t_sim = time.perf_counter() - t0
+    seconds: dict[str, float] = {"covariance": 0.0}
+
+    def timed(fn: Any) -> Any:
+        def wrapper(*a: Any, **k: Any) -> Any:
+            s = time.perf_counter()
+            out = fn(*a, **k)
+            seconds["covariance"] += time.perf_counter() - s
+            return out
+
+        return wrapper
+
+    if path == "dense":  # the previous path, patched in where the adjustment calls ours
+
+        def dense_network(net: Any, used: Any, panel: Any, scale_free: bool, cal: Any) -> Any:
+            c = dense_cov.network_covariance(net, used, panel, scale_free, cal)
+            return _DenseResult(c, net)
+
+        def dense_bars(cov: Any, x: Any, panel: Any, bars: Any) -> Any:
+            return _DenseOut(dense_cov.add_bar_scale_uncertainty(cov.dense_all, x, panel, bars))
+
+        ba.sparse_network_covariance = timed(dense_network)  # type: ignore[assignment]
+        ba.add_bar_scale_uncertainty_factored = timed(dense_bars)  # type: ignore[assignment]
+    else:
+        ba.sparse_network_covariance = timed(ba.sparse_network_covariance)  # type: ignore[assignment]
+        ba.add_bar_scale_uncertainty_factored = timed(ba.add_bar_scale_uncertainty_factored)  # type: ignore[assignment]
+
+    t0 = time.perf_counter()
+    rec = reconstruct(obs, truth.images, truth.rig, ReconstructParams())
+    seconds["reconstruct"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    params = ba.AdjustParams()
+    r = ba.adjust(
+        obs, truth.images, truth.rig, rec.poses, rec.tracks, rec.points, truth.bars, params
+    )
+    seconds["adjust"] = time.perf_counter() - t0 - seconds["covariance"]
+    xyz = r.points3d[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    t0 = time.perf_counter()
+    evaluate_flatness(xyz, FlatnessParams(method="exact"))
+    seconds["flatness"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cov = r.covariance if path == "ours" else r.covariance.matrix  # type: ignore[union-attr]
+    unc = flatness_uncertainty(xyz, UncertaintyParams(draws=draws, seed=0), covariance_mm2=cov)
+    seconds["monte_carlo"] = time.perf_counter() - t0
+    # Scoring only: result labels -> true targets by their tracks' truth (majority).
+    truth_of = pd.Series(truth.truth_id[rec.tracks["obs_index"].to_numpy()])
+    major = truth_of.groupby(rec.tracks["target_id"].astype(str).to_numpy()).agg(
+        lambda v: v.mode().iloc[0]
+    )
+    ids = major.loc[r.points3d["target_id"].astype(str)].to_numpy()
+    true = np.stack([truth.xyz[int(i)] for i in ids])
+    from bench.accuracy import _align
+
+    aligned, _ = _align(xyz, true, False)
+    err = aligned - true
+    sig = r.points3d[["sx_mm", "sy_mm", "sz_mm"]].to_numpy()
+    stored = r.covariance.n_stored if path == "ours" else 3 * len(xyz) * (3 * len(xyz) + 1) // 2  # type: ignore[union-attr]
+    return {
+        "size": size,
+        "path": path,
+        "n_points": len(xyz),
+        "n_images": int(len(truth.images)),
+        "n_observations": int(len(obs)),
+        "simulate_s": t_sim,
+        **{f"{k}_s": v for k, v in seconds.items()},
+        "total_s": sum(seconds.values()),
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "stored_numbers": int(stored),
+        "u_mm": unc.get().u_mm,
+        "err_over_sigma": np.sqrt(np.mean((err / sig) ** 2, axis=0)).tolist(),
+        "sigma0": r.summary["sigma0"],
+    }
+
+
+class _DenseResult:
+    """The dense path's network covariance in the shape the adjustment reads."""
+
+    def __init__(self, c: Any, net: Any) -> None:
+        self.sigma0, self.calibration_share = c.sigma0, c.calibration_share
+        self.dense_all = c.points_mm2
+        self.points = self
+
+    def selected(self, rows: Any) -> _DenseOut:
+        r3 = (3 * np.asarray(rows)[:, None] + np.arange(3)).reshape(-1)
+        return _DenseOut(self.dense_all[np.ix_(r3, r3)])
+
+
+class _DenseOut:
+    def __init__(self, matrix: np.ndarray) -> None:
+        self.matrix = matrix
+        self.n_stored = matrix.size
+
+    def selected(self, rows: Any) -> _DenseOut:
+        r3 = (3 * np.asarray(rows)[:, None] + np.arange(3)).reshape(-1)
+        return _DenseOut(self.matrix[np.ix_(r3, r3)])
+
+    def sigmas(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.matrix), 0, None)).reshape(-1, 3)
+
+
+def _child(size: int, path: str, draws: int) -> dict[str, Any] | None:
+    cmd = [sys.executable, __file__, "--one", str(size), "--path", path, "--draws", str(draws)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        print(f"{size} {path}: failed: {out.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+        return None
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="191,1000,5000")
+    ap.add_argument("--draws", type=int, default=1000)
+    ap.add_argument("--dense-limit-gb", type=float, default=3.0)
+    ap.add_argument("--one", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--path", default="ours", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.one:
+        print(json.dumps(one(args.one, args.path, args.draws)))
+        return
+    sizes = [int(s) for s in args.sizes.split(",")]
+    rows: dict[tuple[int, str], dict[str, Any]] = {}
+    for size in sizes:
+        print(f"size {size}: ours ...", file=sys.stderr, flush=True)
+        ours = _child(size, "ours", args.draws)
+        if ours is None:
+            continue
+        rows[(size, "ours")] = ours
+        # The dense path's unknowns: 3 per point (panel and bar ends) + the camera part.
+        n_unknowns = 3 * (ours["n_points"] + 4) + 6 * ours["n_images"] // 2 + 6
+        need = _dense_bytes(n_unknowns) / 1e9
+        if need > args.dense_limit_gb:
+            print(f"size {size}: dense path needs ~{need:.1f} GB: not run", file=sys.stderr)
+            continue
+        print(f"size {size}: dense ...", file=sys.stderr, flush=True)
+        if (dense := _child(size, "dense", args.draws)) is not None:
+            rows[(size, "dense")] = dense
+    cols = ("reconstruct_s", "adjust_s", "covariance_s", "flatness_s", "monte_carlo_s", "total_s")
+    print(f"\n# Scale (observation level, 20 m x 4 m reflector, {args.draws} Monte Carlo draws)\n")
+    print(
+        "| targets | images | obs | path | reconstruct s | adjust s | covariance s | flatness s "
+        "| MC s | total s | peak MB | stored numbers | u mm | err/sigma x, y, z |"
+    )
+    print("|" + "---|" * 14)
+    for (size, path), r in sorted(rows.items()):
+        cells = " | ".join(f"{r[c]:.2f}" for c in cols)
+        es = ", ".join(f"{v:.2f}" for v in r["err_over_sigma"])
+        print(
+            f"| {r['n_points']} | {r['n_images']} | {r['n_observations']} | {path} | {cells} "
+            f"| {r['peak_mb']:.0f} | {r['stored_numbers']:.3g} | {r['u_mm']:.4f} | {es} |"
+        )
+    print("\n## ours / dense (ratios; < 1: ours is smaller)\n")
+    print("| targets | total time | covariance time | MC time | peak memory | stored |")
+    print("|---|---|---|---|---|---|")
+    for size in sizes:
+        o, d = rows.get((size, "ours")), rows.get((size, "dense"))
+        if o is None or d is None:
+            print(f"| {size} | dense path not run (does not fit) | | | | |")
+            continue
+        print(
+            f"| {o['n_points']} | {o['total_s'] / d['total_s']:.2f} | "
+            f"{o['covariance_s'] / d['covariance_s']:.3f} | "
+            f"{o['monte_carlo_s'] / d['monte_carlo_s']:.2f} | {o['peak_mb'] / d['peak_mb']:.2f} | "
+            f"{o['stored_numbers'] / d['stored_numbers']:.4f} |"
+        )
+    ours = [rows[(s, "ours")] for s in sizes if (s, "ours") in rows]
+    print("\n## growth exponents of ours (log ratio / log size ratio)\n")
+    print("| from -> to | total time | covariance time | MC time | peak memory |")
+    print("|---|---|---|---|---|")
+    for a, b in zip(ours, ours[1:], strict=False):
+        k = np.log(b["n_points"] / a["n_points"])
+
+        def g(key: str, a: dict[str, Any] = a, b: dict[str, Any] = b, k: float = k) -> str:
+            return f"{np.log(b[key] / a[key]) / k:.2f}"
+
+        print(
+            f"| {a['n_points']} -> {b['n_points']} | {g('total_s')} | {g('covariance_s')} "
+            f"| {g('monte_carlo_s')} | {g('peak_mb')} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
