@@ -209,7 +209,7 @@ def main() -> None:
         "| MC s | total s | peak MB | stored numbers | u mm | err/sigma x, y, z |"
     )
     print("|" + "---|" * 14)
-    for (size, path), r in sorted(rows.items()):
+    for (_size, path), r in sorted(rows.items()):
         cells = " | ".join(f"{r[c]:.2f}" for c in cols)
         es = ", ".join(f"{v:.2f}" for v in r["err_over_sigma"])
         print(
