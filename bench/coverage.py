@@ -37,6 +37,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -127,7 +128,7 @@ class AdjustedMeasurement:
 
         self.truth = simulate(SECOND.model_copy(update={"deformation": defo}), seed, True)
 
-    def measure(self, rep: int) -> tuple[np.ndarray, np.ndarray, float]:
+    def measure(self, rep: int) -> tuple[np.ndarray, Any, float]:
         import pandas as pd
 
         from bench.accuracy import noisy
@@ -146,7 +147,8 @@ class AdjustedMeasurement:
         ids = major.loc[r.points3d["target_id"].astype(str)].to_numpy()
         true = np.stack([t.xyz[int(i)] for i in ids])
         measured = r.points3d[["x_mm", "y_mm", "z_mm"]].to_numpy()
-        return measured, r.covariance_mm2, float(minimum_zone(true).flatness_mm)
+        # The factored covariance, drawn from as the flatness stage does (no dense 3N x 3N).
+        return measured, r.covariance, float(minimum_zone(true).flatness_mm)
 
 
 # The previous rule, scored beside ours: u_bias = ALT_U_BIAS_FRACTION x bias (ours: 0.3 bias,

@@ -12,7 +12,8 @@ path:
   (3P + m)^2 inverse, `add_bar_scale_uncertainty` and the Monte Carlo from an eigen-factor of
   the dense 3N x 3N; run only where its predicted memory fits (`--dense-limit-gb`).
 
-Columns: seconds per step (the adjustment's own solve and the covariance apart), peak RSS, the
+Wall seconds depend on what else the machine runs; the CPU seconds (`time.process_time`, all
+threads of the process) much less. Columns: seconds per step (the adjustment's own solve and the covariance apart), peak RSS, the
 stored covariance (numbers), the RMS over targets of error / sigma per axis against the truth
 (scoring only; 1 = honest), and the growth exponent of the total time and memory between sizes
 (log ratio over log size ratio). The 5,000-target targets: at most 120 s and 4 GB on 2 cores.
@@ -67,15 +68,24 @@ def one(size: int, path: str, draws: int) -> dict[str, Any]:
     obs = noisy(truth, 10_000)
     t_sim = time.perf_counter() - t0
     seconds: dict[str, float] = {"covariance": 0.0}
+    cpu: dict[str, float] = {"covariance": 0.0}
 
     def timed(fn: Any) -> Any:
         def wrapper(*a: Any, **k: Any) -> Any:
-            s = time.perf_counter()
+            s, c = time.perf_counter(), time.process_time()
             out = fn(*a, **k)
             seconds["covariance"] += time.perf_counter() - s
+            cpu["covariance"] += time.process_time() - c
             return out
 
         return wrapper
+
+    def step(name: str, fn: Any, *a: Any, **k: Any) -> Any:
+        s, c = time.perf_counter(), time.process_time()
+        out = fn(*a, **k)
+        seconds[name] = time.perf_counter() - s
+        cpu[name] = time.process_time() - c
+        return out
 
     if path == "dense":  # the previous path, patched in where the adjustment calls ours
 
@@ -92,23 +102,17 @@ def one(size: int, path: str, draws: int) -> dict[str, Any]:
         ba.sparse_network_covariance = timed(ba.sparse_network_covariance)  # type: ignore[assignment]
         ba.add_bar_scale_uncertainty_factored = timed(ba.add_bar_scale_uncertainty_factored)  # type: ignore[assignment]
 
-    t0 = time.perf_counter()
-    rec = reconstruct(obs, truth.images, truth.rig, ReconstructParams())
-    seconds["reconstruct"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    rec = step("reconstruct", reconstruct, obs, truth.images, truth.rig, ReconstructParams())
     params = ba.AdjustParams()
-    r = ba.adjust(
-        obs, truth.images, truth.rig, rec.poses, rec.tracks, rec.points, truth.bars, params
-    )
-    seconds["adjust"] = time.perf_counter() - t0 - seconds["covariance"]
+    args = (obs, truth.images, truth.rig, rec.poses, rec.tracks, rec.points, truth.bars, params)
+    r = step("adjust", ba.adjust, *args)
+    seconds["adjust"] -= seconds["covariance"]
+    cpu["adjust"] -= cpu["covariance"]
     xyz = r.points3d[["x_mm", "y_mm", "z_mm"]].to_numpy()
-    t0 = time.perf_counter()
-    evaluate_flatness(xyz, FlatnessParams(method="exact"))
-    seconds["flatness"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    step("flatness", evaluate_flatness, xyz, FlatnessParams(method="exact"))
     cov = r.covariance if path == "ours" else r.covariance.matrix  # type: ignore[union-attr]
-    unc = flatness_uncertainty(xyz, UncertaintyParams(draws=draws, seed=0), covariance_mm2=cov)
-    seconds["monte_carlo"] = time.perf_counter() - t0
+    mc = UncertaintyParams(draws=draws, seed=0)
+    unc = step("monte_carlo", flatness_uncertainty, xyz, mc, covariance_mm2=cov)
     # Scoring only: result labels -> true targets by their tracks' truth (majority).
     truth_of = pd.Series(truth.truth_id[rec.tracks["obs_index"].to_numpy()])
     major = truth_of.groupby(rec.tracks["target_id"].astype(str).to_numpy()).agg(
@@ -130,7 +134,9 @@ def one(size: int, path: str, draws: int) -> dict[str, Any]:
         "n_observations": int(len(obs)),
         "simulate_s": t_sim,
         **{f"{k}_s": v for k, v in seconds.items()},
+        **{f"{k}_cpu_s": v for k, v in cpu.items()},
         "total_s": sum(seconds.values()),
+        "total_cpu_s": sum(cpu.values()),
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "stored_numbers": int(stored),
         "u_mm": unc.get().u_mm,
@@ -206,15 +212,15 @@ def main() -> None:
     print(f"\n# Scale (observation level, 20 m x 4 m reflector, {args.draws} Monte Carlo draws)\n")
     print(
         "| targets | images | obs | path | reconstruct s | adjust s | covariance s | flatness s "
-        "| MC s | total s | peak MB | stored numbers | u mm | err/sigma x, y, z |"
+        "| MC s | total s | total CPU s | peak MB | stored numbers | u mm | err/sigma x, y, z |"
     )
-    print("|" + "---|" * 14)
+    print("|" + "---|" * 15)
     for (_size, path), r in sorted(rows.items()):
         cells = " | ".join(f"{r[c]:.2f}" for c in cols)
         es = ", ".join(f"{v:.2f}" for v in r["err_over_sigma"])
         print(
             f"| {r['n_points']} | {r['n_images']} | {r['n_observations']} | {path} | {cells} "
-            f"| {r['peak_mb']:.0f} | {r['stored_numbers']:.3g} | {r['u_mm']:.4f} | {es} |"
+            f"| {r['total_cpu_s']:.1f} | {r['peak_mb']:.0f} | {r['stored_numbers']:.3g} | {r['u_mm']:.4f} | {es} |"
         )
     print("\n## ours / dense (ratios; < 1: ours is smaller)\n")
     print("| targets | total time | covariance time | MC time | peak memory | stored |")
@@ -232,8 +238,8 @@ def main() -> None:
         )
     ours = [rows[(s, "ours")] for s in sizes if (s, "ours") in rows]
     print("\n## growth exponents of ours (log ratio / log size ratio)\n")
-    print("| from -> to | total time | covariance time | MC time | peak memory |")
-    print("|---|---|---|---|---|")
+    print("| from -> to | total time | total CPU | covariance time | MC time | peak memory |")
+    print("|---|---|---|---|---|---|")
     for a, b in zip(ours, ours[1:], strict=False):
         k = np.log(b["n_points"] / a["n_points"])
 
@@ -241,7 +247,8 @@ def main() -> None:
             return f"{np.log(b[key] / a[key]) / k:.2f}"
 
         print(
-            f"| {a['n_points']} -> {b['n_points']} | {g('total_s')} | {g('covariance_s')} "
+            f"| {a['n_points']} -> {b['n_points']} | {g('total_s')} | {g('total_cpu_s')} "
+            f"| {g('covariance_s')} "
             f"| {g('monte_carlo_s')} | {g('peak_mb')} |"
         )
 

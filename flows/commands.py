@@ -339,6 +339,9 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     from flows.task_runners import check_runner
 
     check_runner(args.runner, args.address)  # bad input fails before a server is started
+    from flows.memory_limit import check_demo_memory
+
+    check_demo_memory(args)  # a scene too large for the memory: one line, before anything
     from flows.server import use_server_soon
 
     # The server starts while the config is built and the pipeline imported (~5 s of a

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Literal
 
+from pydantic import Field
+
 from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.geometry.camera_model import Rig, default_rig
 from ivmp_core.params import Params
@@ -45,6 +47,9 @@ class InspectionConfig(Params):
     adjust: AdjustConfig = AdjustConfig()
     flatness: FlatnessParams = FlatnessParams()
     report: ReportParams = ReportParams()
+    # Refuse a scene whose predicted memory exceeds this before the run starts
+    # (`flows.memory_limit`); None: the machine's physical memory.
+    memory_limit_mb: float | None = Field(default=None, gt=0.0)
 
     def resolved(self) -> InspectionConfig:
         """The config with the rig made explicit, so that run.json says exactly what was used."""
