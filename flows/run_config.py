@@ -30,7 +30,7 @@ def config_model(pipeline: str) -> type[Params]:
     base = pipeline.partition(":")[0]
     if base == "points":
         return PointsConfig
-    if base in ("inspection", "replay"):
+    if base in ("inspection", "replay", "observations"):  # observations: --simulate observations
         return inspection_config_model()
     from flows.config import ConfigError
 

@@ -101,3 +101,27 @@ def test_adjusted_points_are_accurate_and_sigmas_honest(run: tuple[Store, dict])
     sig = coded[["sx_mm", "sy_mm", "sz_mm"]].to_numpy()
     ratio = np.sqrt(((err / sig) ** 2).mean(axis=0))
     assert np.all((ratio > 0.5) & (ratio < 1.6)), ratio
+
+
+def test_flatness_u_re_derives_from_the_stored_factored_covariance(run: tuple[Store, dict]) -> None:
+    """What `ivmp audit --recompute` does: the stored factors give the stored u exactly."""
+    from ivmp_core.flatness.evaluation import FlatnessParams
+    from ivmp_core.flatness.uncertainty import UncertaintyParams
+    from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
+    from tasks import flatness
+    from tasks.covariance_table import read_points_covariance
+    from tasks.flatness_uncertainty import points_uncertainty
+
+    store, refs = run
+    params = FlatnessParams(method="exact", uncertainty=UncertaintyParams(draws=200, seed=5))
+    ref = run_stage(store, flatness.SPEC, params, {"adjust": refs["adjust"]}, flatness._compute).ref
+    stored = json.loads((Path(ref.dir) / "summary.json").read_text())
+    points = store.read_table(refs["adjust"], POINTS3D)
+    ids = points["target_id"].astype(str).tolist()
+    cov = read_points_covariance(
+        refs["adjust"].dir, lambda schema: store.read_table(refs["adjust"], schema), ids
+    )
+    assert isinstance(cov, FactoredCovariance)
+    again = points_uncertainty(points, params, cov)
+    assert again is not None and again.get().u_mm == stored["flatness_u_mm"]
+    assert stored["uncertainty"]["source"] == "covariance"
