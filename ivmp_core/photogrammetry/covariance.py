@@ -230,6 +230,25 @@ def network_covariance(
     return NetworkCovariance(q_pts, sigma0, int(redundancy), defect, share)
 
 
+def bar_scale_gradient(
+    X: np.ndarray, bar_ends: list[tuple[int, int, float, float]]
+) -> tuple[np.ndarray, float]:
+    """(3P,) d(relative scale correction)/d(point coordinates) of the bars' weighted scale fit
+    (scaled frame), and the variance the certificates add to it."""
+    grad = np.zeros(3 * len(X))
+    lengths = np.array([np.linalg.norm(X[b] - X[a]) for a, b, _, _ in bar_ends])
+    weights = np.array([1.0 / max(u, 1e-3) ** 2 for *_, u in bar_ends])
+    denom = float(np.sum(weights * lengths**2))
+    cert_var = 0.0
+    for (a, b, _, u), m, w in zip(bar_ends, lengths, weights, strict=True):
+        unit = (X[b] - X[a]) / m
+        g = -w * m / denom  # d(relative scale)/d(measured length) at measured = certified
+        grad[3 * b : 3 * b + 3] += g * unit
+        grad[3 * a : 3 * a + 3] -= g * unit
+        cert_var += (w * m / denom) ** 2 * u**2
+    return grad, cert_var
+
+
 def add_bar_scale_uncertainty(
     cov_mm2: np.ndarray,
     X: np.ndarray,
@@ -250,17 +269,7 @@ def add_bar_scale_uncertainty(
         bar_ends: (index a, index b, certified_length_mm, certificate_u_mm) per bar used.
     """
     p = len(X)
-    grad = np.zeros(3 * p)  # d(relative scale correction)/d(point coordinates), scaled frame
-    lengths = np.array([np.linalg.norm(X[b] - X[a]) for a, b, _, _ in bar_ends])
-    weights = np.array([1.0 / max(u, 1e-3) ** 2 for *_, u in bar_ends])
-    denom = float(np.sum(weights * lengths**2))
-    cert_var = 0.0
-    for (a, b, _, u), m, w in zip(bar_ends, lengths, weights, strict=True):
-        unit = (X[b] - X[a]) / m
-        g = -w * m / denom  # d(relative scale)/d(measured length) at measured = certified
-        grad[3 * b : 3 * b + 3] += g * unit
-        grad[3 * a : 3 * a + 3] -= g * unit
-        cert_var += (w * m / denom) ** 2 * u**2
+    grad, cert_var = bar_scale_gradient(X, bar_ends)
     rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
     centred = (X[panel] - X[panel].mean(axis=0)).reshape(-1)
     t = np.zeros((len(rows), 3 * p))

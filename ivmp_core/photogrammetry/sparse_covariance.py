@@ -27,7 +27,7 @@ import scipy.sparse as sp
 from scipy.linalg import LinAlgError, cho_factor, cho_solve, cholesky, qr
 
 from ivmp_core.errors import InputError
-from ivmp_core.photogrammetry.covariance import consider_normals, datum_basis
+from ivmp_core.photogrammetry.covariance import bar_scale_gradient, consider_normals, datum_basis
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
 from ivmp_core.photogrammetry.network import Network, jacobian
 
@@ -180,17 +180,7 @@ def add_bar_scale_uncertainty_factored(
     ``cov``: all P points (output order = network order), 7-parameter datum, scaled.
     """
     p = len(X)
-    grad = np.zeros(3 * p)
-    lengths = np.array([np.linalg.norm(X[b] - X[a]) for a, b, _, _ in bar_ends])
-    weights = np.array([1.0 / max(u, 1e-3) ** 2 for *_, u in bar_ends])
-    denom = float(np.sum(weights * lengths**2))
-    cert_var = 0.0
-    for (a, b, _, u), m, w in zip(bar_ends, lengths, weights, strict=True):
-        unit = (X[b] - X[a]) / m
-        gr = -w * m / denom
-        grad[3 * b : 3 * b + 3] += gr * unit
-        grad[3 * a : 3 * a + 3] -= gr * unit
-        cert_var += (w * m / denom) ** 2 * u**2
+    grad, cert_var = bar_scale_gradient(X, bar_ends)
     rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
     centred = np.zeros(3 * p)
     centred[rows] = (X[panel] - X[panel].mean(axis=0)).reshape(-1)
