@@ -190,9 +190,11 @@ def factored_from_table(df: pd.DataFrame, target_ids: Sequence[str]) -> Factored
             f"points3d_covariance_factor: no covariance for {len(absent)} requested targets "
             f"(e.g. {absent[0]!r})"
         )
-    pf = matrix("point_factor")
-    p = pf.shape[0] // 3
-    blocks = np.stack([pf[3 * i : 3 * i + 3, 3 * i : 3 * i + 3].toarray() for i in range(p)])
+    pf = matrix("point_factor").tocoo()
+    if (pf.row // 3 != pf.col // 3).any():
+        raise InputError("points3d_covariance_factor: a point factor entry off its 3 x 3 block")
+    blocks = np.zeros((pf.shape[0] // 3, 3, 3))
+    blocks[pf.row // 3, pf.row % 3, pf.col % 3] = pf.data
     return FactoredCovariance(
         point_factor=blocks,
         coupling=matrix("coupling"),
