@@ -185,6 +185,9 @@ def main() -> None:
     ap.add_argument("--sizes", default="191,1000,5000")
     ap.add_argument("--draws", type=int, default=1000)
     ap.add_argument("--dense-limit-gb", type=float, default=3.0)
+    ap.add_argument(
+        "--rows", nargs="+", metavar="JSON", help="print the tables from saved --one outputs"
+    )
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--path", default="ours", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -193,7 +196,12 @@ def main() -> None:
         return
     sizes = [int(s) for s in args.sizes.split(",")]
     rows: dict[tuple[int, str], dict[str, Any]] = {}
-    for size in sizes:
+    if args.rows:  # the rows of separate `--one` runs (e.g. run side by side)
+        for path in args.rows:
+            r = json.loads(Path(path).read_text().strip().splitlines()[-1])
+            rows[(r["size"], r["path"])] = r
+        sizes = sorted({size for size, _ in rows})
+    for size in sizes if not args.rows else []:
         print(f"size {size}: ours ...", file=sys.stderr, flush=True)
         ours = _child(size, "ours", args.draws)
         if ours is None:
@@ -220,7 +228,7 @@ def main() -> None:
         es = ", ".join(f"{v:.2f}" for v in r["err_over_sigma"])
         print(
             f"| {r['n_points']} | {r['n_images']} | {r['n_observations']} | {path} | {cells} "
-            f"| {r['total_cpu_s']:.1f} | {r['peak_mb']:.0f} | {r['stored_numbers']:.3g} | {r['u_mm']:.4f} | {es} |"
+            f"| {r.get('total_cpu_s', float('nan')):.1f} | {r['peak_mb']:.0f} | {r['stored_numbers']:.3g} | {r['u_mm']:.4f} | {es} |"
         )
     print("\n## ours / dense (ratios; < 1: ours is smaller)\n")
     print("| targets | total time | covariance time | MC time | peak memory | stored |")
