@@ -2,7 +2,8 @@
 
 Prefect-free (unlike `tasks.flatness`) so that `ivmp flatness POINTS` reports the uncertainty of
 a point file with sx_mm, sy_mm, sz_mm columns without importing the orchestration.
-Source, in order: the adjust stage's full covariance (`points3d_covariance`), else the sigma
+Source, in order: the adjust stage's covariance (factored, or the dense table of older runs:
+`covariance_table.read_points_covariance`), else the sigma
 columns when every point has all three, else none (a file without sigmas has no uncertainty).
 """
 
