@@ -207,58 +207,72 @@ def main() -> None:
         if ours is None:
             continue
         rows[(size, "ours")] = ours
-        # The dense path's unknowns: 3 per point (panel and bar ends) + the camera part.
-        n_unknowns = 3 * (ours["n_points"] + 4) + 6 * ours["n_images"] // 2 + 6
-        need = _dense_bytes(n_unknowns) / 1e9
+        need = _dense_need_gb(ours)
         if need > args.dense_limit_gb:
             print(f"size {size}: dense path needs ~{need:.1f} GB: not run", file=sys.stderr)
             continue
         print(f"size {size}: dense ...", file=sys.stderr, flush=True)
         if (dense := _child(size, "dense", args.draws)) is not None:
             rows[(size, "dense")] = dense
-    cols = ("reconstruct_s", "adjust_s", "covariance_s", "flatness_s", "monte_carlo_s", "total_s")
-    print(f"\n# Scale (observation level, 20 m x 4 m reflector, {args.draws} Monte Carlo draws)\n")
+    _tables(rows, sizes, args.draws)
+
+
+def _dense_need_gb(r: dict[str, Any]) -> float:
+    """The dense path's predicted peak for a row's network: 3 per point (panel and 4 bar ends)
+    plus 6 per station and 6 for the rig offset."""
+    return _dense_bytes(3 * (r["n_points"] + 4) + 6 * r["n_images"] // 2 + 6) / 1e9
+
+
+def _tables(rows: dict[tuple[int, str], dict[str, Any]], sizes: list[int], draws: int) -> None:
+    steps = ("reconstruct", "adjust", "covariance", "flatness", "monte_carlo", "total")
+    print(f"\n# Scale (observation level, 20 m x 4 m reflector, {draws} Monte Carlo draws)\n")
+    print("CPU seconds per step (all threads; wall seconds depend on the machine's load), wall")
+    print("seconds of the whole chain, peak RSS, stored covariance numbers, u of the flatness,")
+    print("RMS of error / sigma per axis against the truth (1 = honest).\n")
     print(
-        "| targets | images | obs | path | reconstruct s | adjust s | covariance s | flatness s "
-        "| MC s | total s | total CPU s | peak MB | stored numbers | u mm | err/sigma x, y, z |"
+        "| targets | images | obs | path | reconstruct | adjust | covariance | flatness | MC "
+        "| total CPU s | total wall s | peak MB | stored numbers | u mm | err/sigma x, y, z |"
     )
     print("|" + "---|" * 15)
     for (_size, path), r in sorted(rows.items()):
-        cells = " | ".join(f"{r[c]:.2f}" for c in cols)
+        cells = " | ".join(f"{r[f'{c}_cpu_s']:.2f}" for c in steps)
         es = ", ".join(f"{v:.2f}" for v in r["err_over_sigma"])
         print(
             f"| {r['n_points']} | {r['n_images']} | {r['n_observations']} | {path} | {cells} "
-            f"| {r.get('total_cpu_s', float('nan')):.1f} | {r['peak_mb']:.0f} | {r['stored_numbers']:.3g} | {r['u_mm']:.4f} | {es} |"
+            f"| {r['total_s']:.0f} | {r['peak_mb']:.0f} | {r['stored_numbers']:.3g} "
+            f"| {r['u_mm']:.4f} | {es} |"
         )
-    print("\n## ours / dense (ratios; < 1: ours is smaller)\n")
-    print("| targets | total time | covariance time | MC time | peak memory | stored |")
+    print(
+        "\n## ours / dense (ratios of CPU seconds, peak RSS, stored numbers; < 1: ours smaller)\n"
+    )
+    print("| targets | total CPU | covariance CPU | MC CPU | peak memory | stored |")
     print("|---|---|---|---|---|---|")
     for size in sizes:
         o, d = rows.get((size, "ours")), rows.get((size, "dense"))
-        if o is None or d is None:
-            print(f"| {size} | dense path not run (does not fit) | | | | |")
+        if o is None:
+            continue
+        if d is None:
+            need = _dense_need_gb(o)
+            print(f"| {o['n_points']} | dense path not run (predicted {need:.1f} GB) | | | | |")
             continue
         print(
-            f"| {o['n_points']} | {o['total_s'] / d['total_s']:.2f} | "
-            f"{o['covariance_s'] / d['covariance_s']:.3f} | "
-            f"{o['monte_carlo_s'] / d['monte_carlo_s']:.2f} | {o['peak_mb'] / d['peak_mb']:.2f} | "
-            f"{o['stored_numbers'] / d['stored_numbers']:.4f} |"
+            f"| {o['n_points']} | {o['total_cpu_s'] / d['total_cpu_s']:.2f} | "
+            f"{o['covariance_cpu_s'] / d['covariance_cpu_s']:.3f} | "
+            f"{o['monte_carlo_cpu_s'] / d['monte_carlo_cpu_s']:.2f} | "
+            f"{o['peak_mb'] / d['peak_mb']:.2f} | {o['stored_numbers'] / d['stored_numbers']:.4f} |"
         )
     ours = [rows[(s, "ours")] for s in sizes if (s, "ours") in rows]
-    print("\n## growth exponents of ours (log ratio / log size ratio)\n")
-    print("| from -> to | total time | total CPU | covariance time | MC time | peak memory |")
-    print("|---|---|---|---|---|---|")
+    print("\n## growth exponents of ours (log ratio / log size ratio; CPU seconds, peak RSS)\n")
+    print("| from -> to | total | reconstruct | adjust | covariance | MC | peak memory |")
+    print("|---|---|---|---|---|---|---|")
     for a, b in zip(ours, ours[1:], strict=False):
         k = np.log(b["n_points"] / a["n_points"])
 
         def g(key: str, a: dict[str, Any] = a, b: dict[str, Any] = b, k: float = k) -> str:
             return f"{np.log(b[key] / a[key]) / k:.2f}"
 
-        print(
-            f"| {a['n_points']} -> {b['n_points']} | {g('total_s')} | {g('total_cpu_s')} "
-            f"| {g('covariance_s')} "
-            f"| {g('monte_carlo_s')} | {g('peak_mb')} |"
-        )
+        cells = " | ".join(g(f"{c}_cpu_s") for c in (*steps[-1:], *steps[:3], "monte_carlo"))
+        print(f"| {a['n_points']} -> {b['n_points']} | {cells} | {g('peak_mb')} |")
 
 
 if __name__ == "__main__":
