@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -199,7 +200,7 @@ def factored_from_table(df: pd.DataFrame, target_ids: Sequence[str]) -> Factored
         point_factor=blocks,
         coupling=matrix("coupling"),
         camera_factor=matrix("camera_factor").toarray(),
-        **{name: matrix(name).toarray() for name in _DENSE_PARTS},  # type: ignore[arg-type]
+        **{name: matrix(name).toarray() for name in _DENSE_PARTS},
         rows=np.array([where[t] for t in ids], dtype=np.int64),
     )
 
@@ -208,7 +209,7 @@ def blocks_to_table(target_ids: Sequence[str], cov: FactoredCovariance) -> pd.Da
     """Per-point marginal blocks (POINTS3D_COVARIANCE_BLOCKS) of ``cov``'s outputs."""
     b = cov.blocks()
     names = POINTS3D_COVARIANCE_BLOCKS.column_names
-    cols = {"target_id": [str(t) for t in target_ids]}
+    cols: dict[str, Any] = {"target_id": [str(t) for t in target_ids]}
     for name, (i, j) in zip(
         names[1:], ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), strict=True
     ):

@@ -95,7 +95,8 @@ def _acquire(
     stations = store.read_table(plan_ref, STATIONS)
     rng = np.random.default_rng(params.seed)
     poses = {}
-    for _, row in stations.iterrows():
+    for record in stations.to_dict(orient="records"):
+        row = {str(k): v for k, v in record.items()}
         d = np.eye(4)
         d[:3, :3] = rotation_from_rotvec(rng.normal(0, np.radians(params.pose_error_deg), 3))
         d[:3, 3] = rng.normal(0, params.pose_error_mm, 3)

@@ -87,9 +87,12 @@ class PointSampler(Protocol):
     factored covariance, `photogrammetry.factored_covariance`): ``draw(rng, m)`` -> (m, n, 3)
     mm, from ``rng`` alone; ``rank`` and ``min_eigenvalue_mm2`` as reported."""
 
-    n_points: int
-    rank: int
-    min_eigenvalue_mm2: float
+    @property
+    def n_points(self) -> int: ...
+    @property
+    def rank(self) -> int: ...
+    @property
+    def min_eigenvalue_mm2(self) -> float: ...
 
     def draw(self, rng: np.random.Generator, n: int) -> np.ndarray: ...
 

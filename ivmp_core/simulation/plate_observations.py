@@ -16,7 +16,7 @@ from ivmp_core.calibration.binocular import (
     RigCalibration,
     calibrate_rig_from_views,
 )
-from ivmp_core.calibration.board import BoardView
+from ivmp_core.calibration.board import BoardNotFound, BoardView
 from ivmp_core.geometry.camera_model import Rig, project
 from ivmp_core.geometry.kinematics import invert
 from ivmp_core.simulation.calibration_views import (
@@ -53,7 +53,7 @@ def calibrate_projected_plates(
     seed: int,
     noise_px: float = PLATE_NOISE_PX,
     params: CalibrationParams | None = None,
-) -> tuple[RigCalibration, list[tuple[BoardView, BoardView]]]:
+) -> tuple[RigCalibration, list[tuple[BoardView | BoardNotFound, BoardView | BoardNotFound]]]:
     """The rig calibration from an observation-level plate campaign (module docstring), and the
     (main, assistant) boards of each presentation it used."""
     found = projected_plate_views(cameras, plate, views, noise_px, seed)
@@ -62,4 +62,7 @@ def calibrate_projected_plates(
     cal = calibrate_rig_from_views(
         found["main"], found["assistant"], plate.board(), sizes[0], sizes[1], names, params
     )
-    return cal, list(zip(found["main"], found["assistant"], strict=True))
+    pairs: list[tuple[BoardView | BoardNotFound, BoardView | BoardNotFound]] = list(
+        zip(found["main"], found["assistant"], strict=True)
+    )
+    return cal, pairs
