@@ -123,6 +123,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="U",
         help="design the plan to this predicted flatness uncertainty first (network design)",
     )
+    p.add_argument(
+        "--simulate",
+        choices=("images", "observations"),
+        default="images",
+        help="images: render and extract (default); observations: projected target centres "
+        "with extraction's noise model, no rendering or extraction (large networks)",
+    )
     p.add_argument("--json", action="store_true")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--refresh", action="store_true", help="recompute every stage (no cache)")

@@ -348,6 +348,9 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     from flows.task_runners import check_runner
 
     check_runner(args.runner, args.address)  # bad input fails before a server is started
+    from flows.memory_limit import check_demo_memory
+
+    check_demo_memory(args)  # a scene too large for the memory: one line, before anything
     from flows.server import use_server_soon
 
     # The server starts while the config is built and the pipeline imported (~5 s of a
@@ -359,7 +362,10 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
 
     store = Store()
     run_id = store.new_run_id()
-    redo = tuple(stage_names("inspection")) if args.refresh else ()
+    pipeline = (
+        "observations" if getattr(args, "simulate", "images") == "observations" else "inspection"
+    )
+    redo = tuple(stage_names(pipeline)) if args.refresh else ()
     flow = _flow_with_runner(args)
     from tasks import compute_pool
 
@@ -368,9 +374,9 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     record = flow(
         str(store.root),
         run_id,
-        "inspection",
+        pipeline,
         config,
-        {"quiet": bool(args.json)},
+        {"quiet": bool(args.json), "simulation": getattr(args, "simulate", "images")},
         refresh=redo,
         quiet=args.json,
     )
@@ -387,6 +393,13 @@ def demo_command(args: argparse.Namespace) -> int:
     from flows.plan_command import run_keys
 
     summary.update(run_keys(record))
+    if getattr(args, "simulate", "images") == "observations":
+        from tasks.observe import LABEL
+
+        summary["simulation"] = "observations"
+        summary["simulation_label"] = LABEL
+        if not args.json:
+            print(f"simulation           {LABEL}")
     (_print_json if args.json else _print_flatness)(summary)
     return 0
 

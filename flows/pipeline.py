@@ -70,6 +70,10 @@ def pipeline_steps(pipeline: str) -> tuple[Step, ...]:
         from flows.network import network_pipeline
 
         PIPELINES["network"] = network_pipeline()
+    if base == "observations" and base not in PIPELINES:
+        from flows.observation_pipeline import OBSERVATION_PIPELINE
+
+        PIPELINES["observations"] = OBSERVATION_PIPELINE
     if base not in PIPELINES or variant not in ("", "sweep"):
         raise StoreError(f"unknown pipeline {pipeline!r}")
     steps = PIPELINES[base]

@@ -97,10 +97,14 @@ def _column_labels(net: Network) -> list[tuple[object, ...]]:
     return labels
 
 
-def _consider_covariance(
-    net: Network, used: np.ndarray, inverse_xx: np.ndarray, calibration_cov: np.ndarray
-) -> np.ndarray:
-    """``S C S^T`` on the points (3P, 3P) for the calibration parameters not being estimated."""
+def consider_normals(
+    net: Network, used: np.ndarray, calibration_cov: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(N_xc, C)`` of the calibration parameters not being estimated, or None when none are.
+
+    ``N_xc`` (n_params, r): the normal-matrix columns of the r consider parameters against the
+    network's unknowns (`network.jacobian` column order); ``C`` (r, r) their covariance.
+    """
     cal = network_calibration_covariance(calibration_cov, net.assistant_from_main)
     var = np.diag(cal)
     # Intrinsics the calibration determined (a held k3 has zero variance), or free here.
@@ -128,11 +132,20 @@ def _consider_covariance(
         consider += list(range(18, 24))
         c_cols += [where[("sensor", k)] for k in range(6)]
     if not consider:
-        return np.zeros((3 * len(net.X),) * 2)
+        return None
     n_xc = (jac[:, x_cols].T @ jac[:, c_cols]).toarray()
-    pts = slice(net.point_col0, len(x_cols))
-    sens = -inverse_xx[pts] @ n_xc  # (3P, n_consider)
-    c_mat = cal[np.ix_(consider, consider)]
+    return n_xc, cal[np.ix_(consider, consider)]
+
+
+def _consider_covariance(
+    net: Network, used: np.ndarray, inverse_xx: np.ndarray, calibration_cov: np.ndarray
+) -> np.ndarray:
+    """``S C S^T`` on the points (3P, 3P) for the calibration parameters not being estimated."""
+    parts = consider_normals(net, used, calibration_cov)
+    if parts is None:
+        return np.zeros((3 * len(net.X),) * 2)
+    n_xc, c_mat = parts
+    sens = -inverse_xx[net.point_col0 :] @ n_xc  # (3P, n_consider)
     return sens @ c_mat @ sens.T
 
 
@@ -219,6 +232,25 @@ def network_covariance(
     return NetworkCovariance(q_pts, sigma0, int(redundancy), defect, share)
 
 
+def bar_scale_gradient(
+    X: np.ndarray, bar_ends: list[tuple[int, int, float, float]]
+) -> tuple[np.ndarray, float]:
+    """(3P,) d(relative scale correction)/d(point coordinates) of the bars' weighted scale fit
+    (scaled frame), and the variance the certificates add to it."""
+    grad = np.zeros(3 * len(X))
+    lengths = np.array([np.linalg.norm(X[b] - X[a]) for a, b, _, _ in bar_ends])
+    weights = np.array([1.0 / max(u, 1e-3) ** 2 for *_, u in bar_ends])
+    denom = float(np.sum(weights * lengths**2))
+    cert_var = 0.0
+    for (a, b, _, u), m, w in zip(bar_ends, lengths, weights, strict=True):
+        unit = (X[b] - X[a]) / m
+        g = -w * m / denom  # d(relative scale)/d(measured length) at measured = certified
+        grad[3 * b : 3 * b + 3] += g * unit
+        grad[3 * a : 3 * a + 3] -= g * unit
+        cert_var += (w * m / denom) ** 2 * u**2
+    return grad, cert_var
+
+
 def add_bar_scale_uncertainty(
     cov_mm2: np.ndarray,
     X: np.ndarray,
@@ -239,17 +271,7 @@ def add_bar_scale_uncertainty(
         bar_ends: (index a, index b, certified_length_mm, certificate_u_mm) per bar used.
     """
     p = len(X)
-    grad = np.zeros(3 * p)  # d(relative scale correction)/d(point coordinates), scaled frame
-    lengths = np.array([np.linalg.norm(X[b] - X[a]) for a, b, _, _ in bar_ends])
-    weights = np.array([1.0 / max(u, 1e-3) ** 2 for *_, u in bar_ends])
-    denom = float(np.sum(weights * lengths**2))
-    cert_var = 0.0
-    for (a, b, _, u), m, w in zip(bar_ends, lengths, weights, strict=True):
-        unit = (X[b] - X[a]) / m
-        g = -w * m / denom  # d(relative scale)/d(measured length) at measured = certified
-        grad[3 * b : 3 * b + 3] += g * unit
-        grad[3 * a : 3 * a + 3] -= g * unit
-        cert_var += (w * m / denom) ** 2 * u**2
+    grad, cert_var = bar_scale_gradient(X, bar_ends)
     rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
     centred = (X[panel] - X[panel].mean(axis=0)).reshape(-1)
     t = np.zeros((len(rows), 3 * p))
