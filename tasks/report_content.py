@@ -286,10 +286,10 @@ def collect(
     if acquire is not None and (Path(acquire.dir) / "truth_targets.parquet").is_file():
         truth = store.read_table(acquire, TRUTH_TARGETS)
         content.truth_errors, content.truth_check = simulation_check(points, truth, summary)
-    _note_calibration_uncertainty(content)
         sim_file = Path(acquire.dir) / "simulation.json"  # observation level (tasks.observe)
         if sim_file.is_file() and content.truth_check is not None:
             content.truth_check["simulation"] = json.loads(sim_file.read_text())
+    _note_calibration_uncertainty(content)
     content.lineage = lineage(store, inputs)
     failed: list[str] = []
     if "qa" in content.adjust:  # the adjustment's gates include its scale-bar check
