@@ -112,6 +112,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="main-camera images (sorted = station order)",
     )
     p.add_argument("--assistant", default="*assistant*.png", metavar="GLOB")
+    p.add_argument(
+        "--pair",
+        default=None,
+        metavar="REGEX",
+        help="pair images by name: named groups camera and frame, e.g. "
+        "'(?P<camera>\\d{3})_(?P<frame>\\d{4})' (overrides the globs)",
+    )
+    p.add_argument(
+        "--main-camera", default=None, metavar="LABEL", help="camera group value of the main camera"
+    )
+    p.add_argument("--config", default=None, metavar="FILE", help="dataset TOML (configs/datasets)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", action="store_true")
     _runner_args(p)

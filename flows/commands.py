@@ -13,6 +13,7 @@ from typing import Any
 
 from flows.cli import _print_json
 from flows.config import load_model
+from ivmp_core.params import Params
 
 
 class NotBuiltError(RuntimeError):
@@ -378,14 +379,47 @@ def demo_command(args: argparse.Namespace) -> int:
     return 0
 
 
+class ReprocessParams(Params):
+    """`[reprocess]` of a dataset TOML: how the folder's images pair into rig stations."""
+
+    pair: str | None = None  # regex with named groups camera and frame
+    main_camera: str | None = None  # the camera group value of the main camera
+
+
+def _reprocess_config(args: argparse.Namespace) -> tuple[ReprocessParams, dict[str, Any]]:
+    """The dataset TOML (`--config`) split into its `[reprocess]` section and the inspection
+    config; command-line `--pair`/`--main-camera` win over the file."""
+    from flows.config import build, load_toml
+
+    data = load_toml(args.config) if args.config else {}
+    section = data.pop("reprocess", {})
+    rp = build(ReprocessParams, section, f"{args.config} [reprocess]")
+    update = {k: v for k, v in (("pair", args.pair), ("main_camera", args.main_camera)) if v}
+    return rp.model_copy(update=update), data
+
+
 def reprocess_command(args: argparse.Namespace) -> int:
     """Replay a folder of stored images through acquisition, then the downstream stages."""
-    from flows.config import apply_overrides, build
-    from flows.inspection_config import InspectionConfig
-    from tasks.image_files import replay_source
+    import sys
 
-    replay = replay_source(args.folder, args.main, args.assistant)
-    data = apply_overrides({"acquire": {"replay": replay.model_dump(mode="json")}}, args.set)
+    from flows.config import apply_overrides, build, merge
+    from flows.inspection_config import InspectionConfig
+    from tasks.image_pairing import pair_images
+
+    rp, base = _reprocess_config(args)
+    replay = pair_images(
+        args.folder,
+        rp.pair,
+        main_camera=rp.main_camera,
+        main_glob=args.main,
+        assistant_glob=args.assistant,
+    )
+    if not args.json:
+        for ex in replay.excluded:
+            print(f"reprocess: {Path(ex.path).name} excluded: {ex.reason}", file=sys.stderr)
+    data = apply_overrides(
+        merge(base, {"acquire": {"replay": replay.model_dump(mode="json")}}), args.set
+    )
     config = build(InspectionConfig, data, f"reprocess {args.folder}").resolved()
     from flows.task_runners import check_runner
     from ivmp_core.errors import InputError
@@ -406,17 +440,23 @@ def reprocess_command(args: argparse.Namespace) -> int:
     record = _flow_with_runner(args)(
         str(store.root), run_id, "replay", config, {"folder": str(args.folder)}, quiet=args.json
     )
+    n_stations = len({f.station_id for f in replay.files})
     out = {
         "run_id": run_id,
         "run_dir": str(store.run_dir(run_id)),
         "stages": record["stages"],
         "n_images": len(replay.files),
+        "n_stations": n_stations,
+        "excluded_images": [
+            {"image": Path(e.path).name, "reason": e.reason} for e in replay.excluded
+        ],
     }
     if args.json:
         _print_json(out)
     else:
         print(
-            f"run {run_id}: {len(replay.files)} images replayed; stages {', '.join(record['stages'])}"
+            f"run {run_id}: {len(replay.files)} images replayed ({n_stations} stations, "
+            f"{len(replay.excluded)} excluded); stages {', '.join(record['stages'])}"
         )
     return 0
 

@@ -7,14 +7,12 @@ are (`cv2.IMREAD_UNCHANGED`); the core decides whether a colour array is accepta
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 import cv2
 import numpy as np
 
 from ivmp_core.errors import InputError
-from tasks.stage_params import ReplayFile, ReplaySource
-from tasks.store import sha256_file
+from tasks.stage_params import ReplaySource
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm")
 
@@ -54,26 +52,7 @@ def to_grey(image: np.ndarray) -> np.ndarray:
 
 
 def replay_source(folder: Path | str, main_glob: str, assistant_glob: str) -> ReplaySource:
-    """The stored images of a folder as a replay: k-th main and k-th assistant = station k."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError(f"{folder}: replay folder not found")
-    mains = sorted(folder.glob(main_glob))
-    assistants = sorted(folder.glob(assistant_glob))
-    if not mains:
-        raise InputError(f"{folder}: no main-camera images match {main_glob!r}")
-    if len(mains) != len(assistants):
-        raise InputError(
-            f"{folder}: {len(mains)} main images ({main_glob!r}) but {len(assistants)} "
-            f"assistant images ({assistant_glob!r})"
-        )
-    by_camera: tuple[tuple[Literal["main", "assistant"], list[Path]], ...] = (
-        ("main", mains),
-        ("assistant", assistants),
-    )
-    files = [
-        ReplayFile(path=str(p.resolve()), sha256=sha256_file(p), camera=cam, station_id=k)
-        for cam, paths in by_camera
-        for k, p in enumerate(paths)
-    ]
-    return ReplaySource(files=tuple(files))
+    """The stored images of a folder as a replay, paired by name (`tasks.image_pairing`)."""
+    from tasks.image_pairing import pair_images
+
+    return pair_images(folder, main_glob=main_glob, assistant_glob=assistant_glob)

@@ -19,12 +19,21 @@ class ReplayFile(Params):
     sha256: str
     camera: Literal["main", "assistant"]
     station_id: int
+    frame: str | None = None  # the frame label the file was paired by (name or EXIF time)
+
+
+class ExcludedFile(Params):
+    """A stored image left out of a replay, and why (e.g. its frame has one camera only)."""
+
+    path: str
+    reason: str
 
 
 class ReplaySource(Params):
     """A stored acquisition replayed instead of driving devices (reprocessing past images)."""
 
     files: tuple[ReplayFile, ...]
+    excluded: tuple[ExcludedFile, ...] = ()
 
 
 class AcquireParams(Params):
