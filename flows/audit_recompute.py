@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from ivmp_core.flatness.evaluation import FlatnessParams
-from tasks.flatness import evaluate_points_table, flatness_tables, points_input
+from tasks.flatness import evaluate_points_table, flatness_tables, points_input, surface_points
 from tasks.schemas import DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
 from tasks.store import StageRef, Store
 
@@ -49,7 +49,7 @@ def _flatness_problems(store: Store, run: dict[str, Any]) -> list[str]:
     inputs = {n: store.ref_from_run(run, n) for n in manifest.get("inputs", {})}
     source: StageRef = points_input(inputs)
     points_file = Path(source.dir) / f"{POINTS3D.name}.parquet"
-    points = store.read_table(source, POINTS3D)
+    points = surface_points(store.read_table(source, POINTS3D))
     result = evaluate_points_table(points, params)
     fresh = flatness_tables(points, result)
     where = f"from {points_file}"

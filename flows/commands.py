@@ -441,9 +441,16 @@ def reprocess_command(args: argparse.Namespace) -> int:
         str(store.root), run_id, "replay", config, {"folder": str(args.folder)}, quiet=args.json
     )
     n_stations = len({f.station_id for f in replay.files})
+    flat = stage_summary({**record, "run_id": run_id}, "flatness")
     out = {
+        **flat,
         "run_id": run_id,
         "run_dir": str(store.run_dir(run_id)),
+        "report": flat.get("report"),
+        "flatness_mm": flat.get("flatness_mm"),
+        "flatness_u_mm": flat.get("flatness_u_mm"),
+        "excluded_target_ids": flat.get("excluded_target_ids", []),
+        "scale": flat.get("scale"),
         "stages": record["stages"],
         "n_images": len(replay.files),
         "n_stations": n_stations,
@@ -458,6 +465,11 @@ def reprocess_command(args: argparse.Namespace) -> int:
             f"run {run_id}: {len(replay.files)} images replayed ({n_stations} stations, "
             f"{len(replay.excluded)} excluded); stages {', '.join(record['stages'])}"
         )
+        _print_flatness(flat)
+        if flat.get("excluded_target_ids"):
+            print(f"left out (off the surface or listed)  {', '.join(flat['excluded_target_ids'])}")
+        if flat.get("scale") == "unknown":
+            print("scale unknown: lengths and flatness are scale-free relative values")
     return 0
 
 

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from typing import Literal
 
+from pydantic import field_validator
+
 from ivmp_core.flatness.evaluation import FlatnessParams
+from ivmp_core.flatness.surface_membership import SurfaceParams, SurfaceSelectionParams
 from ivmp_core.geometry.camera_model import Rig, default_rig
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
@@ -26,9 +29,70 @@ class AdjustConfig(AdjustParams):
     """
 
     scale_bars: tuple[ScaleBarSpec, ...] | None = None
+    # Known distances between surface targets: [id_a, id_b, distance_mm, sigma_mm] each.
+    scale_distances: tuple[tuple[str, str, float, float], ...] = ()
+
+    @field_validator("scale_distances", mode="before")
+    @classmethod
+    def _distance_ids_as_text(cls, v: object) -> object:
+        if isinstance(v, list | tuple):
+            return tuple(
+                tuple(str(x) if i < 2 and isinstance(x, int) else x for i, x in enumerate(d))
+                if isinstance(d, list | tuple)
+                else d
+                for d in v
+            )
+        return v
 
     def params(self) -> AdjustParams:
-        return AdjustParams.model_validate(self.model_dump(exclude={"scale_bars"}))
+        return AdjustParams.model_validate(
+            self.model_dump(exclude={"scale_bars", "scale_distances"})
+        )
+
+    def distance_specs(self) -> tuple[ScaleBarSpec, ...]:
+        """`scale_distances` as certificates of kind "distance" (ids 1001, 1002, ...)."""
+        return tuple(
+            ScaleBarSpec(
+                bar_id=1001 + i,
+                target_id_a=a,
+                target_id_b=b,
+                certified_length_mm=mm,
+                certificate_u_mm=u,
+                kind="distance",
+            )
+            for i, (a, b, mm, u) in enumerate(self.scale_distances)
+        )
+
+
+class FlatnessConfig(FlatnessParams):
+    """`[flatness]`: the flatness stage's parameters and which targets enter it.
+
+    ``surface`` (the automatic on-surface test), ``exclude`` and ``include`` (target ids forced
+    out / in) are applied where points3d is written (the adjust stage: its `on_surface`
+    column), so changing them takes effect from the adjust stage (`rerun --from adjust`).
+    """
+
+    surface: SurfaceParams = SurfaceParams()
+    exclude: tuple[str, ...] = ()
+    include: tuple[str, ...] = ()
+
+    @field_validator("exclude", "include", mode="before")
+    @classmethod
+    def _ids_as_text(cls, v: object) -> object:
+        # Coded target ids are numbers in a TOML list ([55, 61]); points3d stores them as text.
+        if isinstance(v, list | tuple):
+            return tuple(str(x) if isinstance(x, int) and not isinstance(x, bool) else x for x in v)
+        return v
+
+    def params(self) -> FlatnessParams:
+        return FlatnessParams.model_validate(
+            self.model_dump(exclude={"surface", "exclude", "include"})
+        )
+
+    def selection(self) -> SurfaceSelectionParams:
+        return SurfaceSelectionParams(
+            surface=self.surface, exclude=self.exclude, include=self.include
+        )
 
 
 class InspectionConfig(Params):
@@ -43,7 +107,7 @@ class InspectionConfig(Params):
     extract: ExtractionParams = ExtractionParams()
     reconstruct: ReconstructParams = ReconstructParams()
     adjust: AdjustConfig = AdjustConfig()
-    flatness: FlatnessParams = FlatnessParams()
+    flatness: FlatnessConfig = FlatnessConfig()
     report: ReportParams = ReportParams()
 
     def resolved(self) -> InspectionConfig:
@@ -58,7 +122,11 @@ class InspectionConfig(Params):
         return self.acquire.simulate and self.acquire.replay is None
 
     def scale_bars(self) -> tuple[ScaleBarSpec, ...]:
-        """The bar certificates the adjustment uses (see `AdjustConfig.scale_bars`)."""
+        """The bar certificates the adjustment uses (see `AdjustConfig.scale_bars`), then the
+        known distances (`AdjustConfig.scale_distances`)."""
+        return self._bar_specs() + self.adjust.distance_specs()
+
+    def _bar_specs(self) -> tuple[ScaleBarSpec, ...]:
         if self.adjust.scale_bars is not None:
             return self.adjust.scale_bars
         if not self.simulated:

@@ -20,7 +20,9 @@ def _calibrate_params(cfg: Any, src: Any) -> calibrate.CalibrateStageParams:
 
 
 def _adjust_params(cfg: Any, src: Any) -> adjust.AdjustStageParams:
-    return adjust.AdjustStageParams(adjust=cfg.adjust.params(), scale_bars=cfg.scale_bars())
+    return adjust.AdjustStageParams(
+        adjust=cfg.adjust.params(), scale_bars=cfg.scale_bars(), surface=cfg.flatness.selection()
+    )
 
 
 PHOTOGRAMMETRY = ("acquire", "calibrate", "extract")
@@ -50,7 +52,7 @@ _DOWNSTREAM: tuple[Step, ...] = (
     Step(
         flatness_stage.SPEC,
         flatness_stage.flatness_task,
-        lambda cfg, src: cfg.flatness,
+        lambda cfg, src: cfg.flatness.params(),
         inputs=("adjust",),
     ),
     Step(

@@ -22,11 +22,13 @@ from typing import Any
 import numpy as np
 from prefect import task
 
+from ivmp_core.flatness.surface_membership import SurfaceSelectionParams, select_surface
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from tasks.calibrate import read_rig, read_rig_covariance
 from tasks.covariance_table import covariance_to_table
+from tasks.flatness import SURFACE_SUMMARY
 from tasks.reconstruct import stage_inputs
 from tasks.schemas import (
     ADJUSTED_POSES,
@@ -43,7 +45,8 @@ from tasks.schemas import (
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("adjust", 3)
+# 4: points3d.on_surface from the surface selection (surface_selection.json).
+SPEC = StageSpec("adjust", 4)
 
 
 class AdjustStageParams(Params):
@@ -51,6 +54,11 @@ class AdjustStageParams(Params):
 
     adjust: AdjustParams = AdjustParams()
     scale_bars: tuple[ScaleBarSpec, ...] = ()
+    surface: SurfaceSelectionParams = SurfaceSelectionParams()
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
 
 
 def _json_safe(obj: Any) -> Any:
@@ -86,6 +94,27 @@ def _compute(
         rig_covariance,
     )
     points = result.points3d.assign(panel=None)
+    ids = points["target_id"].astype(str).tolist()
+    selection = select_surface(ids, points[["x_mm", "y_mm", "z_mm"]].to_numpy(), params.surface)
+    points["on_surface"] = selection.on_surface
+    writer.write_json(
+        SURFACE_SUMMARY,
+        {
+            "n_points": len(ids),
+            "n_on_surface": int(selection.on_surface.sum()),
+            "excluded_target_ids": sorted(selection.reasons),
+            "reasons": selection.reasons,
+            "robust_scale_mm": _finite_or_none(selection.scale_mm),
+            "threshold_mm": _finite_or_none(selection.threshold_mm),
+            "parameters": params.surface.model_dump(mode="json"),
+        },
+    )
+    if selection.reasons:
+        print(
+            f"adjust: {len(selection.reasons)} target(s) left out of the flatness: "
+            + "; ".join(f"{t}: {r}" for t, r in sorted(selection.reasons.items())[:5]),
+            file=sys.stderr,
+        )
     writer.write_table(POINTS3D, points[POINTS3D.column_names])
     writer.write_table(
         POINTS3D_COVARIANCE, covariance_to_table(list(points["target_id"]), result.covariance_mm2)

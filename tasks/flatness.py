@@ -11,6 +11,7 @@ every point has them, else no rows), `summary.json` (the CLI's JSON object, with
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,24 @@ from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
 # 2: Monte Carlo uncertainty (flatness_uncertainty table, summary keys).
-SPEC = StageSpec("flatness", 3)
+# 4: only the points3d rows with on_surface (summary: excluded_target_ids, excluded_reasons,
+#    and the adjustment's `scale`).
+SPEC = StageSpec("flatness", 4)
+SURFACE_SUMMARY = "surface_selection.json"  # written by the adjust stage beside points3d
+
+
+def surface_points(points: pd.DataFrame) -> pd.DataFrame:
+    """The rows of a points3d table that enter the flatness (on_surface), in stored order."""
+    return points[points["on_surface"].astype(bool)].reset_index(drop=True)
+
+
+def excluded_targets(points: pd.DataFrame, source_dir: str | Path) -> dict[str, str]:
+    """{target_id: reason} of the points3d rows left out of the flatness, with the reason the
+    adjust stage's surface selection recorded (else a generic one)."""
+    path = Path(source_dir) / SURFACE_SUMMARY
+    stored = json.loads(path.read_text()).get("reasons", {}) if path.is_file() else {}
+    off = points.loc[~points["on_surface"].astype(bool), "target_id"].astype(str)
+    return {t: str(stored.get(t, "on_surface is false in points3d")) for t in off}
 
 
 def points_input(inputs: dict[str, StageRef]) -> StageRef:
@@ -123,7 +141,9 @@ def _compute(
     writer: StageWriter, params: FlatnessParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     source = points_input(inputs)
-    points = store.read_table(source, POINTS3D)
+    stored = store.read_table(source, POINTS3D)
+    excluded = excluded_targets(stored, source.dir)
+    points = surface_points(stored)
     result = evaluate_points_table(points, params)
     tables = flatness_tables(points, result)
     has_cov = (Path(source.dir) / f"{POINTS3D_COVARIANCE.name}.parquet").is_file()
@@ -135,7 +155,13 @@ def _compute(
     writer.write_table(FLATNESS_SUMMARY, tables["flatness_summary"])
     writer.write_table(CONVERGENCE, tables["convergence"])
     writer.write_table(FLATNESS_UNCERTAINTY, uncertainty_table(unc))
-    writer.write_json("summary.json", summary_with_uncertainty(result, unc))
+    summary = summary_with_uncertainty(result, unc)
+    summary["excluded_target_ids"] = sorted(excluded)
+    summary["excluded_reasons"] = excluded
+    adjusted = Path(source.dir) / "adjust_summary.json"
+    # What fixed the scale ("bars", "distances", "calibration", "unknown"); None: imported points.
+    summary["scale"] = json.loads(adjusted.read_text()).get("scale") if adjusted.is_file() else None
+    writer.write_json("summary.json", summary)
 
 
 @task(**stage_task_options(SPEC))

@@ -120,6 +120,7 @@ def read_points_file(path: Path | str, data: bytes | None = None) -> pd.DataFram
     for s in _SIGMAS:
         out[s] = pd.to_numeric(raw[s], errors="coerce") if s in raw.columns else np.nan
     out["panel"] = raw["panel"].astype(str) if "panel" in raw.columns else None
+    out["on_surface"] = True  # a user's point file is the surface as given (contract 1)
     return out[POINTS3D.column_names].reset_index(drop=True)
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from prefect import task
 
 from ivmp_core.params import Params
-from tasks import compute_pool
+from tasks import compute_pool, report_selection
 from tasks import report_figures as rf
 from tasks.report_content import ReportContent, collect
 from tasks.report_html import render_page
@@ -30,7 +30,8 @@ from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import ReportParams
 from tasks.store import StageRef, StageWriter, Store, code_version
 
-SPEC = StageSpec("report", 2)
+# 3: the block of targets left out of the flatness (tasks.report_selection).
+SPEC = StageSpec("report", 3)
 
 
 class ReportStageParams(Params):
@@ -75,6 +76,8 @@ def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
         jobs["de_pso_convergence"] = (rf.convergence, c.convergence, s["flatness_mm"], dpi)
     if c.truth_errors is not None and len(c.truth_errors):
         jobs["truth_errors"] = (rf.truth_errors, c.truth_errors, dpi)
+    if c.all_points is not None and not c.all_points["on_surface"].all():
+        jobs["excluded_map"] = (report_selection.excluded_map, c.all_points, normal, dpi)
     drawing = {name: compute_pool.submit(*job) for name, job in jobs.items()}
     return {name: compute_pool.result(future) for name, future in drawing.items()}
 

@@ -21,7 +21,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.flatness.comparison import fit_rigid, match_targets
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from tasks import schemas
-from tasks.flatness import points_input
+from tasks.flatness import points_input, surface_points
 from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D, TRUTH_TARGETS
 from tasks.store import StageRef, Store
 
@@ -58,6 +58,7 @@ class ReportContent:
     lineage: list[dict[str, Any]] = field(default_factory=list)
     missing: dict[str, str] = field(default_factory=dict)
     verdict: Verdict | None = None
+    all_points: pd.DataFrame | None = None  # every points3d row, on_surface or not
 
 
 def decide(
@@ -241,7 +242,8 @@ def collect(
     run_id: str | None,
 ) -> ReportContent:
     flat = inputs["flatness"]
-    points = store.read_table(points_input(inputs), POINTS3D)
+    all_points = store.read_table(points_input(inputs), POINTS3D)
+    points = surface_points(all_points)  # row-aligned with deviations
     summary = json.loads((Path(flat.dir) / "summary.json").read_text())
     content = ReportContent(
         title=title,
@@ -252,6 +254,7 @@ def collect(
         deviations=store.read_table(flat, DEVIATIONS),
         flatness_table=store.read_table(flat, FLATNESS_SUMMARY),
         convergence=store.read_table(flat, CONVERGENCE),
+        all_points=all_points,
     )
     if "adjust" in inputs:
         for name in ADJUST_TABLES:

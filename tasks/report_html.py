@@ -16,6 +16,7 @@ from typing import Any
 import pandas as pd
 
 from tasks.report_content import ReportContent
+from tasks.report_selection import excluded_block, scale_note
 
 CSS = """
 body{font-family:"DejaVu Sans",Arial,sans-serif;max-width:1120px;margin:1.5em auto;padding:0 1em;
@@ -354,6 +355,7 @@ def render_page(
     sections = [
         ("verdict", "Verdict"),
         ("surface", "Surface"),
+        ("excluded", "Excluded targets"),
         ("uncertainty", "Uncertainty"),
         ("residuals", "Residuals"),
         ("scale-bars", "Scale bars"),
@@ -373,7 +375,8 @@ def render_page(
         f"<title>{html.escape(c.title)}</title><style>{CSS}</style></head><body>"
         f'<h1>{html.escape(c.title)}</h1><div class="meta">run {html.escape(c.run_id or "?")}'
         f" &middot; flatness evaluated {html.escape(str(finished or '?'))} UTC</div>"
-        f"{_verdict(c)}<nav>{nav}</nav>{_surface(c, figures)}{_uncertainty(c, figures)}"
+        f"{_verdict(c)}{scale_note(c)}<nav>{nav}</nav>{_surface(c, figures)}{excluded_block(c, figures)}"
+        f"{_uncertainty(c, figures)}"
         f"{_photogrammetry(c, figures, max_rows)}{_convergence(c, figures)}{_compare(c)}"
         f"{_simulation(c, figures)}{_provenance(c, software)}</body></html>"
     )

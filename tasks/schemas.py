@@ -109,7 +109,7 @@ F64, I64, STR, BOOL = pa.float64(), pa.int64(), pa.string(), pa.bool_()
 
 POINTS3D = TableSchema(
     "points3d",
-    1,
+    2,  # 2: on_surface
     (
         _c("target_id", STR, "target identifier (code id or generated label)"),
         _c("x_mm", F64, "x coordinate, world frame"),
@@ -119,6 +119,7 @@ POINTS3D = TableSchema(
         _c("sy_mm", F64, "1-sigma uncertainty of y (NaN when unknown)"),
         _c("sz_mm", F64, "1-sigma uncertainty of z (NaN when unknown)"),
         _c("panel", STR, "panel label of a discontinuous surface", nullable=True),
+        _c("on_surface", BOOL, "target enters the flatness (false: off the surface, excluded)"),
     ),
     "3D target coordinates with per-axis uncertainties",
 )

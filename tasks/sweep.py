@@ -13,7 +13,7 @@ from prefect import task
 
 from ivmp_core.flatness.evaluation import DePsoParams, FlatnessParams, evaluate_flatness
 from ivmp_core.params import Params
-from tasks.flatness import points_input
+from tasks.flatness import points_input, surface_points
 from tasks.schemas import POINTS3D, SWEEP_RESULTS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
@@ -30,7 +30,7 @@ def setting_task(
     store_root: str, points: StageRef, index: int, setting: DePsoParams
 ) -> dict[str, object]:
     """One grid setting: DE-PSO against the exact minimum zone on the same points."""
-    df = Store(store_root).read_table(points, POINTS3D)
+    df = surface_points(Store(store_root).read_table(points, POINTS3D))
     xyz = df[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype="float64")
     result = evaluate_flatness(xyz, FlatnessParams(method="de-pso", de_pso=setting))
     assert result.de_pso_flatness_mm is not None

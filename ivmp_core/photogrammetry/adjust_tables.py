@@ -232,7 +232,20 @@ def qa_table(
             f"{n_rej} of {n_rej + len(used)} matched observations",
         )
     )
-    if bars.empty:
+    if bars.empty and params.refine_sensor_from_rig:
+        # Nothing fixes the scale and nothing claims to: said, not failed (lengths are relative).
+        rows.append(
+            (
+                "scale",
+                float("nan"),
+                float("nan"),
+                "",
+                True,
+                "scale unknown: no scale bar or known distance given; lengths and flatness are "
+                "scale-free relative values",
+            )
+        )
+    elif bars.empty:
         rows.append(("scale_bars", 0.0, 1.0, "bars", False, "no scale-bar certificate given"))
     for b in bars.to_dict("records"):
         detail = str(b["detail"]) or (
@@ -248,7 +261,7 @@ def qa_table(
                 detail,
             )
         )
-    if params.refine_sensor_from_rig:
+    if params.refine_sensor_from_rig and not bars.empty:
         ok = not str(summary["scale_source"]).startswith("NONE")
         rows.append(
             (

@@ -66,6 +66,7 @@ from ivmp_core.photogrammetry.scale_bars import (
     bar_target_ids,
     check_bar_specs,
     evaluate_bars,
+    scale_kind,
 )
 
 # Median of a 2-D standard normal vector's length (Rayleigh): sqrt(2 ln 2).
@@ -348,14 +349,17 @@ def adjust(
         steps += weighted_refinement(net, used, fixed_index, max(n_steps, 3))
 
     bar_ids = bar_target_ids(bars)
+    end_ids = {t for b in bars for t in (b.target_id_a, b.target_id_b)}  # bars and distances
+    scaled = False
     n_img = {str(k): int(v) for k, v in model.obs["target_id"].value_counts().items()}
     scale, scale_u, scale_note = 1.0, 0.0, "calibrated baseline"
     point_of = {t: i for i, t in enumerate(targets)}
     if params.refine_sensor_from_rig:
-        ends = {t: net.X[point_of[t]] for t in bar_ids if t in point_of and n_img.get(t, 0) >= 2}
+        ends = {t: net.X[point_of[t]] for t in end_ids if t in point_of and n_img.get(t, 0) >= 2}
         try:
             scale, scale_u = bar_scale_factor(bars, ends)
             scale_note = "scale bars (rig relative pose refined)"
+            scaled = True
         except InputError:
             scale_note = "NONE: no bar measured; baseline refined, scale undetermined"
         net.X *= scale
@@ -422,7 +426,7 @@ def adjust(
             "coded": [bool(coded_of.get(t, t.isdigit())) for t in order],
         }
     )
-    ends_mm = {t: net.X[point_of[t]] for t in bar_ids if t in point_of}
+    ends_mm = {t: net.X[point_of[t]] for t in end_ids if t in point_of}
     seen = _images_seeing(tracks, observations, excluded, img_station, set(stations))
     bars_df = evaluate_bars(bars, ends_mm, params.bar_gate, seen)
     residuals = residual_table(
@@ -448,6 +452,7 @@ def adjust(
         "n_panel_points": int(len(points3d)),
         "fixed_station": fixed_station,
         "scale_source": scale_note,
+        "scale": scale_kind(bars, params.refine_sensor_from_rig, scaled),
         "scale_factor": scale,
         "scale_factor_u": scale_u,
         "datum": DATUM_DESCRIPTION,

@@ -11,6 +11,7 @@ bars supply it (`bar_scale_factor`); the gate then checks the bars against each 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -32,13 +33,18 @@ SCALE_BAR_COLUMNS = (
 
 
 class ScaleBarSpec(Params):
-    """One bar's certificate: end targets (their labels, e.g. coded ``"201"``) and length."""
+    """One bar's certificate: end targets (their labels, e.g. coded ``"201"``) and length.
+
+    ``kind`` "distance": a known distance between two targets of the surface itself
+    (`adjust.scale_distances`); it scales and checks like a bar, but its ends stay panel
+    targets (a bar's ends are left out of points3d)."""
 
     bar_id: int
     target_id_a: str
     target_id_b: str
     certified_length_mm: float = Field(gt=0.0, allow_inf_nan=False)
     certificate_u_mm: float = Field(default=0.001, ge=0.0, allow_inf_nan=False)
+    kind: Literal["bar", "distance"] = "bar"
 
     @model_validator(mode="after")
     def _distinct_ends(self) -> ScaleBarSpec:
@@ -76,8 +82,21 @@ def check_bar_specs(bars: Sequence[ScaleBarSpec]) -> None:
 
 
 def bar_target_ids(bars: Sequence[ScaleBarSpec]) -> set[str]:
-    """Labels of every bar end target (they are excluded from the panel's points3d)."""
-    return {t for b in bars for t in (b.target_id_a, b.target_id_b)}
+    """Labels of every bar end target (they are excluded from the panel's points3d); the ends
+    of known distances (kind "distance") are surface targets and not among them."""
+    return {t for b in bars if b.kind == "bar" for t in (b.target_id_a, b.target_id_b)}
+
+
+def scale_kind(bars: Sequence[ScaleBarSpec], refined_baseline: bool, scaled: bool) -> str:
+    """What fixes the network's scale: "bars" / "distances" (or "bars+distances") when given
+    ones scaled it (a refined baseline) or check it (a calibrated one), "calibration" when
+    only the calibrated baseline does, "unknown" when nothing does (refined baseline, no bar
+    or distance measured): lengths and flatness are then relative values."""
+    kinds = sorted({b.kind for b in bars})
+    named = "+".join("bars" if k == "bar" else "distances" for k in kinds)
+    if refined_baseline:
+        return named if scaled and named else "unknown"
+    return named or "calibration"
 
 
 def bar_scale_factor(

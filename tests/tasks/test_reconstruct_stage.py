@@ -79,10 +79,14 @@ def rig_json(rig: Rig) -> str:
 
 
 def simulated_upstream(
-    root: Path, rig: Rig | None = None, calibration: Rig | None = None, seed: int = 0
+    root: Path,
+    rig: Rig | None = None,
+    calibration: Rig | None = None,
+    seed: int = 0,
+    scene_params: SceneParams = SMALL,
 ) -> Upstream:
     rig = rig or default_rig("full")
-    scene = build_scene(SMALL)
+    scene = build_scene(scene_params)
     stations = plan_stations(scene, rig, PlanParams()).stations
     poses = {int(r["station_id"]): planned_pose(r) for _, r in stations.iterrows()}
     sim = simulate_observations(scene, rig, poses, ObservationNoise(seed=seed))
