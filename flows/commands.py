@@ -425,7 +425,11 @@ def reprocess_command(args: argparse.Namespace) -> int:
     from ivmp_core.errors import InputError
 
     check_runner(args.runner, args.address)
-    if config.calibrate.rig_file is None:  # fail before anything is started or stored
+    if config.calibrate.mode == "self":  # EXIF / config values checked before anything starts
+        from tasks.self_calibration import starting_rig
+
+        starting_rig(replay, config.calibrate.nominal)
+    elif config.calibrate.rig_file is None:  # fail before anything is started or stored
         raise InputError(
             "reprocess needs the rig calibration: --set calibrate.rig_file=FILE (the JSON of "
             "`ivmp calibrate --json`)"

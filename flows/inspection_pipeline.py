@@ -15,13 +15,29 @@ from tasks import report as report_stage
 def _calibrate_params(cfg: Any, src: Any) -> calibrate.CalibrateStageParams:
     assert cfg.rig is not None, "the config is resolved before a run starts"
     return calibrate.stage_params(
-        cfg.calibrate, cfg.rig, cfg.acquire.render, cfg.acquire.seed, cfg.simulated
+        cfg.calibrate,
+        cfg.rig,
+        cfg.acquire.render,
+        cfg.acquire.seed,
+        cfg.simulated,
+        replay=cfg.acquire.replay,
     )
 
 
 def _adjust_params(cfg: Any, src: Any) -> adjust.AdjustStageParams:
+    params = cfg.adjust.params()
+    if cfg.calibrate.mode == "self":  # no calibration: the adjustment calibrates the rig
+        params = params.model_copy(
+            update={
+                "refine_sensor_from_rig": True,
+                "refine_focal_length": True,
+                "refine_principal_point": True,
+                "refine_distortion": True,
+                "propagate_calibration": False,
+            }
+        )
     return adjust.AdjustStageParams(
-        adjust=cfg.adjust.params(), scale_bars=cfg.scale_bars(), surface=cfg.flatness.selection()
+        adjust=params, scale_bars=cfg.scale_bars(), surface=cfg.flatness.selection()
     )
 
 
@@ -59,7 +75,7 @@ _DOWNSTREAM: tuple[Step, ...] = (
         report_stage.SPEC,
         report_stage.report_task,
         lambda cfg, src: report_stage.stage_params(cfg, dict(src)),
-        inputs=("acquire", "calibrate", "reconstruct", "adjust", "flatness"),
+        inputs=("acquire", "calibrate", "extract", "reconstruct", "adjust", "flatness"),
     ),
 )
 

@@ -42,6 +42,7 @@ from tasks.schemas import (
     SCALE_BARS,
     TRACKS,
 )
+from tasks.self_calibration import read_initial_rig
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
@@ -79,7 +80,7 @@ def _compute(
     writer: StageWriter, params: AdjustStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     observations, images = stage_inputs(store, inputs)
-    rig = read_rig(inputs["calibrate"].dir)
+    rig = read_initial_rig(inputs["reconstruct"].dir) or read_rig(inputs["calibrate"].dir)
     rig_covariance = read_rig_covariance(inputs["calibrate"].dir)
     recon = inputs["reconstruct"]
     result = adjust(

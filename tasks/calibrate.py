@@ -55,12 +55,33 @@ RIG_FILE = "rig.json"
 
 
 def stage_params(
-    config: CalibrateParams, cameras: Rig, render: RenderParams, seed: int, simulated: bool
+    config: CalibrateParams,
+    cameras: Rig,
+    render: RenderParams,
+    seed: int,
+    simulated: bool,
+    replay: Any = None,
 ) -> CalibrateStageParams:
-    """The stage parameters for a run: the file's path and hash taken now, or the campaign.
+    """The stage parameters for a run: the file's path and hash taken now, the campaign, or
+    (self mode, on a replay) the starting rig from the images' EXIF and the config.
 
     Raises InputError when images are not simulated and no calibration file is configured.
     """
+    if config.mode == "self":
+        if replay is None:
+            raise InputError(
+                "calibrate.mode=self needs stored photographs (ivmp reprocess); a simulated "
+                "run calibrates on its plate"
+            )
+        from tasks.self_calibration import starting_rig
+
+        rig, sources = starting_rig(replay, config.nominal)
+        note = "; ".join(
+            f"{c}: f {s['focal_length_mm']:g} mm from {s['focal_length_from']}, "
+            f"fx {s['fx_px']:.1f} px"
+            for c, s in sources.items()
+        )
+        return CalibrateStageParams(self_rig=rig, self_params=config.nominal, self_note=note)
     if config.rig_file is not None:
         path = Path(config.rig_file).expanduser().resolve()
         if not path.is_file():
@@ -338,7 +359,25 @@ def _from_file(writer: StageWriter, params: CalibrateStageParams) -> None:
 def _compute(
     writer: StageWriter, params: CalibrateStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
-    if params.rig_file is not None:
+    if params.self_rig is not None and params.self_params is not None:
+        from tasks.self_calibration import SELF_FILE, rig_json
+
+        writer.write_json(
+            RIG_FILE, rig_json(params.self_rig, f"self-calibration start: {params.self_note}")
+        )
+        writer.write_json(
+            SELF_FILE,
+            {
+                "mode": "self",
+                "note": params.self_note,
+                "parameters": params.self_params.model_dump(),
+            },
+        )
+        writer.write_table(
+            CALIBRATION_QUALITY, pd.DataFrame(_quality_rows(rig_json(params.self_rig, "")))
+        )
+        writer.write_table(CALIBRATION_VIEWS, pd.DataFrame(columns=CALIBRATION_VIEWS.column_names))
+    elif params.rig_file is not None:
         _from_file(writer, params)
     elif params.campaign is not None:
         _simulate(writer, params)

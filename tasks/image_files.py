@@ -25,7 +25,14 @@ def read_image(path: Path | str) -> np.ndarray:
     if path.stat().st_size == 0:
         raise InputError(f"{path}: image file is empty")
     data = np.fromfile(path, dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    # libtiff warns on stderr about every vendor tag it does not know (a camera TIFF has
+    # several); an unreadable file is still reported below, in one line.
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if image is None:
         raise InputError(f"{path}: not a readable image (truncated or unsupported format)")
     if image.ndim == 3:

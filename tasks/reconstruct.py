@@ -22,6 +22,12 @@ from prefect import task
 from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
 from tasks.calibrate import read_rig
 from tasks.schemas import IMAGES, MATCH_LOG, OBSERVATIONS, RECON_POINTS, RECON_POSES, TRACKS
+from tasks.self_calibration import (
+    INITIAL_RIG_FILE,
+    rig_json,
+    self_calibration_of,
+    with_station_relative_pose,
+)
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
@@ -59,6 +65,11 @@ def _compute(
 ) -> None:
     observations, images = stage_inputs(store, inputs)
     rig = read_rig(inputs["calibrate"].dir)
+    self_params = self_calibration_of(inputs["calibrate"].dir)
+    if self_params is not None:  # no calibration: the relative pose from the stations first
+        rig, record = with_station_relative_pose(rig, observations, images, self_params)
+        writer.write_json(INITIAL_RIG_FILE, rig_json(rig, "self-calibration: stations' mean"))
+        writer.write_json("relative_pose_stations.json", record)
     result = reconstruct(observations, images, rig, params)
     writer.write_table(RECON_POSES, result.poses)
     writer.write_table(TRACKS, result.tracks)

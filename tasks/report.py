@@ -25,7 +25,8 @@ from tasks import compute_pool, report_selection
 from tasks import report_figures as rf
 from tasks.report_content import ReportContent, collect
 from tasks.report_html import render_page
-from tasks.schemas import FLATNESS_SUMMARY
+from tasks.report_thumbnails import thumbnails
+from tasks.schemas import FLATNESS_SUMMARY, IMAGES
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import ReportParams
 from tasks.store import StageRef, StageWriter, Store, code_version
@@ -82,11 +83,27 @@ def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
     return {name: compute_pool.result(future) for name, future in drawing.items()}
 
 
+def _replayed(store: Store, acquire: StageRef) -> bool:
+    """Stored photographs (a replay), not rendered ones: those get thumbnails."""
+    images = store.read_table(acquire, IMAGES)
+    return (
+        "source_path" in images and bool(len(images)) and bool(images["source_path"].notna().all())
+    )
+
+
 def _compute(
     writer: StageWriter, params: ReportStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     p = params.report
     content = collect(store, inputs, p.title, p.tolerance_mm, params.run_id)
+    if "acquire" in inputs and "extract" in inputs and _replayed(store, inputs["acquire"]):
+        content.thumbnails = thumbnails(
+            store,
+            inputs["acquire"],
+            inputs["extract"],
+            content.adjust.get("residuals"),
+            content.adjust.get("rejected_observations"),
+        )
     figs = figures(content, p.figure_dpi)
     for name, data in figs.items():
         writer.file(f"figures/{name}.png").write_bytes(data)

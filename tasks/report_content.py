@@ -59,6 +59,7 @@ class ReportContent:
     missing: dict[str, str] = field(default_factory=dict)
     verdict: Verdict | None = None
     all_points: pd.DataFrame | None = None  # every points3d row, on_surface or not
+    thumbnails: list[tuple[str, bytes, str]] = field(default_factory=list)  # replayed images
 
 
 def decide(

@@ -17,6 +17,7 @@ import pandas as pd
 
 from tasks.report_content import ReportContent
 from tasks.report_selection import excluded_block, scale_note
+from tasks.report_thumbnails import thumbnails_block
 
 CSS = """
 body{font-family:"DejaVu Sans",Arial,sans-serif;max-width:1120px;margin:1.5em auto;padding:0 1em;
@@ -362,6 +363,7 @@ def render_page(
         ("qa", "QA gates"),
         ("de-pso", "DE-PSO"),
         ("rejected", "Rejected"),
+        ("images", "Images"),
         ("compare", "Comparison"),
     ]
     if c.truth_check is not None:
@@ -377,6 +379,6 @@ def render_page(
         f" &middot; flatness evaluated {html.escape(str(finished or '?'))} UTC</div>"
         f"{_verdict(c)}{scale_note(c)}<nav>{nav}</nav>{_surface(c, figures)}{excluded_block(c, figures)}"
         f"{_uncertainty(c, figures)}"
-        f"{_photogrammetry(c, figures, max_rows)}{_convergence(c, figures)}{_compare(c)}"
+        f"{_photogrammetry(c, figures, max_rows)}{thumbnails_block(c.thumbnails)}{_convergence(c, figures)}{_compare(c)}"
         f"{_simulation(c, figures)}{_provenance(c, software)}</body></html>"
     )

@@ -36,7 +36,7 @@ FloatArray = NDArray[np.float64]
 
 
 class SelfCalibrationParams(Params):
-    """`[calibrate.self]`: nominal values for a camera whose EXIF lacks them.
+    """`[calibrate.nominal]`: nominal values for a camera whose EXIF lacks them.
 
     ``focal_length_mm`` and ``sensor_width_mm`` win over EXIF when given (EXIF of these values
     is often absent or rounded); ``pixel_pitch_um`` is the sensor's pixel pitch, with
@@ -65,13 +65,13 @@ def initial_intrinsics(
     """A pinhole start for one camera (image size in px; see the module docstring).
 
     Raises:
-        InputError: no focal length (EXIF or `calibrate.self.focal_length_mm`), or neither a
+        InputError: no focal length (EXIF or `calibrate.nominal.focal_length_mm`), or neither a
             sensor width nor a pixel pitch.
     """
     focal = params.focal_length_mm or exif_focal_mm
     if not focal:
         raise InputError(
-            f"{label}: EXIF has no focal length and calibrate.self.focal_length_mm is not set"
+            f"{label}: EXIF has no focal length and calibrate.nominal.focal_length_mm is not set"
         )
     width = params.sensor_width_mm or exif_sensor_width_mm
     if width:
@@ -80,8 +80,8 @@ def initial_intrinsics(
         pixel_mm = params.pixel_pitch_um * 1e-3 / params.image_scale
     else:
         raise InputError(
-            f"{label}: no sensor size (EXIF) and neither calibrate.self.sensor_width_mm nor "
-            "calibrate.self.pixel_pitch_um is set"
+            f"{label}: no sensor size (EXIF) and neither calibrate.nominal.sensor_width_mm nor "
+            "calibrate.nominal.pixel_pitch_um is set"
         )
     f_px = focal / pixel_mm
     return CameraIntrinsics(

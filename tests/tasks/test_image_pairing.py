@@ -159,3 +159,17 @@ def test_reprocess_cli_refuses_three_cameras_before_storing(tmp_path: Path) -> N
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "3 cameras" in out.stderr
     assert not store.exists() or not any(store.rglob("run.json"))
+
+
+def test_reprocess_self_mode_without_a_focal_length_is_one_line(tmp_path: Path) -> None:
+    folder = _folder(tmp_path, [5, 7], [5, 7])
+    store = tmp_path / "store"
+    env = {**os.environ, "IVMP_STORE": str(store)}
+    args = ["reprocess", str(folder), "--pair", PAIR, "--set", 'calibrate.mode="self"']
+    out = subprocess.run(
+        [sys.executable, "-m", "flows.cli", *args, "--set", "calibrate.nominal.sensor_width_mm=23.5"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.strip().count("\n") == 0 and "EXIF has no focal length" in out.stderr
+    assert not store.exists() or not any(store.rglob("run.json"))

@@ -1,0 +1,145 @@
+"""Self-calibration (`calibrate.mode = "self"`) across the stages, for campaigns without a
+calibration: the calibrate stage stores a starting rig (intrinsics from EXIF or config keys,
+`ivmp_core.calibration.self_calibration.initial_intrinsics`; a placeholder relative pose), the
+reconstruct stage replaces the relative pose by the robust mean of the registered stations'
+(`relative_pose_from_stations`) and stores it as `rig_initial.json`, and the adjust stage
+starts from that rig and refines intrinsics and relative pose (rig-constrained, self-
+calibrating; scale free: bars or known distances fix it, else it is recorded as unknown).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from PIL import Image
+
+from ivmp_core.calibration.self_calibration import (
+    SelfCalibrationParams,
+    coded_correspondences,
+    initial_intrinsics,
+    relative_pose_from_stations,
+)
+from ivmp_core.errors import InputError
+from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
+
+SELF_FILE = "self_calibration.json"  # in the calibrate stage: the mode and the starting values
+INITIAL_RIG_FILE = "rig_initial.json"  # in the reconstruct stage: the rig with its relative pose
+EXIF_FOCAL_LENGTH = 37386
+
+
+def exif_focal_mm(path: str | Path) -> float | None:
+    """EXIF FocalLength of an image file in mm, or None when it has none."""
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif()
+            value = exif.get_ifd(0x8769).get(EXIF_FOCAL_LENGTH) or exif.get(EXIF_FOCAL_LENGTH)
+    except (OSError, ValueError):
+        return None
+    try:
+        return float(value) if value else None
+    except (TypeError, ValueError):
+        return None
+
+
+def starting_rig(replay: Any, params: SelfCalibrationParams) -> tuple[Rig, dict[str, Any]]:
+    """The starting rig of a replay's cameras (first image of each) and where its values came
+    from. Raises InputError (one line) when a focal length or a sensor size is missing."""
+    cams: dict[str, CameraIntrinsics] = {}
+    sources: dict[str, Any] = {}
+    for cam in CAMERAS:
+        first = next((f for f in replay.files if f.camera == cam), None)
+        if first is None:
+            raise InputError(f"calibrate.mode=self: no {cam}-camera image")
+        with Image.open(first.path) as im:
+            width, height = im.size
+        exif = exif_focal_mm(first.path)
+        cams[cam] = initial_intrinsics(
+            width, height, params, exif_focal_mm=exif, label=f"{Path(first.path).name}"
+        )
+        sources[cam] = {
+            "image": first.path,
+            "focal_length_mm": params.focal_length_mm or exif,
+            "focal_length_from": "config" if params.focal_length_mm else "EXIF",
+            "fx_px": cams[cam].fx_px,
+        }
+    rig = Rig(main=cams["main"], assistant=cams["assistant"], t_mm=(-params.baseline_mm, 0.0, 0.0))
+    return rig, sources
+
+
+def rig_json(rig: Rig, source: str) -> dict[str, Any]:
+    """A rig in the `ivmp calibrate --json` layout that `tasks.calibrate.read_rig` reads."""
+    out: dict[str, Any] = {"source": source}
+    for cam in CAMERAS:
+        c = rig.intrinsics(cam)
+        out[cam] = {
+            "fx": c.fx_px,
+            "fy": c.fy_px,
+            "cx": c.cx_px,
+            "cy": c.cy_px,
+            "dist": list(c.dist),
+            "width_px": c.width_px,
+            "height_px": c.height_px,
+        }
+    out["assistant_from_main"] = {"R": [list(r) for r in rig.R], "t_mm": list(rig.t_mm)}
+    return out
+
+
+def self_calibration_of(calibrate_dir: str | Path) -> SelfCalibrationParams | None:
+    """The self-calibration parameters when the calibrate stage is in self mode, else None."""
+    path = Path(calibrate_dir) / SELF_FILE
+    if not path.is_file():
+        return None
+    return SelfCalibrationParams.model_validate(json.loads(path.read_text())["parameters"])
+
+
+def with_station_relative_pose(
+    rig: Rig, observations: pd.DataFrame, images: pd.DataFrame, params: SelfCalibrationParams
+) -> tuple[Rig, dict[str, Any]]:
+    """`rig` with the relative pose from the stations, and a JSON record of each station's."""
+    pairs = coded_correspondences(observations, images)
+    pose = relative_pose_from_stations(pairs, rig.main, rig.assistant, params)
+    new = rig.model_copy(
+        update={
+            "R": tuple(tuple(float(v) for v in row) for row in pose.R),
+            "t_mm": tuple(float(v) for v in pose.t_mm),
+        }
+    )
+    kept = pose.kept
+    record = {
+        "stations": [
+            {
+                "station_id": int(s),
+                "n_inliers": int(n),
+                "rotation_off_deg": float(a),
+                "direction_off_deg": float(d),
+                "used": bool(k),
+            }
+            for s, n, a, d, k in zip(
+                pose.station_ids,
+                pose.n_inliers,
+                pose.angles_deg,
+                pose.direction_deg,
+                kept,
+                strict=True,
+            )
+        ],
+        "rotation_spread_deg": float(np.sqrt(np.mean(pose.angles_deg[kept] ** 2))),
+        "direction_spread_deg": float(np.sqrt(np.mean(pose.direction_deg[kept] ** 2))),
+        "baseline_mm": params.baseline_mm,
+        "scale": "nominal baseline (unknown until scale bars or distances fix it)",
+    }
+    return new, record
+
+
+def read_initial_rig(reconstruct_dir: str | Path) -> Rig | None:
+    """The rig the reconstruct stage initialised by self-calibration, or None."""
+    path = Path(reconstruct_dir) / INITIAL_RIG_FILE
+    if not path.is_file():
+        return None
+    from tasks.calibrate import rig_from_calibration
+
+    return rig_from_calibration(json.loads(path.read_text()), str(path))
