@@ -34,7 +34,7 @@ def _to_8bit(image: np.ndarray) -> np.ndarray:
 def draw_thumbnail(
     image: np.ndarray, obs: pd.DataFrame, rejected: pd.DataFrame, width_px: int = THUMB_WIDTH_PX
 ) -> bytes:
-    """PNG of `image` scaled to `width_px` with the observations (u_px, v_px, code_id) and the
+    """JPEG of `image` scaled to `width_px` with the observations (u_px, v_px, code_id) and the
     rejected ones (u_px, v_px) drawn on it."""
     canvas = _to_8bit(image)
     k = width_px / canvas.shape[1]
@@ -51,7 +51,8 @@ def draw_thumbnail(
     for r in rejected.itertuples():
         p = (round(r.u_px * k), round(r.v_px * k))
         cv2.drawMarker(canvas, p, (30, 30, 220), cv2.MARKER_TILTED_CROSS, 9, 2)
-    ok, buf = cv2.imencode(".png", canvas)
+    # JPEG: 38 thumbnails are ~1 MB of page instead of ~6 MB as PNG.
+    ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])
     if not ok:  # pragma: no cover - OpenCV encodes any 8-bit BGR array
         raise OSError("could not encode a thumbnail")
     return buf.tobytes()
@@ -64,7 +65,7 @@ def thumbnails(
     residuals: pd.DataFrame | None,
     rejected: pd.DataFrame | None,
 ) -> list[tuple[str, bytes, str]]:
-    """(image_id, PNG, caption) per stored image, in station order."""
+    """(image_id, JPEG, caption) per stored image, in station order."""
     images = store.read_table(acquire, IMAGES).sort_values(["station_id", "camera"])
     obs = store.read_table(extract, OBSERVATIONS)
     rej = rejected if rejected is not None else pd.DataFrame(columns=["image_id", "u_px", "v_px"])
@@ -90,7 +91,7 @@ def thumbnails_block(items: list[tuple[str, bytes, str]]) -> str:
         return ""
     figs = "".join(
         f'<figure id="thumb-{html.escape(i)}"><img alt="{html.escape(c)}" style="width:480px" '
-        f'src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+        f'src="data:image/jpeg;base64,{base64.b64encode(png).decode()}">'
         f"<figcaption>{html.escape(c)}</figcaption></figure>"
         for i, png, c in items
     )

@@ -19,9 +19,9 @@ def test_thumbnail_draws_coded_uncoded_and_rejected_where_they_are() -> None:
     thumb = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     assert thumb.shape[:2] == (200, 400)
     b, g, r = (thumb[..., i].astype(int) for i in range(3))
-    green = (g > 120) & (r < 90)
-    blue = (b > 150) & (r < 60) & (g < 150)
-    red = (r > 180) & (g < 80)
+    green = (g - r > 35) & (g - b > 30)
+    blue = (b - r > 50) & (b - g > 25)
+    red = (r - g > 100) & (r > b + 60)
     ys, xs = np.nonzero(green)
     assert abs(np.median(xs) - 50) < 20 and abs(np.median(ys) - 50) < 20  # coded at (100, 100)/2
     ys, xs = np.nonzero(blue)
@@ -29,5 +29,5 @@ def test_thumbnail_draws_coded_uncoded_and_rejected_where_they_are() -> None:
     ys, xs = np.nonzero(red)
     assert abs(np.median(xs) - 200) < 4 and abs(np.median(ys) - 100) < 4
     page = thumbnails_block([("s000_main", png, "s000_main: 1 coded, 1 uncoded, 1 rejected")])
-    assert 'id="images"' in page and "1 rejected" in page and page.count("data:image/png") == 1
+    assert 'id="images"' in page and "1 rejected" in page and page.count("data:image/jpeg") == 1
     assert thumbnails_block([]) == ""
