@@ -90,8 +90,12 @@ def _halves(images: Path, tmp: Path) -> tuple[Path, Path]:
 
 def split_half(run_a: str, run_b: str) -> None:
     a, b = _points(run_a), _points(run_b)
+    # Coded targets only: an uncoded target's label is generated per run (`ivmp compare`
+    # matches those by position; here the comparison must not depend on that matching).
     common = [
-        t for t in a.index if t in b.index and a.at[t, "on_surface"] and b.at[t, "on_surface"]
+        t
+        for t in a.index
+        if str(t).isdigit() and t in b.index and a.at[t, "on_surface"] and b.at[t, "on_surface"]
     ]
     xa = a.loc[common, ["x_mm", "y_mm", "z_mm"]].to_numpy()
     xb = b.loc[common, ["x_mm", "y_mm", "z_mm"]].to_numpy()
@@ -99,7 +103,7 @@ def split_half(run_a: str, run_b: str) -> None:
         a.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy() ** 2
         + b.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy() ** 2
     )
-    print(f"\n1. split-half repeatability: {len(common)} common surface targets")
+    print(f"\n1. split-half repeatability: {len(common)} coded surface targets in both halves")
     print(
         "| alignment | RMS dx | RMS dy | RMS dz | reported sqrt(sA^2+sB^2) x/y/z | reported/actual x/y/z |"
     )

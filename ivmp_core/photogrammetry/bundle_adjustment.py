@@ -461,7 +461,11 @@ def adjust(
         "refine_sensor_from_rig": params.refine_sensor_from_rig,
         "eccentricity": _eccentricity_summary(ecc, params.eccentricity_passes),
         "calibration_uncertainty": (
-            "propagated"
+            "adjusted: the refined intrinsics"
+            + (" and relative pose" if params.refine_sensor_from_rig else "")
+            + " are unknowns of the adjustment and of its covariance"
+            if free and rig_covariance is None
+            else "propagated"
             if rig_covariance is not None and params.propagate_calibration
             else "not propagated (the calibration carries no covariance)"
             if rig_covariance is None
