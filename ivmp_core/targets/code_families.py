@@ -162,10 +162,13 @@ class CodeFamily:
         word = int(np.sum(hard.astype(np.int64) << np.arange(self.n_bits)))
         canon = int(rotation_class_table(self.n_bits)[word])
         number = self._by_word.get(canon)
-        table = _family_bits(self)  # (n_codes * n_bits, n_bits) bool
-        differ = table != hard[None, :]
-        cost = np.where(differ, np.abs(e)[None, :], 0.0).sum(axis=1)
-        hamming = differ.sum(axis=1)
+        # For code rows b (0/1) and the read h: [b != h] = b + h - 2 b h, so the summed
+        # evidence |e| over differing sectors, and their count, are two matrix products.
+        table, ones = _family_bits(self)  # (n_codes * n_bits, n_bits) float64, row sums
+        a = np.abs(e)
+        h = hard.astype(np.float64)
+        cost = table @ (a - 2.0 * h * a) + float(h @ a)
+        hamming = np.rint(ones + h.sum() - 2.0 * (table @ h)).astype(np.int64)
         if number is not None:
             other = _family_numbers(self) != number
             cost, hamming = cost[other], hamming[other]
@@ -178,9 +181,10 @@ class CodeFamily:
 
 
 @lru_cache(maxsize=8)
-def _family_bits(family: CodeFamily) -> np.ndarray:
+def _family_bits(family: CodeFamily) -> tuple[np.ndarray, np.ndarray]:
     rot = _rotations(np.asarray(family.words), family.n_bits).ravel()
-    return _bits(rot, family.n_bits)
+    table = _bits(rot, family.n_bits).astype(np.float64)
+    return table, table.sum(axis=1)
 
 
 @lru_cache(maxsize=8)
@@ -188,7 +192,13 @@ def _family_numbers(family: CodeFamily) -> np.ndarray:
     return np.repeat(np.asarray(family.numbers), family.n_bits)
 
 
-def family_from_lookup(name: str, n_bits: int, rows: np.ndarray, **kw: object) -> CodeFamily:
+def family_from_lookup(
+    name: str,
+    n_bits: int,
+    rows: np.ndarray,
+    ring: CodeRingGeometry | None = None,
+    description: str = "",
+) -> CodeFamily:
     """A family from a lookup table: ``rows`` (N, 2) int = (target number, word in any rotation),
     as MMVII's ``14bit_lookup.txt``."""
     rows = np.asarray(rows, dtype=np.int64)
@@ -196,8 +206,13 @@ def family_from_lookup(name: str, n_bits: int, rows: np.ndarray, **kw: object) -
         raise InputError(f"lookup of {name}: expected (number, {n_bits}-bit word) rows")
     canon = rotation_class_table(n_bits)[rows[:, 1]]
     return CodeFamily(
-        name, n_bits, tuple(int(c) for c in canon), tuple(int(n) for n in rows[:, 0]), **kw
-    )  # type: ignore[arg-type]
+        name,
+        n_bits,
+        tuple(int(c) for c in canon),
+        tuple(int(n) for n in rows[:, 0]),
+        ring or CodeRingGeometry(),
+        description,
+    )
 
 
 @lru_cache(maxsize=len(FAMILY_NAMES))
