@@ -38,18 +38,20 @@ def draw_thumbnail(
     rejected ones (u_px, v_px) drawn on it."""
     canvas = _to_8bit(image)
     k = width_px / canvas.shape[1]
-    canvas = cv2.resize(canvas, (width_px, max(1, round(canvas.shape[0] * k))), cv2.INTER_AREA)
-    for r in obs.itertuples():
-        p = (round(r.u_px * k), round(r.v_px * k))
-        coded = not pd.isna(r.code_id)
+    size = (width_px, max(1, round(canvas.shape[0] * k)))
+    canvas = cv2.resize(canvas, size, interpolation=cv2.INTER_AREA)
+    codes = obs["code_id"].astype("Int64").tolist()
+    for u, v, code in zip(obs["u_px"], obs["v_px"], codes, strict=True):
+        p = (round(float(u) * k), round(float(v) * k))
+        coded = code is not pd.NA and code is not None
         cv2.circle(canvas, p, 5 if coded else 3, (40, 170, 40) if coded else (200, 120, 30), 1)
         if coded:
             cv2.putText(
-                canvas, str(int(r.code_id)), (p[0] + 5, p[1] - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
+                canvas, str(code), (p[0] + 5, p[1] - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
                 (20, 140, 20), 1, cv2.LINE_AA,
             )  # fmt: skip
-    for r in rejected.itertuples():
-        p = (round(r.u_px * k), round(r.v_px * k))
+    for u, v in zip(rejected["u_px"], rejected["v_px"], strict=True):
+        p = (round(float(u) * k), round(float(v) * k))
         cv2.drawMarker(canvas, p, (30, 30, 220), cv2.MARKER_TILTED_CROSS, 9, 2)
     # JPEG: 38 thumbnails are ~1 MB of page instead of ~6 MB as PNG.
     ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])
@@ -73,7 +75,7 @@ def thumbnails(
     for img in images.itertuples():
         mine = obs[obs["image_id"] == img.image_id]
         bad = rej[rej["image_id"] == img.image_id]
-        picture = read_image(Path(acquire.dir) / img.path)
+        picture = read_image(Path(acquire.dir) / str(img.path))
         caption = f"{img.image_id}: {int(mine['code_id'].notna().sum())} coded, "
         caption += f"{int(mine['code_id'].isna().sum())} uncoded, {len(bad)} rejected"
         if residuals is not None:

@@ -117,7 +117,7 @@ class RelativePose:
 def _normalised(uv: FloatArray, cam: CameraIntrinsics) -> FloatArray:
     dist = np.asarray(cam.dist, dtype=np.float64)
     pts = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), cam.matrix, dist)
-    return pts.reshape(-1, 2)
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 2)
 
 
 def _station_pose(
@@ -136,7 +136,9 @@ def _station_pose(
     n, r, t, _ = cv2.recoverPose(e, a, b, np.eye(3), mask=mask)
     if n < 5:
         return None
-    return r, t.reshape(3) / np.linalg.norm(t), int(n)
+    r64 = np.asarray(r, dtype=np.float64)
+    t64 = np.asarray(t, dtype=np.float64).reshape(3)
+    return r64, t64 / np.linalg.norm(t64), int(n)
 
 
 def _rotation_angle_deg(r: FloatArray) -> float:
@@ -220,11 +222,12 @@ def coded_correspondences(
     once = obs.groupby(["image_id", "code_id"])["u_px"].transform("size") == 1
     obs = obs[once]
     out: dict[int, tuple[FloatArray, FloatArray]] = {}
-    for sid, grp in obs.groupby("station_id"):
+    for sid_key, grp in obs.groupby("station_id"):
+        sid = int(str(sid_key))
         m = grp[grp["camera"] == "main"].set_index("code_id")
         a = grp[grp["camera"] == "assistant"].set_index("code_id")
         common = m.index.intersection(a.index)
-        out[int(sid)] = (
+        out[sid] = (
             m.loc[common, ["u_px", "v_px"]].to_numpy(dtype=np.float64),
             a.loc[common, ["u_px", "v_px"]].to_numpy(dtype=np.float64),
         )

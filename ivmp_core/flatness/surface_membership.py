@@ -155,10 +155,10 @@ def select_surface(
         scale = trimmed_scale(residual)
         threshold = max(s.limit_mm, s.k_sigma * scale)
         off = np.abs(residual) > threshold
-        for i in np.flatnonzero(off):
-            on[i] = False
-            reasons[ids[i]] = (
-                f"off the surface: {residual[i]:+.2f} mm from the robust degree-{s.degree} fit "
+        for j in np.flatnonzero(off).tolist():
+            on[j] = False
+            reasons[ids[j]] = (
+                f"off the surface: {residual[j]:+.2f} mm from the robust degree-{s.degree} fit "
                 f"(limit {s.limit_mm:g} mm and {s.k_sigma:g} x {scale:.3g} mm)"
             )
     include = set(params.include)
