@@ -104,6 +104,7 @@ def _points_table(point_ids, points, sigma) -> pd.DataFrame:
             "sy_mm": sigma[:, 1],
             "sz_mm": sigma[:, 2],
             "panel": None,
+            "on_surface": True,  # an imported network: every point as given
         }
     )
 

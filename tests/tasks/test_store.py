@@ -34,6 +34,7 @@ def _points(n: int = 5) -> pd.DataFrame:
             "sy_mm": np.nan,
             "sz_mm": np.nan,
             "panel": None,
+            "on_surface": True,
         }
     )
 
@@ -243,4 +244,4 @@ def test_schema_rejects_missing_extra_and_null_columns() -> None:
         POINTS3D.to_arrow(df.assign(target_id=None))
     table = POINTS3D.to_arrow(df)
     POINTS3D.check(table)
-    assert table.schema.metadata[b"ivmp_schema_version"] == b"1"
+    assert table.schema.metadata[b"ivmp_schema_version"] == str(POINTS3D.version).encode()
