@@ -15,12 +15,30 @@ from tasks import report as report_stage
 def _calibrate_params(cfg: Any, src: Any) -> calibrate.CalibrateStageParams:
     assert cfg.rig is not None, "the config is resolved before a run starts"
     return calibrate.stage_params(
-        cfg.calibrate, cfg.rig, cfg.acquire.render, cfg.acquire.seed, cfg.simulated
+        cfg.calibrate,
+        cfg.rig,
+        cfg.acquire.render,
+        cfg.acquire.seed,
+        cfg.simulated,
+        replay=cfg.acquire.replay,
     )
 
 
 def _adjust_params(cfg: Any, src: Any) -> adjust.AdjustStageParams:
-    return adjust.AdjustStageParams(adjust=cfg.adjust.params(), scale_bars=cfg.scale_bars())
+    params = cfg.adjust.params()
+    if cfg.calibrate.mode == "self":  # no calibration: the adjustment calibrates the rig
+        params = params.model_copy(
+            update={
+                "refine_sensor_from_rig": True,
+                "refine_focal_length": True,
+                "refine_principal_point": True,
+                "refine_distortion": True,
+                "propagate_calibration": False,
+            }
+        )
+    return adjust.AdjustStageParams(
+        adjust=params, scale_bars=cfg.scale_bars(), surface=cfg.flatness.selection()
+    )
 
 
 PHOTOGRAMMETRY = ("acquire", "calibrate", "extract")
@@ -57,7 +75,7 @@ _DOWNSTREAM: tuple[Step, ...] = (
     Step(
         flatness_stage.SPEC,
         flatness_stage.flatness_task,
-        lambda cfg, src: cfg.flatness,
+        lambda cfg, src: cfg.flatness.params(),
         inputs=("adjust",),
     ),
 )
@@ -72,7 +90,7 @@ def _report(inputs: tuple[str, ...]) -> Step:
     )
 
 
-_REPORT_INPUTS = ("acquire", "calibrate", "reconstruct", "adjust", "flatness")
+_REPORT_INPUTS = ("acquire", "calibrate", "extract", "reconstruct", "adjust", "flatness")
 
 # The inspection's report also shows the plan's prediction beside the result (network design).
 INSPECTION_PIPELINE: tuple[Step, ...] = (

@@ -52,7 +52,7 @@ OBSERVATION_PIPELINE: tuple[Step, ...] = (
     Step(
         flatness_stage.SPEC,
         flatness_stage.flatness_task,
-        lambda cfg, src: cfg.flatness,
+        lambda cfg, src: cfg.flatness.params(),
         inputs=("adjust",),
     ),
     Step(

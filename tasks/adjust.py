@@ -23,11 +23,13 @@ from typing import Any
 import numpy as np
 from prefect import task
 
+from ivmp_core.flatness.surface_membership import SurfaceSelectionParams, select_surface
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from tasks.calibrate import read_rig, read_rig_covariance
 from tasks.covariance_table import blocks_to_table, factored_to_table
+from tasks.flatness import SURFACE_SUMMARY
 from tasks.reconstruct import stage_inputs
 from tasks.schemas import (
     ADJUSTED_POSES,
@@ -42,12 +44,14 @@ from tasks.schemas import (
     SCALE_BARS,
     TRACKS,
 )
+from tasks.self_calibration import read_initial_rig
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
 # v4: rejection bounded by adjust.max_reject_fraction (summary: rejection_bounded);
-# v5: the covariance stored factored.
-SPEC = StageSpec("adjust", 5)
+# v5: the covariance stored factored; v6: points3d.on_surface from the surface selection
+# (surface_selection.json).
+SPEC = StageSpec("adjust", 6)
 
 
 class AdjustStageParams(Params):
@@ -55,6 +59,11 @@ class AdjustStageParams(Params):
 
     adjust: AdjustParams = AdjustParams()
     scale_bars: tuple[ScaleBarSpec, ...] = ()
+    surface: SurfaceSelectionParams = SurfaceSelectionParams()
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
 
 
 def _json_safe(obj: Any) -> Any:
@@ -75,7 +84,7 @@ def _compute(
     writer: StageWriter, params: AdjustStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     observations, images = stage_inputs(store, inputs)
-    rig = read_rig(inputs["calibrate"].dir)
+    rig = read_initial_rig(inputs["reconstruct"].dir) or read_rig(inputs["calibrate"].dir)
     rig_covariance = read_rig_covariance(inputs["calibrate"].dir)
     recon = inputs["reconstruct"]
     result = adjust(
@@ -90,6 +99,27 @@ def _compute(
         rig_covariance,
     )
     points = result.points3d.assign(panel=None)
+    ids = points["target_id"].astype(str).tolist()
+    selection = select_surface(ids, points[["x_mm", "y_mm", "z_mm"]].to_numpy(), params.surface)
+    points["on_surface"] = selection.on_surface
+    writer.write_json(
+        SURFACE_SUMMARY,
+        {
+            "n_points": len(ids),
+            "n_on_surface": int(selection.on_surface.sum()),
+            "excluded_target_ids": sorted(selection.reasons),
+            "reasons": selection.reasons,
+            "robust_scale_mm": _finite_or_none(selection.scale_mm),
+            "threshold_mm": _finite_or_none(selection.threshold_mm),
+            "parameters": params.surface.model_dump(mode="json"),
+        },
+    )
+    if selection.reasons:
+        print(
+            f"adjust: {len(selection.reasons)} target(s) left out of the flatness: "
+            + "; ".join(f"{t}: {r}" for t, r in sorted(selection.reasons.items())[:5]),
+            file=sys.stderr,
+        )
     writer.write_table(POINTS3D, points[POINTS3D.column_names])
     if result.covariance is not None:
         ids = list(points["target_id"])

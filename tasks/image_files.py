@@ -8,15 +8,13 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Literal
 
 import cv2
 import numpy as np
 
 from devices.image_bytes import decode_image, truncated_png
 from ivmp_core.errors import InputError
-from tasks.stage_params import ReplayFile, ReplaySource
-from tasks.store import sha256_file
+from tasks.stage_params import ReplaySource
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm")
 
@@ -31,7 +29,14 @@ def read_image(path: Path | str) -> np.ndarray:
     data = path.read_bytes()
     if truncated_png(data):
         raise InputError(f"{path}: truncated PNG (the file ends before its IEND chunk)")
-    image = decode_image(data)
+    # libtiff warns on stderr about every vendor tag it does not know (a camera TIFF has
+    # several); an unreadable file is still reported below, in one line.
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        image = decode_image(data)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if image is None:
         raise InputError(f"{path}: not a readable image (truncated or unsupported format)")
     if image.ndim == 3:
@@ -58,32 +63,10 @@ def to_grey(image: np.ndarray) -> np.ndarray:
 
 
 def replay_source(folder: Path | str, main_glob: str, assistant_glob: str) -> ReplaySource:
-    """The stored images of a folder as a replay: k-th main and k-th assistant = station k."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError(f"{folder}: replay folder not found")
-    mains = sorted(folder.glob(main_glob))
-    assistants = sorted(folder.glob(assistant_glob))
-    if not mains:
-        raise InputError(f"{folder}: no main-camera images match {main_glob!r}")
-    if len(mains) != len(assistants):
-        raise InputError(
-            f"{folder}: {len(mains)} main images ({main_glob!r}) but {len(assistants)} "
-            f"assistant images ({assistant_glob!r})"
-        )
-    by_camera: tuple[tuple[Literal["main", "assistant"], list[Path]], ...] = (
-        ("main", mains),
-        ("assistant", assistants),
-    )
-    files = [
-        ReplayFile(path=str(p.resolve()), sha256=sha256_file(p), camera=cam, station_id=k)
-        for cam, paths in by_camera
-        for k, p in enumerate(paths)
-    ]
-    refuse_duplicate_images(
-        [(f.sha256, f"station {f.station_id} {f.camera} {f.path}") for f in files]
-    )
-    return ReplaySource(files=tuple(files))
+    """The stored images of a folder as a replay, paired by name (`tasks.image_pairing`)."""
+    from tasks.image_pairing import pair_images
+
+    return pair_images(folder, main_glob=main_glob, assistant_glob=assistant_glob)
 
 
 def refuse_duplicate_images(images: Iterable[tuple[str, str]]) -> None:

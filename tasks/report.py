@@ -21,15 +21,17 @@ import numpy as np
 from prefect import task
 
 from ivmp_core.params import Params
-from tasks import compute_pool, report_design
+from tasks import compute_pool, report_design, report_selection
 from tasks import report_figures as rf
 from tasks.report_content import ReportContent, collect
 from tasks.report_html import render_page
-from tasks.schemas import FLATNESS_SUMMARY
+from tasks.report_thumbnails import thumbnails
+from tasks.schemas import FLATNESS_SUMMARY, IMAGES
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import ReportParams
 from tasks.store import StageRef, StageWriter, Store, code_version
 
+# 3: the block of targets left out of the flatness (tasks.report_selection).
 SPEC = StageSpec("report", 3)
 
 
@@ -75,8 +77,18 @@ def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
         jobs["de_pso_convergence"] = (rf.convergence, c.convergence, s["flatness_mm"], dpi)
     if c.truth_errors is not None and len(c.truth_errors):
         jobs["truth_errors"] = (rf.truth_errors, c.truth_errors, dpi)
+    if c.all_points is not None and not c.all_points["on_surface"].all():
+        jobs["excluded_map"] = (report_selection.excluded_map, c.all_points, normal, dpi)
     drawing = {name: compute_pool.submit(*job) for name, job in jobs.items()}
     return {name: compute_pool.result(future) for name, future in drawing.items()}
+
+
+def _replayed(store: Store, acquire: StageRef) -> bool:
+    """Stored photographs (a replay), not rendered ones: those get thumbnails."""
+    images = store.read_table(acquire, IMAGES)
+    return (
+        "source_path" in images and bool(len(images)) and bool(images["source_path"].notna().all())
+    )
 
 
 def _compute(
@@ -84,6 +96,14 @@ def _compute(
 ) -> None:
     p = params.report
     content = collect(store, inputs, p.title, p.tolerance_mm, params.run_id)
+    if "acquire" in inputs and "extract" in inputs and _replayed(store, inputs["acquire"]):
+        content.thumbnails = thumbnails(
+            store,
+            inputs["acquire"],
+            inputs["extract"],
+            content.adjust.get("residuals"),
+            content.adjust.get("rejected_observations"),
+        )
     figs = figures(content, p.figure_dpi)
     for name, data in figs.items():
         writer.file(f"figures/{name}.png").write_bytes(data)
