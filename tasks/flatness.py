@@ -36,7 +36,8 @@ from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
 # 2: Monte Carlo uncertainty (flatness_uncertainty table, summary keys).
-SPEC = StageSpec("flatness", 3)
+# 4: the 95 % interval never collapses at 0 (noise-dominated rule); MC standard errors.
+SPEC = StageSpec("flatness", 4)
 
 
 def points_input(inputs: dict[str, StageRef]) -> StageRef:

@@ -7,31 +7,9 @@ x + L z (L L^T = covariance, z standard normal) is evaluated exactly like the me
 Correlations are kept: a common-mode (datum) error moves every point together and leaves the
 flatness unchanged, so it must not inflate the uncertainty.
 
-Why the estimate and the interval are bias-corrected: the minimum zone is the width of the
-extreme points, so noise makes it larger on average (a max of noisy values is biased upwards),
-most when many points compete for the extremes (a cylindrical bow: whole rows of targets share
-the extreme height). The draws, which add a second dose of the same noise on top of the
-measured points, show the effect: their mean exceeds the measured figure F by b_mc. The bias
-of F itself is estimated as bias = b_mc / (sqrt(2) - 1): where the bias matters it grows like
-the noise's standard deviation (the width of a max of competing noisy values), and the draws
-see noise variance 2 sigma^2 against the measurement's sigma^2, so b_mc = (sqrt(2) - 1) bias;
-where the extremes are well separated b_mc and bias are both ~0. (Using b_mc itself, the
-plain bootstrap correction, leaves ~60 % of the bias in: bench/coverage.py.) The corrected
-estimate is F - bias. The correction carries a standard uncertainty u_bias = 0.3 bias
-(`U_BIAS_FRACTION`), from two measured parts (bench/coverage.py, 100 repetitions per regime,
-observation-level and covariance modes): the estimate varies from one measurement to the next
-by 0.18-0.24 of itself (it depends on which points happen to compete), and the sqrt growth it
-assumes overstates the bias by 4-39 % where the extremes are partly separated (there the bias
-grows faster than sigma); sqrt(0.22^2 + 0.2^2) ~ 0.3. (0.4 bias over-covered the waves regime,
-100 %; a rectangular [0, 2 bias], bias / sqrt(3), over-covered three of six regimes; fitting the
-growth exponent from a second, wider set of draws doubled the estimate's spread, 0.37-0.48, and
-under-covered, 75-87 %.) The standard uncertainty
-`u_mm` combines the spread of the draws `u_mc_mm` with u_bias; the 95 % interval is the
-reflected (basic bootstrap) interval about the corrected estimate, each side widened in
-quadrature by 1.96 u_bias. GUM S1's plain probabilistically symmetric interval [q2.5, q97.5]
-of the draws is reported beside it (`mc_interval_mm`): it is centred on F + b_mc, above F,
-while the truth lies below F, so it under-covers whenever the bias is not negligible against u.
-Coverage of both is measured in bench/coverage.py.
+The estimate, the standard uncertainty and the 95 % coverage interval are made from the draws
+in `ivmp_core.flatness.coverage_interval` (noise-bias correction, the noise-dominated case,
+Monte Carlo standard errors).
 
 Positive semi-definiteness: a covariance from an adjustment is PSD up to round-off, and a
 free-network one is singular (7 datum directions), so eigenvalues slightly below zero are
@@ -52,19 +30,21 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
 
 from ivmp_core.errors import InputError
+from ivmp_core.flatness.coverage_interval import (  # noqa: F401 (re-exported)
+    BIAS_SCALE,
+    U_BIAS_FRACTION,
+    FigureUncertainty,
+    Method,
+    summarise,
+)
 from ivmp_core.flatness.minimum_zone import minimum_zone
 from ivmp_core.flatness.plane_fit import FloatArray, fit_plane
 from ivmp_core.params import Params
 
-Method = Literal["exact", "lsq"]
 Source = Literal["covariance", "sigmas"]
 # Draws are generated and evaluated in blocks of this many, to bound memory at large n.
 _BLOCK = 256
 _METHODS: tuple[Method, Method] = ("exact", "lsq")
-# bias / b_mc when the bias grows like the noise's standard deviation (module docstring).
-BIAS_SCALE = 1.0 / (np.sqrt(2.0) - 1.0)
-# u_bias / bias: spread and model error of the bias estimate, measured (module docstring).
-U_BIAS_FRACTION = 0.3
 
 
 class UncertaintyParams(Params):
@@ -83,41 +63,6 @@ class UncertaintyParams(Params):
 
 # Frozen, so one shared default instance is safe.
 DEFAULT_UNCERTAINTY = UncertaintyParams()
-
-
-@dataclass(frozen=True)
-class FigureUncertainty:
-    """Monte Carlo result for one figure (method) of one scope ('all' or a panel label).
-
-    Attributes:
-        scope, method: 'all' or the panel label; 'exact' (minimum zone) or 'lsq' (P-V).
-        value_mm: the figure of the measured points, mm.
-        u_mm: standard uncertainty of the corrected estimate: u_mc_mm and u_bias_mm combined, mm.
-        u_mc_mm: standard deviation of the draws (GUM S1's standard uncertainty), mm.
-        u_bias_mm: standard uncertainty of the bias correction, U_BIAS_FRACTION x bias_mm, mm.
-        mc_mean_mm: mean of the draws, mm.
-        mc_bias_mm: mc_mean_mm - value_mm, mm.
-        bias_mm: estimated noise bias of value_mm: max(0, mc_bias_mm) / (sqrt(2) - 1), mm.
-        corrected_mm: value_mm - bias_mm, clamped at 0: the estimate of the true figure, mm.
-        ci95_mm: (low, high) bias-corrected 95 % coverage interval for the true figure, mm.
-        mc_interval_mm: (low, high) GUM S1 probabilistically symmetric 95 % interval of the
-            draws themselves (not bias-corrected), mm.
-        draws: Monte Carlo trials.
-    """
-
-    scope: str
-    method: Method
-    value_mm: float
-    u_mm: float
-    u_mc_mm: float
-    u_bias_mm: float
-    mc_mean_mm: float
-    mc_bias_mm: float
-    bias_mm: float
-    corrected_mm: float
-    ci95_mm: tuple[float, float]
-    mc_interval_mm: tuple[float, float]
-    draws: int
 
 
 @dataclass(frozen=True)
@@ -205,33 +150,6 @@ def _sigmas_factor(sigmas_mm: ArrayLike, n: int) -> FloatArray:
 def _figures(points: FloatArray) -> tuple[float, float]:
     fit = fit_plane(points)
     return minimum_zone(points, fit).flatness_mm, fit.flatness_mm
-
-
-def _summarise(scope: str, method: Method, value: float, draws: FloatArray) -> FigureUncertainty:
-    lo, hi = (float(q) for q in np.quantile(draws, [0.025, 0.975]))
-    mean = float(draws.mean())
-    mc_bias = mean - value
-    bias = max(0.0, mc_bias) * BIAS_SCALE
-    u_bias = U_BIAS_FRACTION * bias
-    u_mc = float(draws.std(ddof=1))
-    corrected = value - bias
-    below = float(np.hypot(hi - mean, 1.96 * u_bias))
-    above = float(np.hypot(mean - lo, 1.96 * u_bias))
-    return FigureUncertainty(
-        scope=scope,
-        method=method,
-        value_mm=value,
-        u_mm=float(np.hypot(u_mc, u_bias)),
-        u_mc_mm=u_mc,
-        u_bias_mm=float(u_bias),
-        mc_mean_mm=mean,
-        mc_bias_mm=mc_bias,
-        bias_mm=bias,
-        corrected_mm=max(0.0, corrected),
-        ci95_mm=(max(0.0, corrected - below), max(0.0, corrected + above)),
-        mc_interval_mm=(lo, hi),
-        draws=len(draws),
-    )
 
 
 def _panel_members(panel: ArrayLike | None, n: int) -> dict[str, NDArray[np.intp]]:
@@ -327,7 +245,7 @@ def flatness_uncertainty(
         if progress is not None:
             progress(start + len(figures_of_block["all"]), params.draws)
     figures = tuple(
-        _summarise(s, method, values[s][col], out[s][:, col])
+        summarise(s, method, values[s][col], out[s][:, col])
         for s in scopes
         for col, method in enumerate(_METHODS)
     )

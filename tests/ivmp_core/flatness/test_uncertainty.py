@@ -134,3 +134,39 @@ def test_psd_rule() -> None:
         sig = np.full((4, 3), 0.01)
         sig[2, 2] = -1
         flatness_uncertainty(points, FAST, sigmas_mm=sig)
+
+
+def bowed_grid(amplitude_mm: float = 0.25) -> np.ndarray:
+    """96 targets (12 x 8 grid, 2 m x 1 m) on a cylindrical bow; minimum zone 0.248 mm at 0.25."""
+    x, y = np.meshgrid(np.linspace(-1, 1, 12), np.linspace(-1, 1, 8))
+    return np.column_stack([1000 * x.ravel(), 500 * y.ravel(), amplitude_mm * x.ravel() ** 2])
+
+
+TRUE_BOW_MM = 0.24793388429752072
+
+
+def test_noise_dominated_interval_does_not_collapse_to_zero() -> None:
+    # Issue 21's wrong PASS: 0.1 mm noise on a 0.25 mm bow; the bias estimate exceeds the figure
+    # and the old rule clipped both ends at 0: [0, 0] passed a 0.01 mm tolerance.
+    truth = bowed_grid()
+    assert minimum_zone(truth).flatness_mm == pytest.approx(TRUE_BOW_MM, abs=1e-12)
+    sig = np.full(truth.shape, 0.1)
+    for seed in range(3):
+        measured = truth + np.random.default_rng(seed).normal(0.0, 0.1, truth.shape)
+        fig = flatness_uncertainty(measured, FAST, sigmas_mm=sig).get()
+        lo, hi = fig.ci95_mm
+        assert fig.noise_dominated and lo == 0.0, fig
+        assert hi >= fig.value_mm + 2 * fig.u_mm - 1e-12, fig  # covers the raw figure + U
+        assert lo <= fig.corrected_mm <= hi
+        assert lo <= TRUE_BOW_MM <= hi, fig
+        assert hi > 0.1, fig  # nowhere near a 0.01 mm tolerance
+
+
+def test_inflated_covariance_gives_a_wide_interval_not_a_point() -> None:
+    # Issue 21: a rig covariance inflated 1e6 x gave u ~ 50 mm and PASS for a 1.04 mm panel.
+    truth = bowed_grid(1.04 / TRUE_BOW_MM * 0.25)
+    cov = np.eye(3 * len(truth)) * 0.005**2 * 1e6
+    measured = truth + np.random.default_rng(0).normal(0.0, 0.005, truth.shape)
+    fig = flatness_uncertainty(measured, FAST, covariance_mm2=cov).get()
+    assert fig.u_mm > 5.0
+    assert fig.ci95_mm[0] == 0.0 and fig.ci95_mm[1] > fig.value_mm + 2 * fig.u_mm - 1e-9
