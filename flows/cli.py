@@ -56,6 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="beside the exact minimum zone, also compute DE-PSO (de-pso, all); default: config (all)",
     )
+    p.add_argument(
+        "--tolerance-mm",
+        metavar="T",
+        default=None,
+        help="flatness tolerance: adds verdict (PASS, FAIL, NOT PROVEN) and decision_rule"
+        " (report.decision_rule, default iso14253-1) to the output; = --set report.tolerance_mm=T",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
         "--config", metavar="FILE", help="stage parameter TOML (sections as in configs/)"

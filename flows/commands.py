@@ -34,10 +34,16 @@ def _print_flatness(summary: dict[str, Any]) -> None:
     print(f"flatness (LSQ P-V)   {summary['lsq_flatness_mm']:.6f} mm")
     if summary.get("flatness_u_mm") is not None:
         lo, hi = summary["flatness_ci95_mm"]
+        est = summary.get("flatness_estimate_mm", summary["flatness_corrected_mm"])
         print(
-            f"uncertainty (MC)     u {summary['flatness_u_mm']:.6f} mm   95 % [{lo:.6f}, {hi:.6f}]"
-            f" mm   noise bias {summary['flatness_bias_mm']:+.6f} mm"
-            f" (corrected {summary['flatness_corrected_mm']:.6f} mm)"
+            f"estimate (bias-corr) {est:.6f} mm   95 % [{lo:.6f}, {hi:.6f}] mm"
+            f" (U -{est - lo:.6f} / +{hi - est:.6f})   u {summary['flatness_u_mm']:.6f} mm"
+            f"   noise bias {summary['flatness_bias_mm']:+.6f} mm"
+        )
+    if summary.get("verdict") is not None:
+        print(
+            f"verdict              {summary['verdict']}  ({summary.get('decision_rule')},"
+            f" tolerance {summary.get('tolerance_mm')} mm): {summary.get('verdict_reason', '')}"
         )
     if summary.get("de_pso_flatness_mm") is not None:
         print(
@@ -64,10 +70,18 @@ def flatness_command(args: argparse.Namespace) -> int:
     from tasks.point_files import read_points_file
 
     sets = [*([f'flatness.method="{args.method}"'] if args.method else []), *args.set]
+    if args.tolerance_mm is not None:
+        from ivmp_core.flatness.conformance import check_tolerance
+
+        sets.append(f"report.tolerance_mm={check_tolerance(args.tolerance_mm)!r}")
     config = load_model(PointsConfig, args.config, sets)
     if args.store is None:
         from ivmp_core.flatness.evaluation import evaluate_flatness
-        from tasks.flatness_uncertainty import points_uncertainty, summary_with_uncertainty
+        from tasks.flatness_uncertainty import (
+            points_uncertainty,
+            summary_with_uncertainty,
+            verdict_keys,
+        )
 
         points = read_points_file(args.points)
         xyz, panel = _points_arrays(points)
@@ -79,6 +93,9 @@ def flatness_command(args: argparse.Namespace) -> int:
         unc = points_uncertainty(points, config.flatness, progress=lambda d, _t: bar.update(d))
         bar.close()
         summary = summary_with_uncertainty(result, unc)
+        summary.update(
+            verdict_keys(summary, config.report.tolerance_mm, config.report.decision_rule)
+        )
     else:
         record = run_points_pipeline(
             Path(args.points), config, quiet=args.json, refresh=args.refresh
@@ -120,8 +137,14 @@ def stage_summary(record: dict[str, Any], stage: str) -> dict[str, Any]:
     summary["run_dir"] = str(store.run_dir(record["run_id"]))
     if "report" in record["stages"]:
         summary["report"] = str(Path(store.ref_from_run(record, "report").dir) / "report.html")
-        verdict = json.loads((Path(summary["report"]).parent / "report.json").read_text())
-        summary["verdict"] = verdict["verdict"]["status"]
+        report = json.loads((Path(summary["report"]).parent / "report.json").read_text())
+        v = report["verdict"]
+        # Contract 16: PASS | FAIL | NOT PROVEN with a tolerance; the status says why not else.
+        summary["verdict"] = v.get("verdict")
+        summary["verdict_status"] = v["status"]
+        summary["verdict_reason"] = v["reason"]
+        summary["decision_rule"] = report.get("decision_rule")
+        summary["tolerance_mm"] = report.get("tolerance_mm")
     summary["prefect_flow_run_url"] = (record.get("prefect_flow_run") or {}).get("url")
     return summary
 

@@ -15,6 +15,12 @@ import numpy as np
 import pandas as pd
 
 from ivmp_core.errors import InputError
+from ivmp_core.flatness.conformance import (
+    RULE_TEXT,
+    Conformance,
+    DecisionRule,
+    decide_conformance,
+)
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult
 from ivmp_core.flatness.uncertainty import FlatnessUncertainty, flatness_uncertainty
 from tasks import compute_pool
@@ -108,3 +114,41 @@ def summary_with_uncertainty(
     for label, sub in (summary.get("per_panel") or {}).items():
         sub.update(unc.summary_keys(label))
     return summary
+
+
+def summary_conformance(
+    summary: dict[str, Any], tolerance_mm: float, rule: DecisionRule = "iso14253-1"
+) -> Conformance:
+    """The verdict on a flatness summary (the stage's summary.json or the CLI's object).
+
+    The estimate is the bias-corrected flatness when an uncertainty exists (the raw minimum
+    zone otherwise); the interval and its Monte Carlo standard errors are the summary's."""
+    ci = summary.get("flatness_ci95_mm")
+    se = summary.get("flatness_mc_se_mm") or {}
+    return decide_conformance(
+        tolerance_mm,
+        summary.get("flatness_estimate_mm", summary["flatness_mm"]),
+        None if ci is None else (float(ci[0]), float(ci[1])),
+        (float(se.get("ci95_low", 0.0)), float(se.get("ci95_high", 0.0))),
+        rule,
+        summary.get(
+            "flatness_no_uncertainty_reason",
+            "its uncertainty was not evaluated (the points carry no covariance or sigmas)",
+        ),
+    )
+
+
+def verdict_keys(
+    summary: dict[str, Any], tolerance_mm: float | None, rule: DecisionRule = "iso14253-1"
+) -> dict[str, Any]:
+    """JSON keys of the decision (contract 16): verdict, decision_rule and why; {} without T."""
+    if tolerance_mm is None:
+        return {}
+    c = summary_conformance(summary, tolerance_mm, rule)
+    return {
+        "tolerance_mm": tolerance_mm,
+        "verdict": c.verdict,
+        "decision_rule": c.decision_rule,
+        "decision_rule_text": RULE_TEXT[c.decision_rule],
+        "verdict_reason": c.reason,
+    }

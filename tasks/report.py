@@ -20,17 +20,19 @@ from typing import Any
 import numpy as np
 from prefect import task
 
+from ivmp_core.flatness.conformance import RULE_TEXT
 from ivmp_core.params import Params
 from tasks import compute_pool
 from tasks import report_figures as rf
 from tasks.report_content import ReportContent, collect
-from tasks.report_html import render_page
+from tasks.report_html import headline_figure, render_page
 from tasks.schemas import FLATNESS_SUMMARY
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import ReportParams
 from tasks.store import StageRef, StageWriter, Store, code_version
 
-SPEC = StageSpec("report", 2)
+# 3: ISO 14253-1 decision rule on the bias-corrected estimate (report.decision_rule).
+SPEC = StageSpec("report", 3)
 
 
 class ReportStageParams(Params):
@@ -83,7 +85,7 @@ def _compute(
     writer: StageWriter, params: ReportStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     p = params.report
-    content = collect(store, inputs, p.title, p.tolerance_mm, params.run_id)
+    content = collect(store, inputs, p.title, p.tolerance_mm, params.run_id, p.decision_rule)
     figs = figures(content, p.figure_dpi)
     for name, data in figs.items():
         writer.file(f"figures/{name}.png").write_bytes(data)
@@ -96,6 +98,8 @@ def _compute(
             "run_id": params.run_id,
             "verdict": vars(content.verdict),
             "tolerance_mm": p.tolerance_mm,
+            "decision_rule": p.decision_rule,
+            "decision_rule_text": RULE_TEXT[p.decision_rule],
             "summary": content.summary,
             "simulation_check": content.truth_check,
             "missing": content.missing,
@@ -108,19 +112,11 @@ def _compute(
 
 def _markdown(report: dict[str, Any], path: Path) -> str:
     s, v = report["summary"], report["verdict"]
-    u = s.get("flatness_u_mm")
     tol = report["tolerance_mm"]
     rows = [
         ("verdict", f"**{v['headline']}**: {v['reason']}"),
-        (
-            "flatness, minimum zone",
-            f"{s['flatness_mm']:.4f} mm"
-            + (f", U = {2 * u:.4f} mm (k = 2)" if u is not None else " (no uncertainty)"),
-        ),
-        (
-            "95 % interval for the true flatness",
-            "-" if (ci := s.get("flatness_ci95_mm")) is None else f"[{ci[0]:.4f}, {ci[1]:.4f}] mm",
-        ),
+        ("flatness", headline_figure(s)),
+        ("decision rule", report.get("decision_rule_text", "-")),
         ("tolerance", "no tolerance given" if tol is None else f"{tol:.4f} mm"),
         ("flatness, LSQ peak-to-valley", f"{s['lsq_flatness_mm']:.4f} mm"),
         (

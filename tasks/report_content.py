@@ -19,9 +19,11 @@ import pandas as pd
 
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.comparison import fit_rigid, match_targets
+from ivmp_core.flatness.conformance import DecisionRule
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from tasks import schemas
 from tasks.flatness import points_input
+from tasks.flatness_uncertainty import summary_conformance
 from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D, TRUTH_TARGETS
 from tasks.store import StageRef, Store
 
@@ -31,12 +33,15 @@ ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
 
 @dataclass(frozen=True)
 class Verdict:
-    """The decision on the panel: `status` is pass | fail | inconclusive | no-tolerance |
-    no-uncertainty | not-valid; `headline` the word shown; `reason` one sentence."""
+    """The decision on the panel: `status` is pass | fail | not-proven | no-tolerance |
+    no-uncertainty | not-valid; `headline` the word shown; `reason` one sentence; `verdict`
+    PASS | FAIL | NOT PROVEN (None without a tolerance); `decision_rule` the rule's name."""
 
     status: str
     headline: str
     reason: str
+    verdict: str | None = None
+    decision_rule: str | None = None
 
 
 @dataclass
@@ -61,59 +66,40 @@ class ReportContent:
 
 
 def decide(
-    flatness_mm: float,
+    summary: dict[str, Any],
     tolerance_mm: float | None,
-    u_mm: float | None,
-    ci95_mm: tuple[float, float] | None,
     failed_gates: list[str],
+    rule: DecisionRule = "iso14253-1",
 ) -> Verdict:
-    """Conformance decision on the flatness (ISO 14253-1: the uncertainty counts against the
-    party that claims conformance, so PASS needs the whole 95 % interval inside the tolerance
-    and FAIL the whole interval outside it)."""
-    if failed_gates:
-        return Verdict(
-            "not-valid",
-            "NOT VALID",
-            f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement result.",
-        )
+    """Conformance decision on the flatness summary by `rule` (ivmp_core.flatness.conformance);
+    a failed QA gate makes the figure no measurement result: NOT PROVEN whatever the rule."""
     if tolerance_mm is None:
+        if failed_gates:
+            return Verdict(
+                "not-valid",
+                "NOT VALID",
+                f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement"
+                " result.",
+            )
         return Verdict(
             "no-tolerance",
             "NO TOLERANCE GIVEN",
             "set report.tolerance_mm in the run's config to get a pass/fail decision.",
         )
-    if ci95_mm is None and u_mm is not None:
-        ci95_mm = (flatness_mm - 2.0 * u_mm, flatness_mm + 2.0 * u_mm)
-    if ci95_mm is None:
-        side = "below" if flatness_mm <= tolerance_mm else "above"
+    if failed_gates:
         return Verdict(
-            "no-uncertainty",
-            "NO DECISION",
-            f"flatness {flatness_mm:.4f} mm is {side} the tolerance {tolerance_mm:.4f} mm, but"
-            " its uncertainty was not evaluated (no covariance or sigmas), so conformance is"
-            " not proven either way.",
+            "not-valid",
+            "NOT PROVEN",
+            f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement"
+            " result, so conformance is not proven.",
+            "NOT PROVEN",
+            rule,
         )
-    lo, hi = ci95_mm
-    if hi <= tolerance_mm:
-        return Verdict(
-            "pass",
-            "PASS",
-            f"the whole 95 % interval [{lo:.4f}, {hi:.4f}] mm is within the tolerance"
-            f" {tolerance_mm:.4f} mm.",
-        )
-    if lo > tolerance_mm:
-        return Verdict(
-            "fail",
-            "FAIL",
-            f"the whole 95 % interval [{lo:.4f}, {hi:.4f}] mm exceeds the tolerance"
-            f" {tolerance_mm:.4f} mm.",
-        )
-    return Verdict(
-        "inconclusive",
-        "INCONCLUSIVE",
-        f"the tolerance {tolerance_mm:.4f} mm lies inside the 95 % interval"
-        f" [{lo:.4f}, {hi:.4f}] mm: neither conformance nor non-conformance is proven.",
-    )
+    c = summary_conformance(summary, tolerance_mm, rule)
+    status = {"PASS": "pass", "FAIL": "fail"}.get(c.verdict, "not-proven")
+    if c.verdict == "NOT PROVEN" and summary.get("flatness_ci95_mm") is None:
+        status = "no-uncertainty"
+    return Verdict(status, c.verdict, c.reason, c.verdict, rule)
 
 
 def _schema(name: str) -> schemas.TableSchema | None:
@@ -239,6 +225,7 @@ def collect(
     title: str,
     tolerance_mm: float | None,
     run_id: str | None,
+    decision_rule: DecisionRule = "iso14253-1",
 ) -> ReportContent:
     flat = inputs["flatness"]
     points = store.read_table(points_input(inputs), POINTS3D)
@@ -288,12 +275,5 @@ def collect(
     elif "scale_bars" in content.adjust:
         bars = content.adjust["scale_bars"]
         failed = [f"scale bar {b}" for b in bars.loc[~bars["passed"].astype(bool), "bar_id"]]
-    ci = summary.get("flatness_ci95_mm")
-    content.verdict = decide(
-        summary["flatness_mm"],
-        tolerance_mm,
-        summary.get("flatness_u_mm"),
-        None if ci is None else (float(ci[0]), float(ci[1])),
-        failed,
-    )
+    content.verdict = decide(summary, tolerance_mm, failed, decision_rule)
     return content

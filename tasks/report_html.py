@@ -15,6 +15,7 @@ from typing import Any
 
 import pandas as pd
 
+from ivmp_core.flatness.conformance import RULE_TEXT
 from tasks.report_content import ReportContent
 
 CSS = """
@@ -27,7 +28,7 @@ h1{font-size:1.5em;margin:.2em 0}h2{font-size:1.2em;margin:1.6em 0 .4em;border-b
 .verdict .word{font-size:2.1em;font-weight:bold;letter-spacing:.04em}
 .verdict .figure{font-size:1.5em;margin:.2em 0}
 .pass{background:#e6f4ea;border-color:#228833}.fail,.not-valid{background:#fde8ea;
-border-color:#cc3344}.inconclusive,.no-uncertainty,.no-tolerance{background:#fff6dc;
+border-color:#cc3344}.not-proven,.inconclusive,.no-uncertainty,.no-tolerance{background:#fff6dc;
 border-color:#ccaa22}
 nav{font-size:.9em;margin:.6em 0}nav a{margin-right:1em;color:#336}
 table.t{border-collapse:collapse;font-size:.88em;margin:.4em 0}
@@ -94,28 +95,54 @@ def _missing(text: str) -> str:
     return f'<p class="missing">Not available: {html.escape(text)}.</p>'
 
 
+def headline_figure(s: dict[str, Any]) -> str:
+    """The measurand's estimate, its expanded uncertainty and interval, and the raw minimum zone,
+    in one consistent line (plain text: the page, the Prefect artifact and the CLI agree)."""
+    if s.get("flatness_ci95_mm") is None:
+        why = s.get("flatness_no_uncertainty_reason", "no covariance or sigmas")
+        return f"flatness (minimum zone) {s['flatness_mm']:.4f} mm, no uncertainty ({why})"
+    lo, hi = s["flatness_ci95_mm"]
+    est = s.get("flatness_estimate_mm", s.get("flatness_corrected_mm", s["flatness_mm"]))
+    below, above = est - lo, hi - est
+    text = (
+        f"flatness {est:.4f} mm (bias-corrected estimate), U = -{below:.4f} / +{above:.4f} mm:"
+        f" 95 % interval [{lo:.4f}, {hi:.4f}] mm; u = {s['flatness_u_mm']:.4f} mm;"
+        f" raw minimum zone {s['flatness_mm']:.4f} mm"
+        f" (reads high by the noise bias {s.get('flatness_bias_mm', 0.0):.4f} mm)"
+    )
+    if s.get("flatness_noise_dominated"):
+        text += "; noise-dominated: a flat surface is compatible with the data"
+    if (draws := s.get("flatness_draws")) is not None:
+        se = s.get("flatness_mc_se_mm") or {}
+        text += (
+            f"; {draws} Monte Carlo draws, standard error of the interval ends"
+            f" {se.get('ci95_low', float('nan')):.1e} / {se.get('ci95_high', float('nan')):.1e} mm"
+        )
+    return text
+
+
 def _verdict(c: ReportContent) -> str:
     s, v = c.summary, c.verdict
     assert v is not None
-    u = s.get("flatness_u_mm")
-    figure = f"Flatness {s['flatness_mm']:.4f} mm"
-    figure += (
-        f" &nbsp;&middot;&nbsp; U = {2 * u:.4f} mm (k = 2)"
-        if u is not None
-        else " (uncertainty not evaluated)"
-    )
+    if s.get("flatness_ci95_mm") is not None:
+        lo, hi = s["flatness_ci95_mm"]
+        est = s.get("flatness_estimate_mm", s.get("flatness_corrected_mm", s["flatness_mm"]))
+        figure = (
+            f"Flatness {est:.4f} mm &nbsp;&middot;&nbsp; U = &minus;{est - lo:.4f} /"
+            f" +{hi - est:.4f} mm (95 %)"
+        )
+    else:
+        figure = f"Flatness {s['flatness_mm']:.4f} mm (no uncertainty)"
     tol = "no tolerance given" if c.tolerance_mm is None else f"tolerance {c.tolerance_mm:.4f} mm"
-    extra = []
-    if (ci := s.get("flatness_ci95_mm")) is not None:
-        extra.append(f"95 % interval for the true flatness [{ci[0]:.4f}, {ci[1]:.4f}] mm")
-    if (b := s.get("flatness_bias_mm")) is not None:
-        # The minimum zone of noisy points reads high; the interval has that bias taken out.
-        extra.append(f"noise bias +{b:.4f} mm removed from the interval")
+    rule = ""
+    if v.decision_rule is not None:
+        rule = f"decision rule: {RULE_TEXT.get(v.decision_rule, v.decision_rule)}"
     return (
         f'<section class="verdict {v.status}" id="verdict"><div class="word">{v.headline}</div>'
-        f'<div class="figure">{figure}</div><div>{tol}; {"; ".join(extra) or "-"}</div>'
+        f'<div class="figure">{figure}</div><div>{tol}; {html.escape(headline_figure(s))}</div>'
         f"<div>{html.escape(v.reason)}</div>"
-        f'<div class="meta">minimum zone (ISO 12781) over {s["n_points"]} targets</div></section>'
+        + (f'<div class="meta">{html.escape(rule)}</div>' if rule else "")
+        + f'<div class="meta">minimum zone (ISO 12781) over {s["n_points"]} targets</div></section>'
     )
 
 
@@ -146,7 +173,11 @@ def _uncertainty(c: ReportContent, figures: dict[str, bytes]) -> str:
         ("standard uncertainty u [mm]", "flatness_u_mm"),
         ("95 % interval for the true flatness [mm]", "flatness_ci95_mm"),
         ("noise bias of the minimum zone [mm]", "flatness_bias_mm"),
-        ("bias-corrected flatness [mm]", "flatness_corrected_mm"),
+        ("bias-corrected flatness: the estimate [mm]", "flatness_estimate_mm"),
+        ("expanded uncertainty U below / above the estimate [mm]", "flatness_expanded_mm"),
+        ("raw minimum zone [mm]", "flatness_mm"),
+        ("noise-dominated (interval [0, F + 2u])", "flatness_noise_dominated"),
+        ("Monte Carlo draws", "flatness_draws"),
         ("interval of the Monte Carlo draws [mm]", "flatness_mc_interval_mm"),
         ("LSQ standard uncertainty [mm]", "lsq_flatness_u_mm"),
     ]
@@ -160,6 +191,13 @@ def _uncertainty(c: ReportContent, figures: dict[str, bytes]) -> str:
         for label, k in keys
         if k in s
     ]
+    if isinstance(se := s.get("flatness_mc_se_mm"), dict):
+        rows.append(
+            (
+                "Monte Carlo standard error [mm]",
+                ", ".join(f"{k} {v:.1e}" for k, v in se.items()),
+            )
+        )
     if isinstance(s.get("uncertainty"), dict):
         rows += [(f"method: {k}", v) for k, v in s["uncertainty"].items()]
     body = (

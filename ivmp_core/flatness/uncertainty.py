@@ -93,6 +93,17 @@ class FlatnessUncertainty:
             out[f"{prefix}_bias_mm"] = f.bias_mm
             out[f"{prefix}_corrected_mm"] = f.corrected_mm
             out[f"{prefix}_mc_interval_mm"] = list(f.mc_interval_mm)
+            # The measurand's estimate and its interval as estimate - U-, estimate + U+.
+            out[f"{prefix}_estimate_mm"] = f.corrected_mm
+            out[f"{prefix}_expanded_mm"] = list(f.expanded_mm)
+            out[f"{prefix}_noise_dominated"] = f.noise_dominated
+            out[f"{prefix}_mc_se_mm"] = {
+                "estimate": f.se_corrected_mm,
+                "u": f.se_u_mm,
+                "ci95_low": f.se_low_mm,
+                "ci95_high": f.se_high_mm,
+            }
+            out[f"{prefix}_draws"] = f.draws
         return out
 
     def describe(self) -> dict[str, Any]:

@@ -151,8 +151,12 @@ def test_report_loads_self_contained_with_every_figure(
     # Verdict first, with the run's own numbers: 0.10 mm bow + noise, U well inside 0.25 mm.
     verdict = page.inner_text("#verdict")
     assert verdict.startswith("PASS"), verdict
-    assert f"{summary['flatness_mm']:.4f} mm" in verdict
-    assert f"U = {2 * summary['flatness_u_mm']:.4f} mm" in verdict
+    # One estimate with its U and interval, consistent; the raw minimum zone labelled beside it.
+    est, (lo, hi) = summary["flatness_estimate_mm"], summary["flatness_ci95_mm"]
+    assert f"Flatness {est:.4f} mm" in verdict
+    assert f"U = \u2212{est - lo:.4f} / +{hi - est:.4f} mm (95 %)" in verdict
+    assert f"raw minimum zone {summary['flatness_mm']:.4f} mm" in verdict
+    assert "ISO 14253-1" in verdict
     assert f"tolerance {TOLERANCE_MM:.4f} mm" in verdict
     # Sections without data say why (an imported run has no adjustment, nor truth).
     assert "no adjust stage in this run" in page.inner_text("#residuals + p")
@@ -186,7 +190,8 @@ def test_prefect_ui_shows_summary_and_report_link(points_run: dict[str, Any], br
     link = points_run["run"]["prefect_flow_run"]
     assert link["id"] and link["url"].endswith(link["id"]), link
     assert points_run["summary"]["prefect_flow_run_url"] == link["url"]
-    assert points_run["summary"]["verdict"] == "pass"
+    assert points_run["summary"]["verdict"] == "PASS"
+    assert points_run["summary"]["decision_rule"] == "iso14253-1"
     report_uri = Path(points_run["summary"]["report"]).as_uri()
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     page.goto(f"{link['url']}?tab=Artifacts")

@@ -13,31 +13,52 @@ from tasks.report_figures import plane_axes
 
 
 @pytest.mark.parametrize(
-    ("tol", "u", "ci", "gates", "status"),
+    ("tol", "ci", "gates", "status", "word"),
     [
-        (None, 0.01, (0.48, 0.52), [], "no-tolerance"),
-        (0.6, 0.01, (0.48, 0.52), [], "pass"),
-        (0.45, 0.01, (0.48, 0.52), [], "fail"),
-        (0.5, 0.01, (0.48, 0.52), [], "inconclusive"),
-        (0.6, None, None, [], "no-uncertainty"),
-        (0.6, 0.01, None, [], "pass"),  # interval from U = 2u: [0.48, 0.52]
-        (0.51, 0.01, None, [], "inconclusive"),
-        (0.6, 0.01, (0.48, 0.52), ["sigma0"], "not-valid"),
+        (None, (0.48, 0.52), [], "no-tolerance", None),
+        (0.6, (0.48, 0.52), [], "pass", "PASS"),
+        (0.45, (0.48, 0.52), [], "fail", "FAIL"),
+        (0.5, (0.48, 0.52), [], "not-proven", "NOT PROVEN"),
+        (0.6, None, [], "no-uncertainty", "NOT PROVEN"),
+        (0.6, (0.48, 0.52), ["sigma0"], "not-valid", "NOT PROVEN"),
+        (None, (0.48, 0.52), ["sigma0"], "not-valid", None),
     ],
 )
 def test_verdict(
     tol: float | None,
-    u: float | None,
     ci: tuple[float, float] | None,
     gates: list[str],
     status: str,
+    word: str | None,
 ) -> None:
-    v = decide(0.5, tol, u, ci, gates)
-    assert v.status == status, v
+    summary: dict[str, object] = {"flatness_mm": 0.51}
+    if ci is not None:
+        summary.update(flatness_estimate_mm=0.5, flatness_ci95_mm=list(ci), flatness_u_mm=0.01)
+    v = decide(summary, tol, gates)
+    assert (v.status, v.verdict) == (status, word), v
     if status == "no-tolerance":
         assert v.headline == "NO TOLERANCE GIVEN"
+    if word is not None:
+        assert v.headline == word and v.decision_rule == "iso14253-1"
     if gates:
         assert "sigma0" in v.reason
+    if status == "no-uncertainty":
+        assert "uncertainty was not evaluated" in v.reason
+
+
+def test_verdict_uses_the_estimate_and_the_monte_carlo_error() -> None:
+    # Raw figure above the tolerance, bias-corrected estimate and interval below it: PASS by the
+    # interval; the same interval within 2 Monte Carlo standard errors of T: NOT PROVEN.
+    summary = {
+        "flatness_mm": 0.62,
+        "flatness_estimate_mm": 0.5,
+        "flatness_ci95_mm": [0.45, 0.56],
+        "flatness_u_mm": 0.03,
+        "flatness_mc_se_mm": {"ci95_low": 0.001, "ci95_high": 0.001},
+    }
+    assert decide(summary, 0.6, []).verdict == "PASS"
+    assert decide(summary, 0.561, []).verdict == "NOT PROVEN"
+    assert decide(summary, 0.561, [], "simple-acceptance").verdict == "PASS"
 
 
 def _panel(n: int = 120, seed: int = 0) -> pd.DataFrame:
@@ -134,7 +155,7 @@ def test_page_is_self_contained_and_names_what_is_missing() -> None:
         convergence=tables["convergence"],
         missing={"residuals": "no adjust stage here"},
         compare_summary={"flatness_std_mm": 0.001, "runs": [{"run_id": "a", "flatness_mm": 0.2}]},
-        verdict=decide(summary["flatness_mm"], None, None, None, []),
+        verdict=decide(summary, None, []),
     )
     figs = figures(content, 60)
     assert set(figs) == {"deviation_map", "deviation_histogram"}  # no sigmas, no DE-PSO
