@@ -78,6 +78,7 @@ def flatness_command(args: argparse.Namespace) -> int:
     if args.store is None:
         from ivmp_core.flatness.evaluation import evaluate_flatness
         from tasks.flatness_uncertainty import (
+            ADAPTIVE_NOTE,
             points_uncertainty,
             summary_with_uncertainty,
             verdict_keys,
@@ -89,8 +90,10 @@ def flatness_command(args: argparse.Namespace) -> int:
         # sx_mm, sy_mm, sz_mm columns (contract 10) -> Monte Carlo uncertainty; none -> none.
         from tasks.progress import Progress
 
-        bar = Progress("uncertainty", config.flatness.uncertainty.draws, unit="draw")
-        unc = points_uncertainty(points, config.flatness, progress=lambda d, _t: bar.update(d))
+        bar = Progress("uncertainty", config.flatness.uncertainty.most_draws(), unit="draw")
+        unc = points_uncertainty(
+            points, config.flatness, progress=lambda d, _t: bar.update(d, ADAPTIVE_NOTE)
+        )
         bar.close()
         summary = summary_with_uncertainty(result, unc)
         summary.update(

@@ -267,7 +267,7 @@ def compare_command(args: argparse.Namespace) -> int:
             raise InputError("compare --reference takes exactly one run")
         if not 50 <= args.draws <= 200_000:
             raise InputError(f"--draws {args.draws}: between 50 and 200000")
-        params = UncertaintyParams(draws=args.draws)
+        params = UncertaintyParams(draws=args.draws, adaptive=False)  # exactly --draws
         out = compare_reference(store, args.runs[0], Path(args.reference), params)
         (_print_json if args.json else print_reference)(out)
     else:

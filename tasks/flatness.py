@@ -19,6 +19,7 @@ from prefect import task
 
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult, evaluate_flatness
 from tasks.flatness_uncertainty import (
+    ADAPTIVE_NOTE,
     points_uncertainty,
     summary_with_uncertainty,
     uncertainty_table,
@@ -129,8 +130,10 @@ def _compute(
     tables = flatness_tables(points, result)
     has_cov = (Path(source.dir) / f"{POINTS3D_COVARIANCE.name}.parquet").is_file()
     cov = store.read_table(source, POINTS3D_COVARIANCE) if has_cov else None
-    bar = Progress("flatness uncertainty", params.uncertainty.draws, unit="draw")
-    unc = points_uncertainty(points, params, cov, progress=lambda done, _total: bar.update(done))
+    bar = Progress("flatness uncertainty", params.uncertainty.most_draws(), unit="draw")
+    unc = points_uncertainty(
+        points, params, cov, progress=lambda done, _cap: bar.update(done, ADAPTIVE_NOTE)
+    )
     bar.close()
     writer.write_table(DEVIATIONS, tables["deviations"])
     writer.write_table(FLATNESS_SUMMARY, tables["flatness_summary"])

@@ -28,6 +28,8 @@ from tasks.covariance_table import covariance_from_table
 from tasks.schemas import FLATNESS_UNCERTAINTY
 
 _SIGMAS = ["sx_mm", "sy_mm", "sz_mm"]
+# Shown beside the draw count: the total is a cap, most runs stop well before it.
+ADAPTIVE_NOTE = "(up to; stops when the interval is stable)"
 
 
 def point_sigmas(points: pd.DataFrame) -> np.ndarray | None:
@@ -95,6 +97,11 @@ def uncertainty_table(unc: FlatnessUncertainty | None) -> pd.DataFrame:
                 "mc_high_mm": f.mc_interval_mm[1],
                 "draws": f.draws,
                 "source": unc.source,
+                "noise_dominated": f.noise_dominated,
+                "se_corrected_mm": f.se_corrected_mm,
+                "se_u_mm": f.se_u_mm,
+                "se_low_mm": f.se_low_mm,
+                "se_high_mm": f.se_high_mm,
             }
             for f in unc.figures
         ]
@@ -124,7 +131,11 @@ def summary_conformance(
     The estimate is the bias-corrected flatness when an uncertainty exists (the raw minimum
     zone otherwise); the interval and its Monte Carlo standard errors are the summary's."""
     ci = summary.get("flatness_ci95_mm")
-    se = summary.get("flatness_mc_se_mm") or {}
+    # A standard error given as None is unknown (too few draws): infinite, so never a PASS.
+    se = {
+        k: (float("inf") if v is None else v)
+        for k, v in (summary.get("flatness_mc_se_mm") or {}).items()
+    }
     return decide_conformance(
         tolerance_mm,
         summary.get("flatness_estimate_mm", summary["flatness_mm"]),

@@ -174,7 +174,7 @@ FLATNESS_SUMMARY = TableSchema(
 
 FLATNESS_UNCERTAINTY = TableSchema(
     "flatness_uncertainty",
-    1,
+    2,
     (
         _c("scope", STR, "'all' or a panel label"),
         _c("method", STR, "exact (minimum zone) | lsq (peak-to-valley)"),
@@ -192,6 +192,12 @@ FLATNESS_UNCERTAINTY = TableSchema(
         _c("mc_high_mm", F64, "97.5 % quantile of the draws"),
         _c("draws", I64, "Monte Carlo trials"),
         _c("source", STR, "covariance (full, from the adjustment) | sigmas (independent)"),
+        # 2: the noise-dominated interval rule and the Monte Carlo standard errors (issue 21).
+        _c("noise_dominated", BOOL, "interval [0, max(high, F + 2u)]: noise hides the surface"),
+        _c("se_corrected_mm", F64, "Monte Carlo standard error of corrected_mm (inf: < 500 draws)"),
+        _c("se_u_mm", F64, "Monte Carlo standard error of u_mm"),
+        _c("se_low_mm", F64, "Monte Carlo standard error of ci95_low_mm"),
+        _c("se_high_mm", F64, "Monte Carlo standard error of ci95_high_mm"),
     ),
     "Monte Carlo uncertainty of the flatness figures (GUM Supplement 1), per scope and method",
 )

@@ -107,6 +107,13 @@ def decide_conformance(
             " conformance is not proven either way.",
         )
     lo, hi = (float(v) for v in interval_mm)
+    if not (math.isfinite(se_mm[0]) and math.isfinite(se_mm[1])):
+        return Conformance(
+            "NOT PROVEN",
+            rule,
+            f"the 95 % interval [{lo:.4f}, {hi:.4f}] mm comes from too few Monte Carlo draws to"
+            " know its ends' standard error (at least 500 are needed): not decided.",
+        )
     lo_eff = lo - SE_FACTOR * float(se_mm[0])
     hi_eff = hi + SE_FACTOR * float(se_mm[1])
     mc = "" if se_mm == (0.0, 0.0) else f" (with 2 Monte Carlo standard errors: {hi_eff:.4f})"

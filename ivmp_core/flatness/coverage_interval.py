@@ -32,10 +32,13 @@ pass any tolerance. Then the interval is [0, max(corrected high end, F + 2u)]: a
 is compatible with the data, and so is every figure up to the measured one plus its expanded
 uncertainty. The estimate is then 0 or the (positive) corrected value; `noise_dominated` says so.
 
-Monte Carlo standard error: the draws are cut, in order, into `GROUPS` equal groups; each
-group's estimate, u and interval ends are computed alone, and the standard deviation of the
-group values / sqrt(GROUPS) is the standard error of the value from all draws (GUM S1 7.9.4's
-block scheme). The decision rule adds it to the interval's ends (ivmp_core.flatness.conformance).
+Monte Carlo standard error: the draws are cut, in order, into h = min(10, M // 100) equal
+groups; each group's estimate, u and interval ends are computed alone, and the standard
+deviation of the group values / sqrt(h) is the standard error of the value from all M draws
+(GUM S1 7.9.4's block scheme, with blocks of 100 rather than 10^4 draws: a minimum zone per
+draw costs milliseconds). Below 500 draws (h < 5) the standard errors are unknown (infinite),
+so such a run can never PASS. The decision rule adds 2 standard errors to the interval's ends
+(ivmp_core.flatness.conformance).
 """
 
 from __future__ import annotations
@@ -52,8 +55,12 @@ Method = Literal["exact", "lsq"]
 BIAS_SCALE = 1.0 / (np.sqrt(2.0) - 1.0)
 # u_bias / bias: spread and model error of the bias estimate, measured (module docstring).
 U_BIAS_FRACTION = 0.3
-# Groups of draws whose spread gives the Monte Carlo standard errors (module docstring).
+# Groups of draws whose spread gives the Monte Carlo standard errors (module docstring): up
+# to GROUPS of at least GROUP_DRAWS each (a 2.5 % quantile of fewer is little more than the
+# extreme draw); with fewer than MIN_GROUPS the standard errors are unknown (infinite).
 GROUPS = 10
+GROUP_DRAWS = 100
+MIN_GROUPS = 5
 
 
 @dataclass(frozen=True)
@@ -146,14 +153,15 @@ def summarise(scope: str, method: Method, value: float, draws: FloatArray) -> Fi
 
     Args:
         value: the figure of the measured points, mm.
-        draws: (M,) the figure of each Monte Carlo draw, mm, in draw order (M >= 2 GROUPS for
+        draws: (M,) the figure of each Monte Carlo draw, mm, in draw order (M >= 500 for
             standard errors; fewer gives infinite ones, so no decision rests on them).
     """
     whole = _figure(scope, method, value, draws)
-    if len(draws) < 2 * GROUPS:
-        se = (np.inf,) * 4
+    groups = min(GROUPS, len(draws) // GROUP_DRAWS)
+    if groups < MIN_GROUPS:
+        se: tuple[float, ...] = (np.inf,) * 4
     else:
-        parts = [_figure(scope, method, value, g) for g in np.array_split(draws, GROUPS)]
+        parts = [_figure(scope, method, value, g) for g in np.array_split(draws, groups)]
         cols = np.array([[p.corrected_mm, p.u_mm, p.ci95_mm[0], p.ci95_mm[1]] for p in parts])
-        se = tuple(float(s) for s in cols.std(axis=0, ddof=1) / np.sqrt(GROUPS))
+        se = tuple(float(s) for s in cols.std(axis=0, ddof=1) / np.sqrt(groups))
     return replace(whole, se_corrected_mm=se[0], se_u_mm=se[1], se_low_mm=se[2], se_high_mm=se[3])

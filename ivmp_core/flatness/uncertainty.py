@@ -11,6 +11,15 @@ The estimate, the standard uncertainty and the 95 % coverage interval are made f
 in `ivmp_core.flatness.coverage_interval` (noise-bias correction, the noise-dominated case,
 Monte Carlo standard errors).
 
+Adaptive Monte Carlo (GUM S1 7.9, `adaptive`): a verdict must not depend on how many draws
+luck needed. The first `draws` draws are made; while twice the Monte Carlo standard error of
+the minimum zone's estimate, u or either interval end (coverage_interval) exceeds
+`mc_rel_tol` x u, the number of draws is doubled (continuing the same seeded stream, so the
+result is still a function of the inputs and the seed), up to `max_draws`. The figures and the
+standard errors reported are those of all the draws made (`draws` in the result); the decision
+rule widens the interval ends by 2 standard errors, so a run stopped at the cap, or made with
+`adaptive = false`, errs towards NOT PROVEN rather than PASS.
+
 Positive semi-definiteness: a covariance from an adjustment is PSD up to round-off, and a
 free-network one is singular (7 datum directions), so eigenvalues slightly below zero are
 normal. Rule: with lambda_max the largest eigenvalue, eigenvalues >= -psd_rel_tol * lambda_max
@@ -44,6 +53,8 @@ from ivmp_core.params import Params
 Source = Literal["covariance", "sigmas"]
 # Draws are generated and evaluated in blocks of this many, to bound memory at large n.
 _BLOCK = 256
+# Blocks drawn and evaluated together in one round (memory: _ROUND x _BLOCK x 3n floats).
+_ROUND = 8
 _METHODS: tuple[Method, Method] = ("exact", "lsq")
 
 
@@ -53,12 +64,29 @@ class UncertaintyParams(Params):
     enabled: bool = Field(default=True, description="compute the uncertainty when sigmas exist")
     draws: int = Field(default=1000, ge=50, le=200_000, description="Monte Carlo trials M")
     seed: int = Field(default=0, ge=0, le=2**32 - 1, description="random seed of the draws")
+    adaptive: bool = Field(
+        default=True,
+        description="GUM S1 7.9: double the draws until the figures are stable (mc_rel_tol)",
+    )
+    max_draws: int = Field(
+        default=16_000, ge=50, le=1_000_000, description="cap of the adaptive draws (>= draws)"
+    )
+    mc_rel_tol: float = Field(
+        default=0.2,
+        gt=0.0,
+        le=1.0,
+        description="stable: 2 MC standard errors of estimate, u and interval ends <= this x u",
+    )
     psd_rel_tol: float = Field(
         default=1e-9,
         gt=0.0,
         le=1e-3,
         description="eigenvalues >= -psd_rel_tol * largest are round-off, not an error",
     )
+
+    def most_draws(self) -> int:
+        """The most draws a run may make (the adaptive cap, or exactly `draws`)."""
+        return max(self.draws, self.max_draws) if self.adaptive else self.draws
 
 
 # Frozen, so one shared default instance is safe.
@@ -75,6 +103,9 @@ class FlatnessUncertainty:
     seed: int
     rank: int
     min_eigenvalue_mm2: float
+    # Why the draws stopped: "stable" (adaptive, GUM S1 7.9), "cap" (max_draws reached before
+    # stability: the standard errors say how far from it), "fixed" (adaptive off).
+    stop: str = "fixed"
 
     def get(self, scope: str = "all", method: Method = "exact") -> FigureUncertainty:
         for f in self.figures:
@@ -97,11 +128,15 @@ class FlatnessUncertainty:
             out[f"{prefix}_estimate_mm"] = f.corrected_mm
             out[f"{prefix}_expanded_mm"] = list(f.expanded_mm)
             out[f"{prefix}_noise_dominated"] = f.noise_dominated
+            # None: too few draws for a standard error (JSON has no infinity).
             out[f"{prefix}_mc_se_mm"] = {
-                "estimate": f.se_corrected_mm,
-                "u": f.se_u_mm,
-                "ci95_low": f.se_low_mm,
-                "ci95_high": f.se_high_mm,
+                k: (v if np.isfinite(v) else None)
+                for k, v in (
+                    ("estimate", f.se_corrected_mm),
+                    ("u", f.se_u_mm),
+                    ("ci95_low", f.se_low_mm),
+                    ("ci95_high", f.se_high_mm),
+                )
             }
             out[f"{prefix}_draws"] = f.draws
         return out
@@ -111,6 +146,7 @@ class FlatnessUncertainty:
             "method": "Monte Carlo (GUM Supplement 1), noise bias corrected (see flatness.uncertainty)",
             "source": self.source,
             "draws": self.draws,
+            "draws_stopped": self.stop,
             "seed": self.seed,
             "covariance_rank": self.rank,
             "min_eigenvalue_mm2": self.min_eigenvalue_mm2,
@@ -163,6 +199,23 @@ def _figures(points: FloatArray) -> tuple[float, float]:
     return minimum_zone(points, fit).flatness_mm, fit.flatness_mm
 
 
+def draw_deltas(
+    rng: np.random.Generator, m: int, factor: FloatArray | None, scale: FloatArray | None
+) -> FloatArray:
+    """(m, 3n) coordinate errors of m draws: z @ L^T for a covariance factor L (3n, r), else
+    z * sigmas (3n,) for independent sigmas; z standard normal from `rng`, in order. The one
+    place where draws are made (a sparse covariance would change only this)."""
+    if factor is not None:
+        return rng.standard_normal((m, factor.shape[1])) @ factor.T
+    assert scale is not None
+    return rng.standard_normal((m, len(scale))) * scale
+
+
+def _stable(f: FigureUncertainty, rel_tol: float) -> bool:
+    """GUM S1 7.9.4: 2 standard errors of every reported value within the numerical tolerance."""
+    return 2.0 * f.max_se_mm() <= rel_tol * f.u_mm
+
+
 def _panel_members(panel: ArrayLike | None, n: int) -> dict[str, NDArray[np.intp]]:
     if panel is None:
         return {}
@@ -203,11 +256,13 @@ def flatness_uncertainty(
 
     Args:
         points_mm: (n, 3) float64 measured points, mm (validated as for evaluate_flatness).
-        params: draws, seed, PSD tolerance.
+        params: draws (the first round; adaptive: doubled until stable or max_draws), seed,
+            PSD tolerance.
         covariance_mm2: (3n, 3n) covariance, mm^2, coordinates ordered x0, y0, z0, x1, ...
         sigmas_mm: (n, 3) independent 1-sigma of x, y, z, mm (used when no covariance).
         panel: optional (n,) panel labels; each panel's figures are propagated too.
-        progress: called as progress(done, total) after each block of draws.
+        progress: called as progress(done, cap) after each block of draws (cap: the most
+            draws the adaptive scheme may make).
         map_blocks: ``map``-like (function, blocks) -> results in order; the builtin by
             default, a process pool's map to evaluate blocks of draws on several cores.
     Returns:
@@ -236,34 +291,47 @@ def flatness_uncertainty(
         rank, lam_min, source = int((scale > 0).sum()), float((scale**2).min()), "sigmas"
     scopes: dict[str, NDArray[np.intp] | None] = {"all": None, **_panel_members(panel, n)}
     values = {s: _figures(points if idx is None else points[idx]) for s, idx in scopes.items()}
-    out = {s: np.empty((params.draws, 2)) for s in scopes}
     rng = np.random.default_rng(params.seed)
-    # The draws come from one generator in order, so the blocks are the same wherever they
-    # are evaluated; `map_blocks` (e.g. a process pool's map) only decides where.
-    starts = list(range(0, params.draws, _BLOCK))
-    blocks = []
-    for start in starts:
-        m = min(_BLOCK, params.draws - start)
-        if factor is not None:
-            blocks.append(rng.standard_normal((m, factor.shape[1])) @ factor.T)
-        else:
-            assert scale is not None
-            blocks.append(rng.standard_normal((m, 3 * n)) * scale)
     evaluate = functools.partial(_block_figures, points, scopes)
-    for start, figures_of_block in zip(starts, map_blocks(evaluate, blocks), strict=True):
-        for s in scopes:
-            out[s][start : start + len(figures_of_block[s])] = figures_of_block[s]
-        if progress is not None:
-            progress(start + len(figures_of_block["all"]), params.draws)
-    figures = tuple(
-        summarise(s, method, values[s][col], out[s][:, col])
-        for s in scopes
-        for col, method in enumerate(_METHODS)
-    )
+    cap = params.most_draws()
+    chunks: dict[str, list[FloatArray]] = {s: [] for s in scopes}
+    done, target = 0, params.draws
+    while True:
+        # The draws come from one generator in order, so the blocks are the same wherever they
+        # are evaluated; `map_blocks` (e.g. a process pool's map) only decides where. At most
+        # _ROUND blocks exist at once, to bound memory at large n.
+        while done < target:
+            sizes = [min(_BLOCK, target - s) for s in range(done, target, _BLOCK)][:_ROUND]
+            blocks = [draw_deltas(rng, m, factor, scale) for m in sizes]
+            for figures_of_block in map_blocks(evaluate, blocks):
+                for s in scopes:
+                    chunks[s].append(figures_of_block[s])
+                done += len(figures_of_block["all"])
+                if progress is not None:
+                    progress(done, cap)
+        out = {s: np.concatenate(chunks[s]) for s in scopes}
+        figures = tuple(
+            summarise(s, method, values[s][col], out[s][:, col])
+            for s in scopes
+            for col, method in enumerate(_METHODS)
+        )
+        # The verdict rests on the minimum zone: its figures decide when the draws suffice.
+        exact = [f for f in figures if f.method == "exact"]
+        if not params.adaptive:
+            stop = "fixed"
+            break
+        if all(_stable(f, params.mc_rel_tol) for f in exact):
+            stop = "stable"
+            break
+        if done >= cap:
+            stop = "cap"
+            break
+        target = min(cap, 2 * target)
     return FlatnessUncertainty(
         figures=figures,
         source=source,  # type: ignore[arg-type]
-        draws=params.draws,
+        draws=done,
+        stop=stop,
         seed=params.seed,
         rank=int(rank),
         min_eigenvalue_mm2=lam_min,

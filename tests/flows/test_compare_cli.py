@@ -66,7 +66,7 @@ def _json(env: dict[str, str], *args: str) -> dict:
 
 def _stored_points_run(store: Store, csv: Path) -> str:
     """What `ivmp flatness CSV --store` stores (points + flatness stages), without Prefect."""
-    params = FlatnessParams(method="lsq", uncertainty={"draws": 50})
+    params = FlatnessParams(method="lsq", uncertainty={"draws": 50, "adaptive": False})
     pts = run_stage(
         store, points_stage.SPEC, source_params(csv), {}, points_stage._compute, path=str(csv)
     )
@@ -122,7 +122,7 @@ def test_compare_repeatability_reference_nightly_and_recompute(tmp_path: Path) -
         np.hypot(out["flatness_u_mm"], out["reference_flatness_u_mm"])
     )
 
-    params = UncertaintyParams(draws=50)
+    params = UncertaintyParams(draws=50, adaptive=False)
     bad = pd.read_csv(ref_path, dtype={"target_id": str})
     cases = {
         "duplicate target ID(s) 3": bad.assign(target_id=bad.target_id.replace("2", "3")),
@@ -181,7 +181,14 @@ def test_audit_recompute_cli_on_a_stored_run(store_env: dict[str, str], tmp_path
     truth = deformed_panel("bow", n=N, amplitude_mm=0.3, seed=8, noise_mm=0.02)
     csv = _inspection(truth, 0, tmp_path / "p.csv")
     run = _json(
-        store_env, "flatness", str(csv), "--store", "--set", "flatness.uncertainty.draws=50"
+        store_env,
+        "flatness",
+        str(csv),
+        "--store",
+        "--set",
+        "flatness.uncertainty.draws=50",
+        "--set",
+        "flatness.uncertainty.adaptive=false",
     )
     assert ivmp("audit", run["run_id"], "--recompute", env=store_env).returncode == 0
     store = Store(store_env["IVMP_STORE"])

@@ -37,6 +37,8 @@ def test_flatness_json_reports_monte_carlo_uncertainty(tmp_path: Path) -> None:
         "lsq",
         "--set",
         "flatness.uncertainty.draws=200",
+        "--set",
+        "flatness.uncertainty.adaptive=false",
     )
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
@@ -64,7 +66,13 @@ def test_flatness_tolerance_gives_verdict_and_rule(tmp_path: Path) -> None:
     df = pd.DataFrame(points, columns=["x", "y", "z"]).assign(sx_mm=0.0, sy_mm=0.0, sz_mm=0.002)
     path = tmp_path / "p.csv"
     df.to_csv(path, index=False)
-    draws = ["--set", "flatness.uncertainty.draws=100", "--method", "lsq"]
+    draws = [
+        "--set",
+        "flatness.uncertainty.draws=500",
+        "--set",
+        "flatness.uncertainty.adaptive=false",
+    ]
+    draws += ["--method", "lsq"]
     for tol, word in (("5", "PASS"), ("0.5", "FAIL")):
         out = ivmp("flatness", str(path), "--json", "--tolerance-mm", tol, *draws)
         assert out.returncode == 0, out.stderr

@@ -68,7 +68,7 @@ def test_extraction_and_monte_carlo_are_bit_identical_in_the_pool(pool, tmp_path
 
     pts = np.c_[rng.uniform(0, 1000, (40, 2)), rng.normal(0, 0.05, 40)]
     sigmas = np.full((40, 3), 0.004)
-    p = UncertaintyParams(draws=600, seed=11)
+    p = UncertaintyParams(draws=600, seed=11, adaptive=False)
     a = flatness_uncertainty(pts, p, sigmas_mm=sigmas)
     b = flatness_uncertainty(pts, p, sigmas_mm=sigmas, map_blocks=pool.map_in_order)
     assert a == b

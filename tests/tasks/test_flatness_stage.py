@@ -74,7 +74,7 @@ def test_uncertainty_from_covariance_table_sigmas_or_none() -> None:
 
     points = _two_panels("A", "B").iloc[:40].reset_index(drop=True)
     points["panel"] = np.where(np.arange(40) < 20, "A", "B")
-    params = FlatnessParams(method="lsq", uncertainty={"draws": 60, "seed": 2})
+    params = FlatnessParams(method="lsq", uncertainty={"draws": 60, "seed": 2, "adaptive": False})
     result = evaluate_points_table(points, params)
 
     assert points_uncertainty(points, params) is None  # sigma columns all NaN

@@ -8,7 +8,12 @@ import pytest
 
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.conformance import check_tolerance, decide_conformance
-from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
+from ivmp_core.flatness.uncertainty import (
+    FigureUncertainty,
+    UncertaintyParams,
+    flatness_uncertainty,
+)
+from tests.ivmp_core.flatness.flatness_cases import deformed_panel
 from tests.ivmp_core.flatness.test_uncertainty import TRUE_BOW_MM, bowed_grid
 
 
@@ -46,7 +51,8 @@ def test_bad_tolerance_is_one_line(bad: object) -> None:
         decide_conformance(bad, 0.1, (0.0, 0.2))  # type: ignore[arg-type]
 
 
-FAST = UncertaintyParams(draws=150, seed=3)
+# 500 draws: the fewest with known Monte Carlo standard errors (fewer can never PASS).
+FAST = UncertaintyParams(draws=500, seed=3, adaptive=False)
 
 
 def test_bow_drowned_in_noise_is_not_proven_at_a_tiny_tolerance() -> None:
@@ -77,3 +83,26 @@ def test_inflated_covariance_is_not_proven() -> None:
         1.5, honest.corrected_mm, honest.ci95_mm, (honest.se_low_mm, honest.se_high_mm)
     )
     assert ok.verdict == "PASS", (ok, honest)
+
+
+def test_fifty_draws_cannot_pass_where_the_default_is_not_proven() -> None:
+    # Issue 21: flatness.uncertainty.draws=50 turned NOT PROVEN into PASS on the same run.
+    points = deformed_panel("bow", n=40, amplitude_mm=0.2, seed=1, noise_mm=0.01)
+    sig = np.full(points.shape, 0.01)
+
+    def verdict(fig: FigureUncertainty, tol: float, se: bool = True) -> str:
+        err = (fig.se_low_mm, fig.se_high_mm) if se else (0.0, 0.0)
+        return decide_conformance(tol, fig.corrected_mm, fig.ci95_mm, err).verdict
+
+    default = flatness_uncertainty(points, UncertaintyParams(seed=0), sigmas_mm=sig).get()
+    assert default.draws >= 1000 and np.isfinite(default.se_high_mm)
+    # A tolerance just above the default's interval, within 2 of its standard errors.
+    tol = default.ci95_mm[1] + default.se_high_mm
+    assert verdict(default, tol) == "NOT PROVEN"
+    lucky = UncertaintyParams(draws=50, seed=0, adaptive=False)
+    few = flatness_uncertainty(points, lucky, sigmas_mm=sig).get()
+    assert verdict(few, tol, se=False) == "PASS"  # the luck: its ends alone would pass
+    assert verdict(few, tol) == "NOT PROVEN"  # ... but their error is unknown at 50 draws
+    adaptive = flatness_uncertainty(points, UncertaintyParams(draws=50, seed=0), sigmas_mm=sig)
+    assert adaptive.draws > 500 and verdict(adaptive.get(), tol) != "PASS"
+    assert adaptive.describe()["draws"] == adaptive.draws

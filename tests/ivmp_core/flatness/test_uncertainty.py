@@ -16,7 +16,7 @@ from ivmp_core.flatness.uncertainty import (
 )
 from tests.ivmp_core.flatness.flatness_cases import deformed_panel
 
-FAST = UncertaintyParams(draws=150, seed=3)
+FAST = UncertaintyParams(draws=150, seed=3, adaptive=False)
 
 
 def _rigid_covariance(points: np.ndarray, shift_sd_mm: float, rot_sd_rad: float) -> np.ndarray:
@@ -69,7 +69,9 @@ def test_standard_uncertainty_matches_linear_propagation_when_contacts_are_separ
     points = deformed_panel("twist", n=40, amplitude_mm=1.0, seed=2, noise_mm=0.05)
     sig = np.zeros((len(points), 3))
     sig[:, 2] = np.random.default_rng(0).uniform(0.0005, 0.002, len(points))
-    res = flatness_uncertainty(points, UncertaintyParams(draws=700, seed=1), sigmas_mm=sig)
+    res = flatness_uncertainty(
+        points, UncertaintyParams(draws=700, seed=1, adaptive=False), sigmas_mm=sig
+    )
     for method in ("exact", "lsq"):
         fig = res.get(method=method)  # type: ignore[arg-type]
         expected = _linear_u(points, sig[:, 2], lsq=method == "lsq")
@@ -98,7 +100,9 @@ def test_seeded_and_per_panel() -> None:
     sig = np.full((len(points), 3), 0.003)
     a = flatness_uncertainty(points, FAST, sigmas_mm=sig, panel=panel)
     b = flatness_uncertainty(points, FAST, sigmas_mm=sig, panel=panel)
-    c = flatness_uncertainty(points, UncertaintyParams(draws=150, seed=4), sigmas_mm=sig)
+    c = flatness_uncertainty(
+        points, UncertaintyParams(draws=150, seed=4, adaptive=False), sigmas_mm=sig
+    )
     assert a == b
     assert a.get().u_mm != c.get().u_mm
     result = evaluate_flatness(points, panel=panel)
