@@ -5,8 +5,9 @@ altered together with its manifest (new sha256 written in). Recomputing closes t
 exact minimum zone and the LSQ figures (whole set and per panel), the per-point deviations and
 the summary are recomputed from the stored `points3d.parquet` with the parameters the flatness
 stage's manifest records, and must equal the stored values bit for bit (the computation is
-deterministic; any difference means the points, the figures or the code changed). DE-PSO and the
-Monte Carlo uncertainty are not recomputed (seconds each; seeded, they would reproduce too).
+deterministic; any difference means the points, the figures or the code changed). DE-PSO is not
+recomputed. Then the adjustment's residuals and sigma0 (flows.audit_adjustment), the Monte Carlo
+uncertainty and the verdict (flows.audit_uncertainty) are; docs/audit.md lists what is covered.
 """
 
 from __future__ import annotations
@@ -111,7 +112,18 @@ def recompute_problems(store: Store, run: dict[str, Any]) -> list[str]:
     """Audit check (flows.audit.AuditCheck): figures that do not reproduce, one line each."""
     if "flatness" not in run.get("stages", {}):
         return [f"run {run.get('run_id')}: no flatness stage to recompute"]
-    try:
-        return _flatness_problems(store, run)
-    except Exception as exc:  # a damaged table is reported, the audit goes on
-        return [f"run {run.get('run_id')}: flatness could not be recomputed ({exc})"]
+    from flows.audit_adjustment import adjustment_problems
+    from flows.audit_uncertainty import uncertainty_problems, verdict_problems
+
+    problems: list[str] = []
+    for what, check in (
+        ("flatness", _flatness_problems),
+        ("adjustment residuals and sigma0", adjustment_problems),
+        ("flatness uncertainty", uncertainty_problems),
+        ("verdict", verdict_problems),
+    ):
+        try:
+            problems += check(store, run)
+        except Exception as exc:  # a damaged table is reported, the audit goes on
+            problems.append(f"run {run.get('run_id')}: {what} could not be recomputed ({exc})")
+    return problems

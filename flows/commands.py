@@ -79,6 +79,7 @@ def flatness_command(args: argparse.Namespace) -> int:
         from ivmp_core.flatness.evaluation import evaluate_flatness
         from tasks.flatness_uncertainty import (
             ADAPTIVE_NOTE,
+            no_uncertainty_reason,
             points_uncertainty,
             summary_with_uncertainty,
             verdict_keys,
@@ -95,7 +96,8 @@ def flatness_command(args: argparse.Namespace) -> int:
             points, config.flatness, progress=lambda d, _t: bar.update(d, ADAPTIVE_NOTE)
         )
         bar.close()
-        summary = summary_with_uncertainty(result, unc)
+        why = no_uncertainty_reason(config.flatness, False, False)
+        summary = summary_with_uncertainty(result, unc, why)
         summary.update(
             verdict_keys(summary, config.report.tolerance_mm, config.report.decision_rule)
         )

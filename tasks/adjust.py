@@ -43,7 +43,8 @@ from tasks.schemas import (
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("adjust", 3)
+# 4: summary records redundancy and whether a covariance was computed; none written when not.
+SPEC = StageSpec("adjust", 4)
 
 
 class AdjustStageParams(Params):
@@ -87,9 +88,13 @@ def _compute(
     )
     points = result.points3d.assign(panel=None)
     writer.write_table(POINTS3D, points[POINTS3D.column_names])
-    writer.write_table(
-        POINTS3D_COVARIANCE, covariance_to_table(list(points["target_id"]), result.covariance_mm2)
-    )
+    # adjust.compute_covariance = false: no covariance table (the flatness then reports no
+    # uncertainty and says why); a NaN matrix is no covariance.
+    if params.adjust.compute_covariance:
+        writer.write_table(
+            POINTS3D_COVARIANCE,
+            covariance_to_table(list(points["target_id"]), result.covariance_mm2),
+        )
     writer.write_table(SCALE_BARS, result.scale_bars)
     writer.write_table(RESIDUALS, result.residuals)
     writer.write_table(REJECTED_OBSERVATIONS, result.rejected)

@@ -20,6 +20,7 @@ from prefect import task
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult, evaluate_flatness
 from tasks.flatness_uncertainty import (
     ADAPTIVE_NOTE,
+    no_uncertainty_reason,
     points_uncertainty,
     summary_with_uncertainty,
     uncertainty_table,
@@ -139,7 +140,8 @@ def _compute(
     writer.write_table(FLATNESS_SUMMARY, tables["flatness_summary"])
     writer.write_table(CONVERGENCE, tables["convergence"])
     writer.write_table(FLATNESS_UNCERTAINTY, uncertainty_table(unc))
-    writer.write_json("summary.json", summary_with_uncertainty(result, unc))
+    why = no_uncertainty_reason(params, "adjust" in inputs, has_cov)
+    writer.write_json("summary.json", summary_with_uncertainty(result, unc, why))
 
 
 @task(**stage_task_options(SPEC))

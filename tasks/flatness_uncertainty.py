@@ -109,12 +109,26 @@ def uncertainty_table(unc: FlatnessUncertainty | None) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=FLATNESS_UNCERTAINTY.column_names)
 
 
+def no_uncertainty_reason(params: FlatnessParams, adjusted: bool, has_covariance: bool) -> str:
+    """Why a run has no uncertainty (shown in the summary, the verdict and the report)."""
+    if not params.uncertainty.enabled:
+        return "flatness.uncertainty.enabled = false"
+    if adjusted and not has_covariance:
+        return "the adjustment computed no covariance (adjust.compute_covariance = false)"
+    return "the points carry no covariance or sigmas"
+
+
 def summary_with_uncertainty(
-    result: FlatnessResult, unc: FlatnessUncertainty | None
+    result: FlatnessResult, unc: FlatnessUncertainty | None, no_uncertainty: str | None = None
 ) -> dict[str, Any]:
-    """The stage's (and the CLI's) JSON object: FlatnessResult.to_summary + contract 10 keys."""
+    """The stage's (and the CLI's) JSON object: FlatnessResult.to_summary + contract 10 keys;
+    without an uncertainty, `flatness_no_uncertainty_reason` says why (`no_uncertainty`)."""
     summary = result.to_summary()
     if unc is None:
+        summary["uncertainty"] = "none"
+        summary["flatness_no_uncertainty_reason"] = (
+            no_uncertainty or "the points carry no covariance or sigmas"
+        )
         return summary
     summary.update(unc.summary_keys("all"))
     summary["uncertainty"] = unc.describe()

@@ -219,6 +219,31 @@ def simulation_check(
     return errors, check
 
 
+def read_adjust_tables(
+    store: Store, ref: StageRef
+) -> tuple[dict[str, pd.DataFrame], dict[str, str]]:
+    """The adjust stage's ADJUST_TABLES that exist, and a one-line reason for each missing."""
+    tables, missing = {}, {}
+    for name in ADJUST_TABLES:
+        table = _optional_table(store, ref, name)
+        if isinstance(table, str):
+            missing[name] = table
+        else:
+            tables[name] = table
+    return tables, missing
+
+
+def failed_gates(adjust: dict[str, pd.DataFrame]) -> list[str]:
+    """The adjustment's failed QA gates (its gates include the scale-bar check)."""
+    if "qa" in adjust:
+        qa = adjust["qa"]
+        return [str(g) for g in qa.loc[~qa["passed"].astype(bool), "gate"]]
+    if "scale_bars" in adjust:
+        bars = adjust["scale_bars"]
+        return [f"scale bar {b}" for b in bars.loc[~bars["passed"].astype(bool), "bar_id"]]
+    return []
+
+
 def collect(
     store: Store,
     inputs: dict[str, StageRef],
@@ -241,12 +266,8 @@ def collect(
         convergence=store.read_table(flat, CONVERGENCE),
     )
     if "adjust" in inputs:
-        for name in ADJUST_TABLES:
-            table = _optional_table(store, inputs["adjust"], name)
-            if isinstance(table, str):
-                content.missing[name] = table
-            else:
-                content.adjust[name] = table
+        content.adjust, missing = read_adjust_tables(store, inputs["adjust"])
+        content.missing.update(missing)
         content.adjust_summary = _optional_json(inputs["adjust"], "adjust_summary.json")
     else:
         why = "the points were imported, not adjusted from images (no adjust stage in this run)"
@@ -268,12 +289,5 @@ def collect(
         truth = store.read_table(acquire, TRUTH_TARGETS)
         content.truth_errors, content.truth_check = simulation_check(points, truth, summary)
     content.lineage = lineage(store, inputs)
-    failed: list[str] = []
-    if "qa" in content.adjust:  # the adjustment's gates include its scale-bar check
-        qa = content.adjust["qa"]
-        failed = [str(g) for g in qa.loc[~qa["passed"].astype(bool), "gate"]]
-    elif "scale_bars" in content.adjust:
-        bars = content.adjust["scale_bars"]
-        failed = [f"scale bar {b}" for b in bars.loc[~bars["passed"].astype(bool), "bar_id"]]
-    content.verdict = decide(summary, tolerance_mm, failed, decision_rule)
+    content.verdict = decide(summary, tolerance_mm, failed_gates(content.adjust), decision_rule)
     return content

@@ -132,7 +132,7 @@ def _verdict(c: ReportContent) -> str:
             f" +{hi - est:.4f} mm (95 %)"
         )
     else:
-        figure = f"Flatness {s['flatness_mm']:.4f} mm (no uncertainty)"
+        figure = f"Flatness {s['flatness_mm']:.4f} mm (NO UNCERTAINTY)"
     tol = "no tolerance given" if c.tolerance_mm is None else f"tolerance {c.tolerance_mm:.4f} mm"
     rule = ""
     if v.decision_rule is not None:
@@ -204,7 +204,8 @@ def _uncertainty(c: ReportContent, figures: dict[str, bytes]) -> str:
         _kv(rows)
         if rows
         else _missing(
-            "the flatness stage reports no uncertainty (points without covariance or sigmas)"
+            "NO UNCERTAINTY: "
+            + s.get("flatness_no_uncertainty_reason", "points without covariance or sigmas")
         )
     )
     if c.points[["sx_mm", "sy_mm", "sz_mm"]].notna().all(axis=None):

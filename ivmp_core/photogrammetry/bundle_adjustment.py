@@ -50,6 +50,7 @@ from ivmp_core.photogrammetry.covariance import (
     add_bar_scale_uncertainty,
     axis_sigmas,
     network_covariance,
+    network_sigma0,
 )
 from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
 from ivmp_core.photogrammetry.eccentricity import Eccentricity, network_eccentricity
@@ -374,10 +375,14 @@ def adjust(
 
     cov_panel = np.full((3 * len(panel),) * 2, np.nan)
     sigma0, calibration_share = float("nan"), float("nan")
-    if params.compute_covariance:
+    redundancy: int | None = None
+    if not params.compute_covariance:  # sigma0 still gates the run; no uncertainty follows
+        sigma0, redundancy = network_sigma0(net, used, params.refine_sensor_from_rig)
+    else:
         cal_cov = rig_covariance if params.propagate_calibration else None
         cov = network_covariance(net, used, panel, params.refine_sensor_from_rig, cal_cov)
         sigma0, calibration_share = cov.sigma0, cov.calibration_share
+        redundancy = cov.redundancy
         rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
         bar_rows = [
             (
@@ -440,6 +445,10 @@ def adjust(
     seconds = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "sigma0": sigma0,
+        "redundancy": redundancy,
+        "covariance": "computed"
+        if params.compute_covariance
+        else "not computed (adjust.compute_covariance = false): no uncertainty",
         "iterations": rounds,
         "weighted_steps": steps,
         "n_observations": int(len(used)),

@@ -155,6 +155,18 @@ def datum_basis(X: np.ndarray, scale: bool) -> np.ndarray:
     return np.stack(cols, 1)
 
 
+def network_sigma0(net: Network, used: np.ndarray, scale_free: bool) -> tuple[float, int]:
+    """(sigma0 a posteriori, redundancy) of the adjusted network without its covariance (the
+    same figures `network_covariance` reports; for adjust.compute_covariance = false)."""
+    jac, res = jacobian(net, used)
+    redundancy = len(res) - jac.shape[1] + (7 if scale_free else 6)
+    if redundancy <= 0:
+        raise InputError(
+            f"{len(res) // 2} observations cannot determine {jac.shape[1]} unknowns (no redundancy)"
+        )
+    return float(np.sqrt(res @ res / redundancy)), int(redundancy)
+
+
 def network_covariance(
     net: Network,
     used: np.ndarray,
