@@ -1,0 +1,144 @@
+"""Coverage of the 95 % flatness interval on rendered demo runs (full chain), scored per run.
+
+Each seed runs `ivmp demo [--quick] --seed N --json` (render, extract, calibrate, reconstruct,
+adjust, flatness, report) into one temporary store with its own Prefect server, and reads the
+report's simulation check: the true flatness of the measured targets (simulator truth, read
+only here and by that labelled check). Scored per run:
+
+* ours: the product's interval `flatness_ci95_mm` (bias-corrected, noise-dominated rule);
+* baseline: GUM S1's plain probabilistically symmetric interval of the draws
+  (`flatness_mc_interval_mm`);
+* u against the actual scatter: the mean reported u beside the standard deviation of
+  (estimate - truth) over the seeds (ratio < 1: u understated).
+
+With 20 seeds a true 95 % coverage shows 17-20 covered (binomial probability of <= 16 is 1.6 %);
+the table gives the binomial probability of the observed count or fewer under 95 %.
+
+Usage: .venv/bin/python bench/coverage_rendered.py [--seeds 31-50] [--full] [--store DIR]
+       [--port 4291] [--set KEY=VALUE ...]
+Quick mode takes ~1 min per seed on an idle 2-core machine (longer when shared); --full is
+~10x that.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _seeds(text: str) -> list[int]:
+    lo, _, hi = text.partition("-")
+    return list(range(int(lo), int(hi or lo) + 1))
+
+
+def binomial_cdf(k: int, n: int, p: float = 0.95) -> float:
+    """P(X <= k) for X ~ Binomial(n, p)."""
+    return float(sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k + 1)))
+
+
+def run_seed(seed: int, full: bool, env: dict[str, str], sets: list[str]) -> dict[str, object]:
+    cmd = [sys.executable, "-m", "flows.cli", "demo", "--seed", str(seed), "--json"]
+    cmd += [] if full else ["--quick"]
+    for s in sets:
+        cmd += ["--set", s]
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=7200)
+    if out.returncode != 0:
+        return {"seed": seed, "error": out.stderr.strip().splitlines()[-1:]}
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    report = json.loads((Path(summary["report"]).parent / "report.json").read_text())
+    sim = report.get("simulation_check") or {}
+    true = sim.get("true_flatness_mm")
+    lo, hi = summary["flatness_ci95_mm"]
+    mlo, mhi = summary["flatness_mc_interval_mm"]
+    return {
+        "seed": seed,
+        "true_mm": true,
+        "raw_mm": summary["flatness_mm"],
+        "estimate_mm": summary.get("flatness_estimate_mm", summary["flatness_corrected_mm"]),
+        "u_mm": summary["flatness_u_mm"],
+        "ci95_mm": (lo, hi),
+        "covered": sim.get("ci95_covers_truth"),
+        "baseline_covered": None if true is None else bool(mlo <= true <= mhi),
+        "draws": summary.get("flatness_draws"),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="31-50", help="first-last (inclusive)")
+    ap.add_argument("--full", action="store_true", help="full camera resolution (slow)")
+    ap.add_argument("--store", default=None, help="store root (default: a temporary folder)")
+    ap.add_argument("--port", type=int, default=4291, help="port of this bench's Prefect server")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    args = ap.parse_args()
+    root = Path(args.store or tempfile.mkdtemp(prefix="ivmp-coverage-"))
+    env = {
+        **os.environ,
+        "IVMP_STORE": str(root / "store"),
+        "IVMP_HOME": str(root / "home"),
+        "IVMP_PREFECT_PORT": str(args.port),
+    }
+    env.pop("PREFECT_API_URL", None)
+    mode = "full" if args.full else "quick"
+    print(f"coverage of the 95 % interval, rendered {mode} demos, store {root}", flush=True)
+    rows = []
+    try:
+        for seed in _seeds(args.seeds):
+            r = run_seed(seed, args.full, env, args.set)
+            rows.append(r)
+            if "error" in r:
+                print(f"seed {seed}: FAILED {r['error']}", flush=True)
+                continue
+            lo, hi = r["ci95_mm"]  # type: ignore[misc]
+            print(
+                f"seed {seed:3d}  true {r['true_mm']:.4f}  raw {r['raw_mm']:.4f}  estimate"
+                f" {r['estimate_mm']:.4f}  u {r['u_mm']:.4f}  95 % [{lo:.4f}, {hi:.4f}]"
+                f"  covered {r['covered']}  GUM-S1 {r['baseline_covered']}  draws {r['draws']}"
+                f"  {r['seconds']:.0f} s",
+                flush=True,
+            )
+    finally:
+        subprocess.run(
+            [sys.executable, "-m", "flows.cli", "server", "stop"], env=env, cwd=ROOT, check=False
+        )
+    ok = [r for r in rows if "error" not in r and r["covered"] is not None]
+    if not ok:
+        print("no scored run")
+        return 1
+    n = len(ok)
+    k = sum(bool(r["covered"]) for r in ok)
+    kb = sum(bool(r["baseline_covered"]) for r in ok)
+    err = np.array([float(r["estimate_mm"]) - float(r["true_mm"]) for r in ok])  # type: ignore[arg-type]
+    raw = np.array([float(r["raw_mm"]) - float(r["true_mm"]) for r in ok])  # type: ignore[arg-type]
+    u = np.array([float(r["u_mm"]) for r in ok])  # type: ignore[arg-type]
+    sd = float(np.sqrt(np.mean(err**2)))
+    print()
+    print(f"| {mode} demos, {n} seeds | ours (bias-corrected) | GUM S1 plain interval |")
+    print("|---|---|---|")
+    print(f"| covered | {k}/{n} ({100 * k / n:.0f} %) | {kb}/{n} ({100 * kb / n:.0f} %) |")
+    print(f"| P(<= covered if 95 %) | {binomial_cdf(k, n):.3f} | {binomial_cdf(kb, n):.3f} |")
+    print(f"| mean estimate - true, mm | {err.mean():+.4f} | raw {raw.mean():+.4f} |")
+    print(f"| RMS (estimate - true), mm | {sd:.4f} | raw {float(np.sqrt(np.mean(raw**2))):.4f} |")
+    print(f"| mean reported u, mm | {u.mean():.4f} | |")
+    print(f"| u / RMS error (1: honest) | {u.mean() / sd:.2f} | |")
+    failed = len(rows) - len(ok)
+    if failed:
+        print(f"\n{failed} run(s) failed or could not be scored")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
