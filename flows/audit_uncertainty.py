@@ -130,7 +130,7 @@ def verdict_problems(store: Store, run: dict[str, Any]) -> list[str]:
     if "report" not in run.get("stages", {}):
         return []
     from tasks.report import ReportStageParams
-    from tasks.report_content import decide, failed_gates, read_adjust_tables
+    from tasks.report_content import NOT_VALIDATED, decide, failed_gates, read_adjust_tables
 
     ref = store.ref_from_run(run, "report")
     params = ReportStageParams.model_validate(store.read_manifest(ref).get("parameters", {}))
@@ -149,7 +149,8 @@ def verdict_problems(store: Store, run: dict[str, Any]) -> list[str]:
     adjust = {}
     if "adjust" in run.get("stages", {}):
         adjust, _ = read_adjust_tables(store, store.ref_from_run(run, "adjust"))
-    v = decide(summary, p.tolerance_mm, failed_gates(adjust), p.decision_rule)
+    note = NOT_VALIDATED.get(params.camera_profile or "")
+    v = decide(summary, p.tolerance_mm, failed_gates(adjust), p.decision_rule, note)
     stored_v = report.get("verdict") or {}
     for field, value in (
         ("status", v.status),

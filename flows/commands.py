@@ -150,6 +150,9 @@ def stage_summary(record: dict[str, Any], stage: str) -> dict[str, Any]:
         summary["verdict_reason"] = v["reason"]
         summary["decision_rule"] = report.get("decision_rule")
         summary["tolerance_mm"] = report.get("tolerance_mm")
+        summary["interval_validated"] = report.get("interval_validated", True)
+        if report.get("interval_note"):
+            summary["interval_note"] = report["interval_note"]
     summary["prefect_flow_run_url"] = (record.get("prefect_flow_run") or {}).get("url")
     return summary
 

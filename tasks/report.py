@@ -24,7 +24,7 @@ from ivmp_core.flatness.conformance import RULE_TEXT
 from ivmp_core.params import Params
 from tasks import compute_pool
 from tasks import report_figures as rf
-from tasks.report_content import ReportContent, collect
+from tasks.report_content import NOT_VALIDATED, ReportContent, collect
 from tasks.report_html import headline_figure, render_page
 from tasks.schemas import FLATNESS_SUMMARY
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
@@ -40,11 +40,17 @@ class ReportStageParams(Params):
 
     report: ReportParams = ReportParams()
     run_id: str | None = None
+    # The simulated camera profile of a demo ("quick" intervals are not validated).
+    camera_profile: str | None = None
 
 
 def stage_params(config: Any, source: Mapping[str, Any]) -> ReportStageParams:
     """The Step parameter function: `config.report` plus the run id the flow puts in `source`."""
-    return ReportStageParams(report=config.report, run_id=source.get("run_id"))
+    return ReportStageParams(
+        report=config.report,
+        run_id=source.get("run_id"),
+        camera_profile=getattr(config, "camera_profile", None),
+    )
 
 
 def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
@@ -85,7 +91,10 @@ def _compute(
     writer: StageWriter, params: ReportStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     p = params.report
-    content = collect(store, inputs, p.title, p.tolerance_mm, params.run_id, p.decision_rule)
+    content = collect(
+        store, inputs, p.title, p.tolerance_mm, params.run_id, p.decision_rule,
+        interval_note=NOT_VALIDATED.get(params.camera_profile or ""),
+    )  # fmt: skip
     figs = figures(content, p.figure_dpi)
     for name, data in figs.items():
         writer.file(f"figures/{name}.png").write_bytes(data)
@@ -99,6 +108,8 @@ def _compute(
             "verdict": vars(content.verdict),
             "tolerance_mm": p.tolerance_mm,
             "decision_rule": p.decision_rule,
+            "interval_validated": content.interval_note is None,
+            "interval_note": content.interval_note,
             "decision_rule_text": RULE_TEXT[p.decision_rule],
             "summary": content.summary,
             "simulation_check": content.truth_check,
@@ -117,6 +128,11 @@ def _markdown(report: dict[str, Any], path: Path) -> str:
         ("verdict", f"**{v['headline']}**: {v['reason']}"),
         ("flatness", headline_figure(s)),
         ("decision rule", report.get("decision_rule_text", "-")),
+        (
+            "95 % interval",
+            report.get("interval_note")
+            or "coverage measured on simulated observations (bench/coverage.py)",
+        ),
         ("tolerance", "no tolerance given" if tol is None else f"{tol:.4f} mm"),
         ("flatness, LSQ peak-to-valley", f"{s['lsq_flatness_mm']:.4f} mm"),
         (

@@ -27,6 +27,15 @@ from tasks.flatness_uncertainty import summary_conformance
 from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D, TRUTH_TARGETS
 from tasks.store import StageRef, Store
 
+# Modes whose 95 % interval did not cover the truth as often as it says, on rendered runs: the
+# report says so, and the ISO rule gives NOT PROVEN rather than decide on such an interval.
+NOT_VALIDATED = {
+    "quick": (
+        "interval not validated at this resolution: on rendered quick demos it covered the"
+        " true flatness in 9 of 12 runs (issue 21; u understated about 1.6x)"
+    ),
+}
+
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).
 ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
 
@@ -63,6 +72,7 @@ class ReportContent:
     lineage: list[dict[str, Any]] = field(default_factory=list)
     missing: dict[str, str] = field(default_factory=dict)
     verdict: Verdict | None = None
+    interval_note: str | None = None  # why the 95 % interval is not validated (None: it is)
 
 
 def decide(
@@ -70,9 +80,11 @@ def decide(
     tolerance_mm: float | None,
     failed_gates: list[str],
     rule: DecisionRule = "iso14253-1",
+    interval_note: str | None = None,
 ) -> Verdict:
     """Conformance decision on the flatness summary by `rule` (ivmp_core.flatness.conformance);
-    a failed QA gate makes the figure no measurement result: NOT PROVEN whatever the rule."""
+    a failed QA gate makes the figure no measurement result: NOT PROVEN whatever the rule; an
+    interval not validated (`interval_note` says why) proves nothing under the ISO rule."""
     if tolerance_mm is None:
         if failed_gates:
             return Verdict(
@@ -92,6 +104,14 @@ def decide(
             "NOT PROVEN",
             f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement"
             " result, so conformance is not proven.",
+            "NOT PROVEN",
+            rule,
+        )
+    if interval_note is not None and rule == "iso14253-1":
+        return Verdict(
+            "not-proven",
+            "NOT PROVEN",
+            f"{interval_note}, so it cannot prove conformance or non-conformance.",
             "NOT PROVEN",
             rule,
         )
@@ -251,6 +271,7 @@ def collect(
     tolerance_mm: float | None,
     run_id: str | None,
     decision_rule: DecisionRule = "iso14253-1",
+    interval_note: str | None = None,
 ) -> ReportContent:
     flat = inputs["flatness"]
     points = store.read_table(points_input(inputs), POINTS3D)
@@ -264,6 +285,7 @@ def collect(
         deviations=store.read_table(flat, DEVIATIONS),
         flatness_table=store.read_table(flat, FLATNESS_SUMMARY),
         convergence=store.read_table(flat, CONVERGENCE),
+        interval_note=interval_note,
     )
     if "adjust" in inputs:
         content.adjust, missing = read_adjust_tables(store, inputs["adjust"])
@@ -289,5 +311,7 @@ def collect(
         truth = store.read_table(acquire, TRUTH_TARGETS)
         content.truth_errors, content.truth_check = simulation_check(points, truth, summary)
     content.lineage = lineage(store, inputs)
-    content.verdict = decide(summary, tolerance_mm, failed_gates(content.adjust), decision_rule)
+    content.verdict = decide(
+        summary, tolerance_mm, failed_gates(content.adjust), decision_rule, interval_note
+    )
     return content

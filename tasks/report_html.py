@@ -134,6 +134,9 @@ def _verdict(c: ReportContent) -> str:
     else:
         figure = f"Flatness {s['flatness_mm']:.4f} mm (NO UNCERTAINTY)"
     tol = "no tolerance given" if c.tolerance_mm is None else f"tolerance {c.tolerance_mm:.4f} mm"
+    if c.interval_note is not None:
+        word = c.interval_note.split(":")[0].upper()
+        figure += f" &nbsp;&middot;&nbsp; <b>{html.escape(word)}</b>"
     rule = ""
     if v.decision_rule is not None:
         rule = f"decision rule: {RULE_TEXT.get(v.decision_rule, v.decision_rule)}"

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
-from tasks.report_content import decide, simulation_check
+from tasks.report_content import NOT_VALIDATED, decide, simulation_check
 from tasks.report_figures import plane_axes
 
 
@@ -59,6 +59,11 @@ def test_verdict_uses_the_estimate_and_the_monte_carlo_error() -> None:
     assert decide(summary, 0.6, []).verdict == "PASS"
     assert decide(summary, 0.561, []).verdict == "NOT PROVEN"
     assert decide(summary, 0.561, [], "simple-acceptance").verdict == "PASS"
+    # A mode whose interval is not validated (quick) proves nothing under the ISO rule.
+    note = NOT_VALIDATED["quick"]
+    v = decide(summary, 0.6, [], "iso14253-1", note)
+    assert (v.verdict, v.status) == ("NOT PROVEN", "not-proven") and "9 of 12" in v.reason
+    assert decide(summary, 0.6, [], "simple-acceptance", note).verdict == "PASS"
 
 
 def _panel(n: int = 120, seed: int = 0) -> pd.DataFrame:
