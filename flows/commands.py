@@ -78,7 +78,7 @@ def flatness_command(args: argparse.Namespace) -> int:
     if args.store is None:
         from ivmp_core.flatness.evaluation import evaluate_flatness
         from tasks.flatness_uncertainty import (
-            ADAPTIVE_NOTE,
+            adaptive_note,
             no_uncertainty_reason,
             points_uncertainty,
             summary_with_uncertainty,
@@ -93,7 +93,9 @@ def flatness_command(args: argparse.Namespace) -> int:
 
         bar = Progress("uncertainty", config.flatness.uncertainty.most_draws(), unit="draw")
         unc = points_uncertainty(
-            points, config.flatness, progress=lambda d, _t: bar.update(d, ADAPTIVE_NOTE)
+            points,
+            config.flatness,
+            progress=lambda d, _t: bar.update(d, adaptive_note(config.flatness)),
         )
         bar.close()
         why = no_uncertainty_reason(config.flatness, False, False)

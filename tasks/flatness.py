@@ -19,7 +19,7 @@ from prefect import task
 
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult, evaluate_flatness
 from tasks.flatness_uncertainty import (
-    ADAPTIVE_NOTE,
+    adaptive_note,
     no_uncertainty_reason,
     points_uncertainty,
     summary_with_uncertainty,
@@ -133,7 +133,7 @@ def _compute(
     cov = store.read_table(source, POINTS3D_COVARIANCE) if has_cov else None
     bar = Progress("flatness uncertainty", params.uncertainty.most_draws(), unit="draw")
     unc = points_uncertainty(
-        points, params, cov, progress=lambda done, _cap: bar.update(done, ADAPTIVE_NOTE)
+        points, params, cov, progress=lambda done, _cap: bar.update(done, adaptive_note(params))
     )
     bar.close()
     writer.write_table(DEVIATIONS, tables["deviations"])

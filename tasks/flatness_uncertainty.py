@@ -28,8 +28,11 @@ from tasks.covariance_table import covariance_from_table
 from tasks.schemas import FLATNESS_UNCERTAINTY
 
 _SIGMAS = ["sx_mm", "sy_mm", "sz_mm"]
-# Shown beside the draw count: the total is a cap, most runs stop well before it.
-ADAPTIVE_NOTE = "(up to; stops when the interval is stable)"
+
+
+def adaptive_note(params: FlatnessParams) -> str:
+    """Shown beside the draw count: with adaptive draws the total is a cap, not a target."""
+    return "(up to; stops when the interval is stable)" if params.uncertainty.adaptive else ""
 
 
 def point_sigmas(points: pd.DataFrame) -> np.ndarray | None:

@@ -116,9 +116,14 @@ def headline_figure(s: dict[str, Any]) -> str:
         se = s.get("flatness_mc_se_mm") or {}
         text += (
             f"; {draws} Monte Carlo draws, standard error of the interval ends"
-            f" {se.get('ci95_low', float('nan')):.1e} / {se.get('ci95_high', float('nan')):.1e} mm"
+            f" {_se(se.get('ci95_low'))} / {_se(se.get('ci95_high'))} mm"
         )
     return text
+
+
+def _se(v: float | None) -> str:
+    """A Monte Carlo standard error as shown; None: too few draws to know it."""
+    return "unknown (< 500 draws)" if v is None else f"{v:.1e}"
 
 
 def _verdict(c: ReportContent) -> str:
@@ -198,7 +203,7 @@ def _uncertainty(c: ReportContent, figures: dict[str, bytes]) -> str:
         rows.append(
             (
                 "Monte Carlo standard error [mm]",
-                ", ".join(f"{k} {v:.1e}" for k, v in se.items()),
+                ", ".join(f"{k} {_se(v)}" for k, v in se.items()),
             )
         )
     if isinstance(s.get("uncertainty"), dict):

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from tasks.report_content import NOT_VALIDATED, decide, simulation_check
 from tasks.report_figures import plane_axes
+from tasks.report_html import headline_figure
 
 
 @pytest.mark.parametrize(
@@ -173,3 +174,18 @@ def test_page_is_self_contained_and_names_what_is_missing() -> None:
     assert "Not available: DE-PSO was not run" in page
     assert "<h3>runs</h3>" in page and "flatness_std_mm" in page
     assert 'id="simulation"' not in page  # not a simulated run
+
+
+def test_headline_with_unknown_monte_carlo_error() -> None:
+    # 50 fixed draws: the standard errors are unknown (None in JSON); the page still renders.
+    summary = {
+        "flatness_mm": 0.62,
+        "flatness_estimate_mm": 0.5,
+        "flatness_ci95_mm": [0.45, 0.56],
+        "flatness_u_mm": 0.03,
+        "flatness_draws": 50,
+        "flatness_mc_se_mm": {"estimate": None, "u": None, "ci95_low": None, "ci95_high": None},
+    }
+    text = headline_figure(summary)
+    assert "U = -0.0500 / +0.0600 mm" in text and "unknown (< 500 draws)" in text
+    assert decide(summary, 5.0, []).verdict == "NOT PROVEN"
