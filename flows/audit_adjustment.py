@@ -9,7 +9,9 @@ together with its manifest passes the hash checks. The residuals are recomputed 
   (`adjusted_poses`) and the rig the adjustment used (`adjust_summary.json`'s `rig_used`),
   with the camera of the image (acquire's `images.parquet`); must equal du, dv to 1e-6 px;
 - `residual_px` must be the length of (du, dv);
-- sigma0 = sqrt(sum((du^2 + dv^2) / sigma_px^2) / redundancy) over the used observations must
+- sigma0 = sqrt(sum of squared whitened residuals / redundancy) over the used observations (each
+  (du, dv) over sigma_px, through the extraction's centre covariance shape when the adjustment
+  used anisotropic weights, as `network.observation_shapes` does) must
   equal the summary's sigma0 and the QA table's sigma0 gate value (when the summary records
   the redundancy; runs stored before it did are checked for the first two only).
 
@@ -28,6 +30,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ivmp_core.geometry.camera_model import Rig
+from ivmp_core.photogrammetry.network import observation_shapes
 from ivmp_core.photogrammetry.rays import project_px
 from tasks.reconstruct import stage_inputs
 from tasks.schemas import ADJUSTED_POSES, POINTS3D, QA, RESIDUALS
@@ -84,6 +87,21 @@ def recomputed_residuals(
     return np.asarray(rows, dtype=int), np.asarray(out, dtype=float).reshape(-1, 2)
 
 
+def weighted_chi2(used: Any, observations: Any, anisotropic: bool) -> float:
+    """Sum of squared whitened residuals, as the adjustment weighs them: each (du, dv) over its
+    sigma_px and, with anisotropic weights, through the extraction's centre covariance shape
+    (`network.observation_shapes`)."""
+    r = used[["du_px", "dv_px"]].to_numpy(dtype=float)
+    sigma = used["sigma_px"].to_numpy(dtype=float)
+    w = r / sigma[:, None]
+    if anisotropic:
+        obs = observations.iloc[used["obs_index"].to_numpy(dtype=int)]
+        c = obs[["cov_uu_px2", "cov_uv_px2", "cov_vv_px2"]].to_numpy(dtype=float)
+        cov = np.stack([np.stack([c[:, 0], c[:, 1]], 1), np.stack([c[:, 1], c[:, 2]], 1)], 1)
+        w = np.einsum("nij,nj->ni", observation_shapes(cov, sigma), w)
+    return float((w**2).sum())
+
+
 def adjustment_problems(store: Store, run: dict[str, Any]) -> list[str]:
     if "adjust" not in run.get("stages", {}):
         return []
@@ -126,7 +144,10 @@ def adjustment_problems(store: Store, run: dict[str, Any]) -> list[str]:
     redundancy = summary.get("redundancy")
     s0 = summary.get("sigma0")
     if redundancy and s0 is not None and np.isfinite(s0):
-        chi2 = float(((used["du_px"] ** 2 + used["dv_px"] ** 2) / used["sigma_px"] ** 2).sum())
+        anisotropic = bool(
+            (manifest.get("parameters") or {}).get("adjust", {}).get("anisotropic_weights", True)
+        )
+        chi2 = weighted_chi2(used, observations, anisotropic)
         s0_fresh = float(np.sqrt(chi2 / redundancy))
         if abs(s0_fresh - s0) > SIGMA0_REL_TOL * max(s0, s0_fresh):
             problems.append(
