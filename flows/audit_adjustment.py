@@ -15,9 +15,13 @@ together with its manifest passes the hash checks. The residuals are recomputed 
   equal the summary's sigma0 and the QA table's sigma0 gate value (when the summary records
   the redundancy; runs stored before it did are checked for the first two only).
 
+- the covariance's scale: per target, the trace of its stored 3 x 3 block against sigma0^2 x
+  the trace of (J^T W J)^-1 from the target's own rays with the adjusted poses held exact; pose
+  uncertainty only adds to the latter, so the median ratio must be >= COVARIANCE_RATIO_MIN.
+
 Not covered (docs/audit.md): observations of scale-bar end targets (their points are not in
-`points3d`), and the covariance itself (recomputing it is a second adjustment; its diagonal is
-checked against the points' sigmas in flows.audit_uncertainty).
+`points3d`), and the covariance itself beyond its scale (recomputing it is a second
+adjustment; its diagonal is checked against the points' sigmas in flows.audit_uncertainty).
 """
 
 from __future__ import annotations
@@ -32,11 +36,16 @@ from scipy.spatial.transform import Rotation
 from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.photogrammetry.network import observation_shapes
 from ivmp_core.photogrammetry.rays import project_px
+from tasks.covariance_table import covariance_from_table
 from tasks.reconstruct import stage_inputs
-from tasks.schemas import ADJUSTED_POSES, POINTS3D, QA, RESIDUALS
+from tasks.schemas import ADJUSTED_POSES, POINTS3D, POINTS3D_COVARIANCE, QA, RESIDUALS
 from tasks.store import Store
 
 RESIDUAL_TOL_PX = 1e-6
+# Median over the targets of trace(stored covariance) / trace(own-rays covariance x sigma0^2):
+# pose uncertainty only adds, measured 1.6-17 (median 3.1) on a rendered quick demo; a
+# covariance scaled by 0.01 gives ~0.03.
+COVARIANCE_RATIO_MIN = 0.5
 SIGMA0_REL_TOL = 1e-6
 
 
@@ -102,6 +111,45 @@ def weighted_chi2(used: Any, observations: Any, anisotropic: bool) -> float:
     return float((w**2).sum())
 
 
+def point_only_traces(
+    used: Any, observations: Any, images: Any, poses: Any, points: Any, rig: Rig, aniso: bool
+) -> np.ndarray:
+    """(P,) trace of (J^T W J)^-1, mm^2 per unit sigma0^2, of each points3d target from its own
+    used observations with the adjusted poses held exact (NaN: fewer than 2 rays)."""
+    point_of = {t: i for i, t in enumerate(points["target_id"].astype(str))}
+    xyz = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
+    img = images.set_index("image_id")
+    rig_from_world = _rig_from_world(poses)
+    normal = np.zeros((len(xyz), 3, 3))
+    rows = used[used["target_id"].astype(str).isin(point_of)]
+    for image_id, g in rows.groupby("image_id"):
+        station, camera = int(img.at[image_id, "station_id"]), str(img.at[image_id, "camera"])
+        if station not in rig_from_world:
+            continue
+        cam_from_world = rig.cam_from_rig(camera) @ rig_from_world[station]
+        idx = np.array([point_of[str(t)] for t in g["target_id"]])
+        jac = np.zeros((len(idx), 2, 3))
+        for k in range(3):  # central differences, 0.01 mm: the projection is smooth there
+            d = np.eye(3)[k] * 0.01
+            plus = project_px(xyz[idx] + d, cam_from_world, rig.intrinsics(camera))
+            minus = project_px(xyz[idx] - d, cam_from_world, rig.intrinsics(camera))
+            jac[:, :, k] = (plus - minus) / 0.02
+        sigma = g["sigma_px"].to_numpy(dtype=float)
+        if aniso:
+            c = observations.iloc[g["obs_index"].to_numpy(dtype=int)][
+                ["cov_uu_px2", "cov_uv_px2", "cov_vv_px2"]
+            ].to_numpy(dtype=float)
+            cov = np.stack([np.stack([c[:, 0], c[:, 1]], 1), np.stack([c[:, 1], c[:, 2]], 1)], 1)
+            jac = np.einsum("nij,njk->nik", observation_shapes(cov, sigma), jac)
+        jac /= sigma[:, None, None]
+        np.add.at(normal, idx, np.einsum("nji,njk->nik", jac, jac))
+    out = np.full(len(xyz), np.nan)
+    for i, n in enumerate(normal):
+        if np.isfinite(n).all() and np.linalg.cond(n) < 1e12:
+            out[i] = float(np.trace(np.linalg.inv(n)))
+    return out
+
+
 def adjustment_problems(store: Store, run: dict[str, Any]) -> list[str]:
     if "adjust" not in run.get("stages", {}):
         return []
@@ -141,8 +189,29 @@ def adjustment_problems(store: Store, run: dict[str, Any]) -> list[str]:
                 f"image {r.image_id}: stored ({stored[k, 0]:.6g}, {stored[k, 1]:.6g}) px, "
                 f"recomputed ({fresh[k, 0]:.6g}, {fresh[k, 1]:.6g}) px)"
             )
-    redundancy = summary.get("redundancy")
+    cov_path = Path(ref.dir) / f"{POINTS3D_COVARIANCE.name}.parquet"
     s0 = summary.get("sigma0")
+    if cov_path.is_file() and s0 is not None and np.isfinite(s0):
+        points = store.read_table(ref, POINTS3D)
+        aniso = bool(
+            (manifest.get("parameters") or {}).get("adjust", {}).get("anisotropic_weights", True)
+        )
+        alone = s0**2 * point_only_traces(
+            used, observations, images, store.read_table(ref, ADJUSTED_POSES), points,
+            Rig.model_validate(summary["rig_used"]), aniso,
+        )  # fmt: skip
+        cov = covariance_from_table(
+            store.read_table(ref, POINTS3D_COVARIANCE), points["target_id"].astype(str).tolist()
+        )
+        full = np.diag(cov).reshape(-1, 3).sum(axis=1)
+        ratio = float(np.nanmedian(full / alone))
+        if not ratio >= COVARIANCE_RATIO_MIN:
+            problems.append(
+                f"{cov_path}: the covariance is {ratio:.3g} x (median over the targets) what the "
+                f"points' own rays and sigma0 imply with the poses held exact; it cannot be less "
+                f"than ~1 (measured 1.6-17, median 3.1, on a rendered run): understated?"
+            )
+    redundancy = summary.get("redundancy")
     if redundancy and s0 is not None and np.isfinite(s0):
         anisotropic = bool(
             (manifest.get("parameters") or {}).get("adjust", {}).get("anisotropic_weights", True)

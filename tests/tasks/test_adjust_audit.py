@@ -150,3 +150,18 @@ def test_no_covariance_is_a_labelled_run_without_uncertainty(
     assert "adjust.compute_covariance = false" in rep["verdict"]["reason"]
     page = (rep_dir / "report.html").read_text()
     assert "NO UNCERTAINTY" in page and "adjust.compute_covariance = false" in page
+
+
+def test_covariance_scaled_with_its_sigmas_is_caught_by_its_scale(
+    runs: tuple[Store, dict, dict], tmp_path: Path
+) -> None:
+    # The forger scales the covariance by 0.01 and the points' sigmas by 0.1 together, so the
+    # diagonal still matches; the covariance is then far below what the points' own rays imply.
+    store, full = _copy_run(runs[0], runs[1], tmp_path)
+    _forge(store, full, "adjust", f"{POINTS3D_COVARIANCE.name}.parquet",
+           lambda t: t.assign(cov_mm2=t.cov_mm2 * 0.01))  # fmt: skip
+    _forge(store, full, "adjust", "points3d.parquet",
+           lambda t: t.assign(sx_mm=t.sx_mm * 0.1, sy_mm=t.sy_mm * 0.1, sz_mm=t.sz_mm * 0.1))  # fmt: skip
+    problems = recompute_problems(store, full)
+    assert any("what the points' own rays and sigma0 imply" in p for p in problems), problems
+    assert not any("covariance does not match the points' sigmas" in p for p in problems)
