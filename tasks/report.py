@@ -25,7 +25,8 @@ from ivmp_core.params import Params
 from tasks import compute_pool
 from tasks import report_figures as rf
 from tasks.report_content import NOT_VALIDATED, ReportContent, collect
-from tasks.report_html import headline_figure, render_page
+from tasks.report_html import render_page
+from tasks.report_verdict import headline_figure
 from tasks.schemas import FLATNESS_SUMMARY
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import ReportParams

@@ -15,8 +15,8 @@ from typing import Any
 
 import pandas as pd
 
-from ivmp_core.flatness.conformance import RULE_TEXT
 from tasks.report_content import ReportContent
+from tasks.report_verdict import se_text, verdict_section
 
 CSS = """
 body{font-family:"DejaVu Sans",Arial,sans-serif;max-width:1120px;margin:1.5em auto;padding:0 1em;
@@ -95,65 +95,6 @@ def _missing(text: str) -> str:
     return f'<p class="missing">Not available: {html.escape(text)}.</p>'
 
 
-def headline_figure(s: dict[str, Any]) -> str:
-    """The measurand's estimate, its expanded uncertainty and interval, and the raw minimum zone,
-    in one consistent line (plain text: the page, the Prefect artifact and the CLI agree)."""
-    if s.get("flatness_ci95_mm") is None:
-        why = s.get("flatness_no_uncertainty_reason", "no covariance or sigmas")
-        return f"flatness (minimum zone) {s['flatness_mm']:.4f} mm, no uncertainty ({why})"
-    lo, hi = s["flatness_ci95_mm"]
-    est = s.get("flatness_estimate_mm", s.get("flatness_corrected_mm", s["flatness_mm"]))
-    below, above = est - lo, hi - est
-    text = (
-        f"flatness {est:.4f} mm (bias-corrected estimate), U = -{below:.4f} / +{above:.4f} mm:"
-        f" 95 % interval [{lo:.4f}, {hi:.4f}] mm; u = {s['flatness_u_mm']:.4f} mm;"
-        f" raw minimum zone {s['flatness_mm']:.4f} mm"
-        f" (reads high by the noise bias {s.get('flatness_bias_mm', 0.0):.4f} mm)"
-    )
-    if s.get("flatness_noise_dominated"):
-        text += "; noise-dominated: a flat surface is compatible with the data"
-    if (draws := s.get("flatness_draws")) is not None:
-        se = s.get("flatness_mc_se_mm") or {}
-        text += (
-            f"; {draws} Monte Carlo draws, standard error of the interval ends"
-            f" {_se(se.get('ci95_low'))} / {_se(se.get('ci95_high'))} mm"
-        )
-    return text
-
-
-def _se(v: float | None) -> str:
-    """A Monte Carlo standard error as shown; None: too few draws to know it."""
-    return "unknown (< 500 draws)" if v is None else f"{v:.1e}"
-
-
-def _verdict(c: ReportContent) -> str:
-    s, v = c.summary, c.verdict
-    assert v is not None
-    if s.get("flatness_ci95_mm") is not None:
-        lo, hi = s["flatness_ci95_mm"]
-        est = s.get("flatness_estimate_mm", s.get("flatness_corrected_mm", s["flatness_mm"]))
-        figure = (
-            f"Flatness {est:.4f} mm &nbsp;&middot;&nbsp; U = &minus;{est - lo:.4f} /"
-            f" +{hi - est:.4f} mm (95 %)"
-        )
-    else:
-        figure = f"Flatness {s['flatness_mm']:.4f} mm (NO UNCERTAINTY)"
-    tol = "no tolerance given" if c.tolerance_mm is None else f"tolerance {c.tolerance_mm:.4f} mm"
-    if c.interval_note is not None:
-        word = c.interval_note.split(":")[0].upper()
-        figure += f" &nbsp;&middot;&nbsp; <b>{html.escape(word)}</b>"
-    rule = ""
-    if v.decision_rule is not None:
-        rule = f"decision rule: {RULE_TEXT.get(v.decision_rule, v.decision_rule)}"
-    return (
-        f'<section class="verdict {v.status}" id="verdict"><div class="word">{v.headline}</div>'
-        f'<div class="figure">{figure}</div><div>{tol}; {html.escape(headline_figure(s))}</div>'
-        f"<div>{html.escape(v.reason)}</div>"
-        + (f'<div class="meta">{html.escape(rule)}</div>' if rule else "")
-        + f'<div class="meta">minimum zone (ISO 12781) over {s["n_points"]} targets</div></section>'
-    )
-
-
 def _surface(c: ReportContent, figures: dict[str, bytes]) -> str:
     s = c.summary
     lsq = f"least-squares peak-to-valley {s['lsq_flatness_mm']:.4f} mm"
@@ -203,7 +144,7 @@ def _uncertainty(c: ReportContent, figures: dict[str, bytes]) -> str:
         rows.append(
             (
                 "Monte Carlo standard error [mm]",
-                ", ".join(f"{k} {_se(v)}" for k, v in se.items()),
+                ", ".join(f"{k} {se_text(v)}" for k, v in se.items()),
             )
         )
     if isinstance(s.get("uncertainty"), dict):
@@ -420,7 +361,7 @@ def render_page(
         f"<title>{html.escape(c.title)}</title><style>{CSS}</style></head><body>"
         f'<h1>{html.escape(c.title)}</h1><div class="meta">run {html.escape(c.run_id or "?")}'
         f" &middot; flatness evaluated {html.escape(str(finished or '?'))} UTC</div>"
-        f"{_verdict(c)}<nav>{nav}</nav>{_surface(c, figures)}{_uncertainty(c, figures)}"
+        f"{verdict_section(c)}<nav>{nav}</nav>{_surface(c, figures)}{_uncertainty(c, figures)}"
         f"{_photogrammetry(c, figures, max_rows)}{_convergence(c, figures)}{_compare(c)}"
         f"{_simulation(c, figures)}{_provenance(c, software)}</body></html>"
     )

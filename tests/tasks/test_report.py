@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from tasks.report_content import NOT_VALIDATED, decide, simulation_check
 from tasks.report_figures import plane_axes
-from tasks.report_html import headline_figure
+from tasks.report_verdict import headline_figure
 
 
 @pytest.mark.parametrize(
