@@ -88,6 +88,8 @@ def uncertainty_problems(store: Store, run: dict[str, Any]) -> list[str]:
     cov_path = Path(source.dir) / f"{POINTS3D_COVARIANCE.name}.parquet"
     cov = store.read_table(source, POINTS3D_COVARIANCE) if cov_path.is_file() else None
     problems = [] if cov is None else sigma_column_problems(points, cov, cov_path)
+    points_path = Path(source.dir) / f"{POINTS3D.name}.parquet"
+    where = f"from {points_path}" + ("" if cov is None else f" and {cov_path}")
     bar = Progress("audit: flatness uncertainty", params.uncertainty.most_draws(), unit="draw")
     unc = points_uncertainty(points, params, cov, progress=lambda d, _t: bar.update(d))
     bar.close()
@@ -97,7 +99,7 @@ def uncertainty_problems(store: Store, run: dict[str, Any]) -> list[str]:
     if list(stored.index) != list(fresh.index):
         problems.append(
             f"{table_path}: scopes/methods {list(stored.index)} stored, {list(fresh.index)} "
-            f"recomputed from {source.dir}"
+            f"recomputed {where}"
         )
     else:
         for key in fresh.index:
@@ -108,7 +110,7 @@ def uncertainty_problems(store: Store, run: dict[str, Any]) -> list[str]:
                 ):
                     problems.append(
                         f"{table_path}: {col} of {key[1]} scope {key[0]!r} stored {a!r}, "
-                        f"recomputes to {b!r} from the stored points and covariance"
+                        f"recomputes to {b!r} {where}"
                     )
     summary_path = Path(ref.dir) / "summary.json"
     summary = json.loads(summary_path.read_text())
@@ -116,12 +118,13 @@ def uncertainty_problems(store: Store, run: dict[str, Any]) -> list[str]:
     for key, value in expected.items():
         if not close(summary.get(key), value):
             problems.append(
-                f"{summary_path}: {key} stored {summary.get(key)!r}, recomputes to {value!r}"
+                f"{summary_path}: {key} stored {summary.get(key)!r}, recomputes to {value!r} "
+                f"{where}"
             )
     if unc is None and summary.get("flatness_u_mm") is not None:
         problems.append(
-            f"{summary_path}: flatness_u_mm {summary['flatness_u_mm']!r} stored, but the stored "
-            "points carry no covariance or sigmas to give one"
+            f"{summary_path}: flatness_u_mm {summary['flatness_u_mm']!r} stored, but "
+            f"{points_path} carries no covariance or sigmas to give one"
         )
     return problems
 
