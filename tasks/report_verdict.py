@@ -7,8 +7,13 @@ from __future__ import annotations
 import html
 from typing import Any
 
-from ivmp_core.flatness.conformance import RULE_TEXT
 from tasks.report_content import ReportContent
+
+# Short rule names for the verdict box (the full text is in report.json and the artifact).
+RULE_LABEL = {
+    "iso14253-1": "ISO 14253-1 (tolerance reduced by U)",
+    "simple-acceptance": "simple acceptance (does NOT guard against a wrong PASS)",
+}
 
 
 def headline_figure(s: dict[str, Any]) -> str:
@@ -61,11 +66,20 @@ def verdict_section(c: ReportContent) -> str:
         figure += f" &nbsp;&middot;&nbsp; <b>{html.escape(word)}</b>"
     rule = ""
     if v.decision_rule is not None:
-        rule = f"decision rule: {RULE_TEXT.get(v.decision_rule, v.decision_rule)}"
+        rule = f"rule {RULE_LABEL.get(v.decision_rule, v.decision_rule)} · "
+    if s.get("flatness_ci95_mm") is not None:
+        lo, hi = s["flatness_ci95_mm"]
+        detail = (
+            f"{tol}; 95 % interval [{lo:.4f}, {hi:.4f}] mm; u {s['flatness_u_mm']:.4f} mm;"
+            f" raw minimum zone {s['flatness_mm']:.4f} mm"
+            + ("; noise-dominated" if s.get("flatness_noise_dominated") else "")
+        )
+    else:
+        detail = f"{tol}; {headline_figure(s)}"
     return (
         f'<section class="verdict {v.status}" id="verdict"><div class="word">{v.headline}</div>'
-        f'<div class="figure">{figure}</div><div>{tol}; {html.escape(headline_figure(s))}</div>'
+        f'<div class="figure">{figure}</div><div>{html.escape(detail)}</div>'
         f"<div>{html.escape(v.reason)}</div>"
-        + (f'<div class="meta">{html.escape(rule)}</div>' if rule else "")
-        + f'<div class="meta">minimum zone (ISO 12781) over {s["n_points"]} targets</div></section>'
+        f'<div class="meta">{html.escape(rule)}minimum zone (ISO 12781), {s["n_points"]}'
+        " targets</div></section>"
     )

@@ -116,14 +116,14 @@ def decide_conformance(
         )
     lo_eff = lo - SE_FACTOR * float(se_mm[0])
     hi_eff = hi + SE_FACTOR * float(se_mm[1])
-    mc = "" if se_mm == (0.0, 0.0) else f" (with 2 Monte Carlo standard errors: {hi_eff:.4f})"
+    mc = "" if se_mm == (0.0, 0.0) else f" (+2 MC standard errors: {hi_eff:.4f})"
     if hi_eff <= t:
         limit = t - (hi_eff - y)
         return Conformance(
             "PASS",
             rule,
-            f"the 95 % interval [{lo:.4f}, {hi:.4f}] mm{mc} lies within the tolerance {t:.4f} mm:"
-            f" the estimate {y:.4f} mm is inside the acceptance zone [0, {limit:.4f}] mm.",
+            f"the 95 % interval{mc} is within the tolerance {t:.4f} mm; acceptance zone"
+            f" [0, {limit:.4f}] mm.",
         )
     if lo_eff > t:
         return Conformance(
