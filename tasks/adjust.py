@@ -50,8 +50,9 @@ from tasks.store import StageRef, StageWriter, Store
 
 # v4: rejection bounded by adjust.max_reject_fraction (summary: rejection_bounded);
 # v5: the covariance stored factored; v6: points3d.on_surface from the surface selection
-# (surface_selection.json).
-SPEC = StageSpec("adjust", 6)
+# (surface_selection.json); v7: summary records redundancy and whether a covariance was
+# computed (adjust.compute_covariance = false writes none).
+SPEC = StageSpec("adjust", 7)
 
 
 class AdjustStageParams(Params):

@@ -21,6 +21,8 @@ from prefect import task
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult, evaluate_flatness
 from tasks.covariance_table import read_points_covariance
 from tasks.flatness_uncertainty import (
+    adaptive_note,
+    no_uncertainty_reason,
     points_uncertainty,
     summary_with_uncertainty,
     uncertainty_table,
@@ -37,9 +39,10 @@ from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
 # 2: Monte Carlo uncertainty (flatness_uncertainty table, summary keys).
-# 4: only the points3d rows with on_surface (summary: excluded_target_ids, excluded_reasons,
+# 4: the 95 % interval never collapses at 0 (noise-dominated rule); MC standard errors;
+#    only the points3d rows with on_surface (summary: excluded_target_ids, excluded_reasons,
 #    and the adjustment's `scale`).
-SPEC = StageSpec("flatness", 4)
+SPEC = StageSpec("flatness", 5)
 SURFACE_SUMMARY = "surface_selection.json"  # written by the adjust stage beside points3d
 
 
@@ -152,14 +155,17 @@ def _compute(
         lambda schema: store.read_table(source, schema),
         points["target_id"].astype(str).tolist(),
     )
-    bar = Progress("flatness uncertainty", params.uncertainty.draws, unit="draw")
-    unc = points_uncertainty(points, params, cov, progress=lambda done, _total: bar.update(done))
+    bar = Progress("flatness uncertainty", params.uncertainty.most_draws(), unit="draw")
+    unc = points_uncertainty(
+        points, params, cov, progress=lambda done, _cap: bar.update(done, adaptive_note(params))
+    )
     bar.close()
     writer.write_table(DEVIATIONS, tables["deviations"])
     writer.write_table(FLATNESS_SUMMARY, tables["flatness_summary"])
     writer.write_table(CONVERGENCE, tables["convergence"])
     writer.write_table(FLATNESS_UNCERTAINTY, uncertainty_table(unc))
-    summary = summary_with_uncertainty(result, unc)
+    why = no_uncertainty_reason(params, "adjust" in inputs, cov is not None)
+    summary = summary_with_uncertainty(result, unc, why)
     summary["excluded_target_ids"] = sorted(excluded)
     summary["excluded_reasons"] = excluded
     adjusted = Path(source.dir) / "adjust_summary.json"

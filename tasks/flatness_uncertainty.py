@@ -16,6 +16,12 @@ import numpy as np
 import pandas as pd
 
 from ivmp_core.errors import InputError
+from ivmp_core.flatness.conformance import (
+    RULE_TEXT,
+    Conformance,
+    DecisionRule,
+    decide_conformance,
+)
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult
 from ivmp_core.flatness.uncertainty import FlatnessUncertainty, flatness_uncertainty
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
@@ -24,6 +30,11 @@ from tasks.covariance_table import covariance_from_table
 from tasks.schemas import FLATNESS_UNCERTAINTY
 
 _SIGMAS = ["sx_mm", "sy_mm", "sz_mm"]
+
+
+def adaptive_note(params: FlatnessParams) -> str:
+    """Shown beside the draw count: with adaptive draws the total is a cap, not a target."""
+    return "(up to; stops when the interval is stable)" if params.uncertainty.adaptive else ""
 
 
 def point_sigmas(points: pd.DataFrame) -> np.ndarray | None:
@@ -98,6 +109,11 @@ def uncertainty_table(unc: FlatnessUncertainty | None) -> pd.DataFrame:
                 "mc_high_mm": f.mc_interval_mm[1],
                 "draws": f.draws,
                 "source": unc.source,
+                "noise_dominated": f.noise_dominated,
+                "se_corrected_mm": f.se_corrected_mm,
+                "se_u_mm": f.se_u_mm,
+                "se_low_mm": f.se_low_mm,
+                "se_high_mm": f.se_high_mm,
             }
             for f in unc.figures
         ]
@@ -105,15 +121,71 @@ def uncertainty_table(unc: FlatnessUncertainty | None) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=FLATNESS_UNCERTAINTY.column_names)
 
 
+def no_uncertainty_reason(params: FlatnessParams, adjusted: bool, has_covariance: bool) -> str:
+    """Why a run has no uncertainty (shown in the summary, the verdict and the report)."""
+    if not params.uncertainty.enabled:
+        return "flatness.uncertainty.enabled = false"
+    if adjusted and not has_covariance:
+        return "the adjustment computed no covariance (adjust.compute_covariance = false)"
+    return "the points carry no covariance or sigmas"
+
+
 def summary_with_uncertainty(
-    result: FlatnessResult, unc: FlatnessUncertainty | None
+    result: FlatnessResult, unc: FlatnessUncertainty | None, no_uncertainty: str | None = None
 ) -> dict[str, Any]:
-    """The stage's (and the CLI's) JSON object: FlatnessResult.to_summary + contract 10 keys."""
+    """The stage's (and the CLI's) JSON object: FlatnessResult.to_summary + contract 10 keys;
+    without an uncertainty, `flatness_no_uncertainty_reason` says why (`no_uncertainty`)."""
     summary = result.to_summary()
     if unc is None:
+        summary["uncertainty"] = "none"
+        summary["flatness_no_uncertainty_reason"] = (
+            no_uncertainty or "the points carry no covariance or sigmas"
+        )
         return summary
     summary.update(unc.summary_keys("all"))
     summary["uncertainty"] = unc.describe()
     for label, sub in (summary.get("per_panel") or {}).items():
         sub.update(unc.summary_keys(label))
     return summary
+
+
+def summary_conformance(
+    summary: dict[str, Any], tolerance_mm: float, rule: DecisionRule = "iso14253-1"
+) -> Conformance:
+    """The verdict on a flatness summary (the stage's summary.json or the CLI's object).
+
+    The estimate is the bias-corrected flatness when an uncertainty exists (the raw minimum
+    zone otherwise); the interval and its Monte Carlo standard errors are the summary's."""
+    ci = summary.get("flatness_ci95_mm")
+    # A standard error given as None is unknown (too few draws): infinite, so never a PASS.
+    se = {
+        k: (float("inf") if v is None else v)
+        for k, v in (summary.get("flatness_mc_se_mm") or {}).items()
+    }
+    return decide_conformance(
+        tolerance_mm,
+        summary.get("flatness_estimate_mm", summary["flatness_mm"]),
+        None if ci is None else (float(ci[0]), float(ci[1])),
+        (float(se.get("ci95_low", 0.0)), float(se.get("ci95_high", 0.0))),
+        rule,
+        summary.get(
+            "flatness_no_uncertainty_reason",
+            "its uncertainty was not evaluated (the points carry no covariance or sigmas)",
+        ),
+    )
+
+
+def verdict_keys(
+    summary: dict[str, Any], tolerance_mm: float | None, rule: DecisionRule = "iso14253-1"
+) -> dict[str, Any]:
+    """JSON keys of the decision (contract 16): verdict, decision_rule and why; {} without T."""
+    if tolerance_mm is None:
+        return {}
+    c = summary_conformance(summary, tolerance_mm, rule)
+    return {
+        "tolerance_mm": tolerance_mm,
+        "verdict": c.verdict,
+        "decision_rule": c.decision_rule,
+        "decision_rule_text": RULE_TEXT[c.decision_rule],
+        "verdict_reason": c.reason,
+    }

@@ -20,19 +20,22 @@ from typing import Any
 import numpy as np
 from prefect import task
 
+from ivmp_core.flatness.conformance import RULE_TEXT
 from ivmp_core.params import Params
 from tasks import compute_pool, report_design, report_selection
 from tasks import report_figures as rf
-from tasks.report_content import ReportContent, collect
+from tasks.report_content import NOT_VALIDATED, ReportContent, collect
 from tasks.report_html import render_page
 from tasks.report_thumbnails import thumbnails
+from tasks.report_verdict import headline_figure
 from tasks.schemas import FLATNESS_SUMMARY, IMAGES
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import ReportParams
 from tasks.store import StageRef, StageWriter, Store, code_version
 
-# 3: the block of targets left out of the flatness (tasks.report_selection).
-SPEC = StageSpec("report", 3)
+# 3: ISO 14253-1 decision rule on the bias-corrected estimate (report.decision_rule);
+# 4: the block of targets left out of the flatness (tasks.report_selection).
+SPEC = StageSpec("report", 4)
 
 
 class ReportStageParams(Params):
@@ -40,11 +43,17 @@ class ReportStageParams(Params):
 
     report: ReportParams = ReportParams()
     run_id: str | None = None
+    # The simulated camera profile of a demo ("quick" intervals are not validated).
+    camera_profile: str | None = None
 
 
 def stage_params(config: Any, source: Mapping[str, Any]) -> ReportStageParams:
     """The Step parameter function: `config.report` plus the run id the flow puts in `source`."""
-    return ReportStageParams(report=config.report, run_id=source.get("run_id"))
+    return ReportStageParams(
+        report=config.report,
+        run_id=source.get("run_id"),
+        camera_profile=getattr(config, "camera_profile", None),
+    )
 
 
 def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
@@ -95,7 +104,10 @@ def _compute(
     writer: StageWriter, params: ReportStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     p = params.report
-    content = collect(store, inputs, p.title, p.tolerance_mm, params.run_id)
+    content = collect(
+        store, inputs, p.title, p.tolerance_mm, params.run_id, p.decision_rule,
+        interval_note=NOT_VALIDATED.get(params.camera_profile or ""),
+    )  # fmt: skip
     if "acquire" in inputs and "extract" in inputs and _replayed(store, inputs["acquire"]):
         content.thumbnails = thumbnails(
             store,
@@ -122,6 +134,10 @@ def _compute(
             "run_id": params.run_id,
             "verdict": vars(content.verdict),
             "tolerance_mm": p.tolerance_mm,
+            "decision_rule": p.decision_rule,
+            "interval_validated": content.interval_note is None,
+            "interval_note": content.interval_note,
+            "decision_rule_text": RULE_TEXT[p.decision_rule],
             "summary": content.summary,
             "simulation_check": content.truth_check,
             "missing": content.missing,
@@ -134,18 +150,15 @@ def _compute(
 
 def _markdown(report: dict[str, Any], path: Path) -> str:
     s, v = report["summary"], report["verdict"]
-    u = s.get("flatness_u_mm")
     tol = report["tolerance_mm"]
     rows = [
         ("verdict", f"**{v['headline']}**: {v['reason']}"),
+        ("flatness", headline_figure(s)),
+        ("decision rule", report.get("decision_rule_text", "-")),
         (
-            "flatness, minimum zone",
-            f"{s['flatness_mm']:.4f} mm"
-            + (f", U = {2 * u:.4f} mm (k = 2)" if u is not None else " (no uncertainty)"),
-        ),
-        (
-            "95 % interval for the true flatness",
-            "-" if (ci := s.get("flatness_ci95_mm")) is None else f"[{ci[0]:.4f}, {ci[1]:.4f}] mm",
+            "95 % interval",
+            report.get("interval_note")
+            or "coverage measured on simulated observations (bench/coverage.py)",
         ),
         ("tolerance", "no tolerance given" if tol is None else f"{tol:.4f} mm"),
         ("flatness, LSQ peak-to-valley", f"{s['lsq_flatness_mm']:.4f} mm"),

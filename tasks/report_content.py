@@ -19,11 +19,22 @@ import pandas as pd
 
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.comparison import fit_rigid, match_targets
+from ivmp_core.flatness.conformance import DecisionRule
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from tasks import schemas
 from tasks.flatness import points_input, surface_points
+from tasks.flatness_uncertainty import summary_conformance
 from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D, TRUTH_TARGETS
 from tasks.store import StageRef, Store
+
+# Modes whose 95 % interval did not cover the truth as often as it says, on rendered runs: the
+# report says so, and the ISO rule gives NOT PROVEN rather than decide on such an interval.
+NOT_VALIDATED = {
+    "quick": (
+        "interval not validated at this resolution: on rendered quick demos it covered the"
+        " true flatness in 9 of 12 runs (issue 21; u understated about 1.6x)"
+    ),
+}
 
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).
 ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
@@ -31,12 +42,15 @@ ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
 
 @dataclass(frozen=True)
 class Verdict:
-    """The decision on the panel: `status` is pass | fail | inconclusive | no-tolerance |
-    no-uncertainty | not-valid; `headline` the word shown; `reason` one sentence."""
+    """The decision on the panel: `status` is pass | fail | not-proven | no-tolerance |
+    no-uncertainty | not-valid; `headline` the word shown; `reason` one sentence; `verdict`
+    PASS | FAIL | NOT PROVEN (None without a tolerance); `decision_rule` the rule's name."""
 
     status: str
     headline: str
     reason: str
+    verdict: str | None = None
+    decision_rule: str | None = None
 
 
 @dataclass
@@ -60,62 +74,54 @@ class ReportContent:
     verdict: Verdict | None = None
     all_points: pd.DataFrame | None = None  # every points3d row, on_surface or not
     thumbnails: list[tuple[str, bytes, str]] = field(default_factory=list)  # replayed images
+    interval_note: str | None = None  # why the 95 % interval is not validated (None: it is)
 
 
 def decide(
-    flatness_mm: float,
+    summary: dict[str, Any],
     tolerance_mm: float | None,
-    u_mm: float | None,
-    ci95_mm: tuple[float, float] | None,
     failed_gates: list[str],
+    rule: DecisionRule = "iso14253-1",
+    interval_note: str | None = None,
 ) -> Verdict:
-    """Conformance decision on the flatness (ISO 14253-1: the uncertainty counts against the
-    party that claims conformance, so PASS needs the whole 95 % interval inside the tolerance
-    and FAIL the whole interval outside it)."""
-    if failed_gates:
-        return Verdict(
-            "not-valid",
-            "NOT VALID",
-            f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement result.",
-        )
+    """Conformance decision on the flatness summary by `rule` (ivmp_core.flatness.conformance);
+    a failed QA gate makes the figure no measurement result: NOT PROVEN whatever the rule; an
+    interval not validated (`interval_note` says why) proves nothing under the ISO rule."""
     if tolerance_mm is None:
+        if failed_gates:
+            return Verdict(
+                "not-valid",
+                "NOT VALID",
+                f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement"
+                " result.",
+            )
         return Verdict(
             "no-tolerance",
             "NO TOLERANCE GIVEN",
             "set report.tolerance_mm in the run's config to get a pass/fail decision.",
         )
-    if ci95_mm is None and u_mm is not None:
-        ci95_mm = (flatness_mm - 2.0 * u_mm, flatness_mm + 2.0 * u_mm)
-    if ci95_mm is None:
-        side = "below" if flatness_mm <= tolerance_mm else "above"
+    if failed_gates:
         return Verdict(
-            "no-uncertainty",
-            "NO DECISION",
-            f"flatness {flatness_mm:.4f} mm is {side} the tolerance {tolerance_mm:.4f} mm, but"
-            " its uncertainty was not evaluated (no covariance or sigmas), so conformance is"
-            " not proven either way.",
+            "not-valid",
+            "NOT PROVEN",
+            f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement"
+            " result, so conformance is not proven.",
+            "NOT PROVEN",
+            rule,
         )
-    lo, hi = ci95_mm
-    if hi <= tolerance_mm:
+    if interval_note is not None and rule == "iso14253-1":
         return Verdict(
-            "pass",
-            "PASS",
-            f"the whole 95 % interval [{lo:.4f}, {hi:.4f}] mm is within the tolerance"
-            f" {tolerance_mm:.4f} mm.",
+            "not-proven",
+            "NOT PROVEN",
+            f"{interval_note}, so it cannot prove conformance or non-conformance.",
+            "NOT PROVEN",
+            rule,
         )
-    if lo > tolerance_mm:
-        return Verdict(
-            "fail",
-            "FAIL",
-            f"the whole 95 % interval [{lo:.4f}, {hi:.4f}] mm exceeds the tolerance"
-            f" {tolerance_mm:.4f} mm.",
-        )
-    return Verdict(
-        "inconclusive",
-        "INCONCLUSIVE",
-        f"the tolerance {tolerance_mm:.4f} mm lies inside the 95 % interval"
-        f" [{lo:.4f}, {hi:.4f}] mm: neither conformance nor non-conformance is proven.",
-    )
+    c = summary_conformance(summary, tolerance_mm, rule)
+    status = {"PASS": "pass", "FAIL": "fail"}.get(c.verdict, "not-proven")
+    if c.verdict == "NOT PROVEN" and summary.get("flatness_ci95_mm") is None:
+        status = "no-uncertainty"
+    return Verdict(status, c.verdict, c.reason, c.verdict, rule)
 
 
 def _schema(name: str) -> schemas.TableSchema | None:
@@ -235,12 +241,39 @@ def simulation_check(
     return errors, check
 
 
+def read_adjust_tables(
+    store: Store, ref: StageRef
+) -> tuple[dict[str, pd.DataFrame], dict[str, str]]:
+    """The adjust stage's ADJUST_TABLES that exist, and a one-line reason for each missing."""
+    tables, missing = {}, {}
+    for name in ADJUST_TABLES:
+        table = _optional_table(store, ref, name)
+        if isinstance(table, str):
+            missing[name] = table
+        else:
+            tables[name] = table
+    return tables, missing
+
+
+def failed_gates(adjust: dict[str, pd.DataFrame]) -> list[str]:
+    """The adjustment's failed QA gates (its gates include the scale-bar check)."""
+    if "qa" in adjust:
+        qa = adjust["qa"]
+        return [str(g) for g in qa.loc[~qa["passed"].astype(bool), "gate"]]
+    if "scale_bars" in adjust:
+        bars = adjust["scale_bars"]
+        return [f"scale bar {b}" for b in bars.loc[~bars["passed"].astype(bool), "bar_id"]]
+    return []
+
+
 def collect(
     store: Store,
     inputs: dict[str, StageRef],
     title: str,
     tolerance_mm: float | None,
     run_id: str | None,
+    decision_rule: DecisionRule = "iso14253-1",
+    interval_note: str | None = None,
 ) -> ReportContent:
     flat = inputs["flatness"]
     all_points = store.read_table(points_input(inputs), POINTS3D)
@@ -256,14 +289,11 @@ def collect(
         flatness_table=store.read_table(flat, FLATNESS_SUMMARY),
         convergence=store.read_table(flat, CONVERGENCE),
         all_points=all_points,
+        interval_note=interval_note,
     )
     if "adjust" in inputs:
-        for name in ADJUST_TABLES:
-            table = _optional_table(store, inputs["adjust"], name)
-            if isinstance(table, str):
-                content.missing[name] = table
-            else:
-                content.adjust[name] = table
+        content.adjust, missing = read_adjust_tables(store, inputs["adjust"])
+        content.missing.update(missing)
         content.adjust_summary = _optional_json(inputs["adjust"], "adjust_summary.json")
     elif "network_adjust" in inputs:
         why = (
@@ -295,20 +325,8 @@ def collect(
             content.truth_check["simulation"] = json.loads(sim_file.read_text())
     _note_calibration_uncertainty(content)
     content.lineage = lineage(store, inputs)
-    failed: list[str] = []
-    if "qa" in content.adjust:  # the adjustment's gates include its scale-bar check
-        qa = content.adjust["qa"]
-        failed = [str(g) for g in qa.loc[~qa["passed"].astype(bool), "gate"]]
-    elif "scale_bars" in content.adjust:
-        bars = content.adjust["scale_bars"]
-        failed = [f"scale bar {b}" for b in bars.loc[~bars["passed"].astype(bool), "bar_id"]]
-    ci = summary.get("flatness_ci95_mm")
     content.verdict = decide(
-        summary["flatness_mm"],
-        tolerance_mm,
-        summary.get("flatness_u_mm"),
-        None if ci is None else (float(ci[0]), float(ci[1])),
-        failed,
+        summary, tolerance_mm, failed_gates(content.adjust), decision_rule, interval_note
     )
     return content
 

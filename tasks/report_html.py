@@ -18,6 +18,7 @@ import pandas as pd
 from tasks.report_content import ReportContent
 from tasks.report_selection import excluded_block, scale_note
 from tasks.report_thumbnails import thumbnails_block
+from tasks.report_verdict import se_text, verdict_section
 
 CSS = """
 body{font-family:"DejaVu Sans",Arial,sans-serif;max-width:1120px;margin:1.5em auto;padding:0 1em;
@@ -29,7 +30,7 @@ h1{font-size:1.5em;margin:.2em 0}h2{font-size:1.2em;margin:1.6em 0 .4em;border-b
 .verdict .word{font-size:2.1em;font-weight:bold;letter-spacing:.04em}
 .verdict .figure{font-size:1.5em;margin:.2em 0}
 .pass{background:#e6f4ea;border-color:#228833}.fail,.not-valid{background:#fde8ea;
-border-color:#cc3344}.inconclusive,.no-uncertainty,.no-tolerance{background:#fff6dc;
+border-color:#cc3344}.not-proven,.inconclusive,.no-uncertainty,.no-tolerance{background:#fff6dc;
 border-color:#ccaa22}
 nav{font-size:.9em;margin:.6em 0}nav a{margin-right:1em;color:#336}
 table.t{border-collapse:collapse;font-size:.88em;margin:.4em 0}
@@ -96,31 +97,6 @@ def _missing(text: str) -> str:
     return f'<p class="missing">Not available: {html.escape(text)}.</p>'
 
 
-def _verdict(c: ReportContent) -> str:
-    s, v = c.summary, c.verdict
-    assert v is not None
-    u = s.get("flatness_u_mm")
-    figure = f"Flatness {s['flatness_mm']:.4f} mm"
-    figure += (
-        f" &nbsp;&middot;&nbsp; U = {2 * u:.4f} mm (k = 2)"
-        if u is not None
-        else " (uncertainty not evaluated)"
-    )
-    tol = "no tolerance given" if c.tolerance_mm is None else f"tolerance {c.tolerance_mm:.4f} mm"
-    extra = []
-    if (ci := s.get("flatness_ci95_mm")) is not None:
-        extra.append(f"95 % interval for the true flatness [{ci[0]:.4f}, {ci[1]:.4f}] mm")
-    if (b := s.get("flatness_bias_mm")) is not None:
-        # The minimum zone of noisy points reads high; the interval has that bias taken out.
-        extra.append(f"noise bias +{b:.4f} mm removed from the interval")
-    return (
-        f'<section class="verdict {v.status}" id="verdict"><div class="word">{v.headline}</div>'
-        f'<div class="figure">{figure}</div><div>{tol}; {"; ".join(extra) or "-"}</div>'
-        f"<div>{html.escape(v.reason)}</div>"
-        f'<div class="meta">minimum zone (ISO 12781) over {s["n_points"]} targets</div></section>'
-    )
-
-
 def _surface(c: ReportContent, figures: dict[str, bytes]) -> str:
     s = c.summary
     lsq = f"least-squares peak-to-valley {s['lsq_flatness_mm']:.4f} mm"
@@ -148,7 +124,11 @@ def _uncertainty(c: ReportContent, figures: dict[str, bytes]) -> str:
         ("standard uncertainty u [mm]", "flatness_u_mm"),
         ("95 % interval for the true flatness [mm]", "flatness_ci95_mm"),
         ("noise bias of the minimum zone [mm]", "flatness_bias_mm"),
-        ("bias-corrected flatness [mm]", "flatness_corrected_mm"),
+        ("bias-corrected flatness: the estimate [mm]", "flatness_estimate_mm"),
+        ("expanded uncertainty U below / above the estimate [mm]", "flatness_expanded_mm"),
+        ("raw minimum zone [mm]", "flatness_mm"),
+        ("noise-dominated (interval [0, F + 2u])", "flatness_noise_dominated"),
+        ("Monte Carlo draws", "flatness_draws"),
         ("interval of the Monte Carlo draws [mm]", "flatness_mc_interval_mm"),
         ("LSQ standard uncertainty [mm]", "lsq_flatness_u_mm"),
     ]
@@ -162,13 +142,21 @@ def _uncertainty(c: ReportContent, figures: dict[str, bytes]) -> str:
         for label, k in keys
         if k in s
     ]
+    if isinstance(se := s.get("flatness_mc_se_mm"), dict):
+        rows.append(
+            (
+                "Monte Carlo standard error [mm]",
+                ", ".join(f"{k} {se_text(v)}" for k, v in se.items()),
+            )
+        )
     if isinstance(s.get("uncertainty"), dict):
         rows += [(f"method: {k}", v) for k, v in s["uncertainty"].items()]
     body = (
         _kv(rows)
         if rows
         else _missing(
-            "the flatness stage reports no uncertainty (points without covariance or sigmas)"
+            "NO UNCERTAINTY: "
+            + s.get("flatness_no_uncertainty_reason", "points without covariance or sigmas")
         )
     )
     if c.points[["sx_mm", "sy_mm", "sz_mm"]].notna().all(axis=None):
@@ -380,8 +368,9 @@ def render_page(
         f"<title>{html.escape(c.title)}</title><style>{CSS}</style></head><body>"
         f'<h1>{html.escape(c.title)}</h1><div class="meta">run {html.escape(c.run_id or "?")}'
         f" &middot; flatness evaluated {html.escape(str(finished or '?'))} UTC</div>"
-        f"{_verdict(c)}{scale_note(c)}<nav>{nav}</nav>{_surface(c, figures)}{excluded_block(c, figures)}"
-        f"{_uncertainty(c, figures)}"
-        f"{_photogrammetry(c, figures, max_rows)}{thumbnails_block(c.thumbnails)}{_convergence(c, figures)}{_compare(c)}"
+        f"{verdict_section(c)}{scale_note(c)}<nav>{nav}</nav>{_surface(c, figures)}"
+        f"{excluded_block(c, figures)}{_uncertainty(c, figures)}"
+        f"{_photogrammetry(c, figures, max_rows)}{thumbnails_block(c.thumbnails)}"
+        f"{_convergence(c, figures)}{_compare(c)}"
         f"{_simulation(c, figures)}{_provenance(c, software)}</body></html>"
     )

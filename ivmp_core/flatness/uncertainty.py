@@ -7,31 +7,18 @@ x + L z (L L^T = covariance, z standard normal) is evaluated exactly like the me
 Correlations are kept: a common-mode (datum) error moves every point together and leaves the
 flatness unchanged, so it must not inflate the uncertainty.
 
-Why the estimate and the interval are bias-corrected: the minimum zone is the width of the
-extreme points, so noise makes it larger on average (a max of noisy values is biased upwards),
-most when many points compete for the extremes (a cylindrical bow: whole rows of targets share
-the extreme height). The draws, which add a second dose of the same noise on top of the
-measured points, show the effect: their mean exceeds the measured figure F by b_mc. The bias
-of F itself is estimated as bias = b_mc / (sqrt(2) - 1): where the bias matters it grows like
-the noise's standard deviation (the width of a max of competing noisy values), and the draws
-see noise variance 2 sigma^2 against the measurement's sigma^2, so b_mc = (sqrt(2) - 1) bias;
-where the extremes are well separated b_mc and bias are both ~0. (Using b_mc itself, the
-plain bootstrap correction, leaves ~60 % of the bias in: bench/coverage.py.) The corrected
-estimate is F - bias. The correction carries a standard uncertainty u_bias = 0.3 bias
-(`U_BIAS_FRACTION`), from two measured parts (bench/coverage.py, 100 repetitions per regime,
-observation-level and covariance modes): the estimate varies from one measurement to the next
-by 0.18-0.24 of itself (it depends on which points happen to compete), and the sqrt growth it
-assumes overstates the bias by 4-39 % where the extremes are partly separated (there the bias
-grows faster than sigma); sqrt(0.22^2 + 0.2^2) ~ 0.3. (0.4 bias over-covered the waves regime,
-100 %; a rectangular [0, 2 bias], bias / sqrt(3), over-covered three of six regimes; fitting the
-growth exponent from a second, wider set of draws doubled the estimate's spread, 0.37-0.48, and
-under-covered, 75-87 %.) The standard uncertainty
-`u_mm` combines the spread of the draws `u_mc_mm` with u_bias; the 95 % interval is the
-reflected (basic bootstrap) interval about the corrected estimate, each side widened in
-quadrature by 1.96 u_bias. GUM S1's plain probabilistically symmetric interval [q2.5, q97.5]
-of the draws is reported beside it (`mc_interval_mm`): it is centred on F + b_mc, above F,
-while the truth lies below F, so it under-covers whenever the bias is not negligible against u.
-Coverage of both is measured in bench/coverage.py.
+The estimate, the standard uncertainty and the 95 % coverage interval are made from the draws
+in `ivmp_core.flatness.coverage_interval` (noise-bias correction, the noise-dominated case,
+Monte Carlo standard errors).
+
+Adaptive Monte Carlo (GUM S1 7.9, `adaptive`): a verdict must not depend on how many draws
+luck needed. The first `draws` draws are made; while twice the Monte Carlo standard error of
+the minimum zone's estimate, u or either interval end (coverage_interval) exceeds
+`mc_rel_tol` x u, the number of draws is doubled (continuing the same seeded stream, so the
+result is still a function of the inputs and the seed), up to `max_draws`. The figures and the
+standard errors reported are those of all the draws made (`draws` in the result); the decision
+rule widens the interval ends by 2 standard errors, so a run stopped at the cap, or made with
+`adaptive = false`, errs towards NOT PROVEN rather than PASS.
 
 Positive semi-definiteness: a covariance from an adjustment is PSD up to round-off, and a
 free-network one is singular (7 datum directions), so eigenvalues slightly below zero are
@@ -52,19 +39,23 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
 
 from ivmp_core.errors import InputError
+from ivmp_core.flatness.coverage_interval import (  # noqa: F401 (re-exported)
+    BIAS_SCALE,
+    U_BIAS_FRACTION,
+    FigureUncertainty,
+    Method,
+    summarise,
+)
 from ivmp_core.flatness.minimum_zone import minimum_zone
 from ivmp_core.flatness.plane_fit import FloatArray, fit_plane
 from ivmp_core.params import Params
 
-Method = Literal["exact", "lsq"]
 Source = Literal["covariance", "sigmas"]
 # Draws are generated and evaluated in blocks of this many, to bound memory at large n.
 _BLOCK = 256
+# Blocks drawn and evaluated together in one round (memory: _ROUND x _BLOCK x 3n floats).
+_ROUND = 8
 _METHODS: tuple[Method, Method] = ("exact", "lsq")
-# bias / b_mc when the bias grows like the noise's standard deviation (module docstring).
-BIAS_SCALE = 1.0 / (np.sqrt(2.0) - 1.0)
-# u_bias / bias: spread and model error of the bias estimate, measured (module docstring).
-U_BIAS_FRACTION = 0.3
 
 
 class UncertaintyParams(Params):
@@ -73,12 +64,29 @@ class UncertaintyParams(Params):
     enabled: bool = Field(default=True, description="compute the uncertainty when sigmas exist")
     draws: int = Field(default=1000, ge=50, le=200_000, description="Monte Carlo trials M")
     seed: int = Field(default=0, ge=0, le=2**32 - 1, description="random seed of the draws")
+    adaptive: bool = Field(
+        default=True,
+        description="GUM S1 7.9: double the draws until the figures are stable (mc_rel_tol)",
+    )
+    max_draws: int = Field(
+        default=16_000, ge=50, le=1_000_000, description="cap of the adaptive draws (>= draws)"
+    )
+    mc_rel_tol: float = Field(
+        default=0.2,
+        gt=0.0,
+        le=1.0,
+        description="stable: 2 MC standard errors of estimate, u and interval ends <= this x u",
+    )
     psd_rel_tol: float = Field(
         default=1e-9,
         gt=0.0,
         le=1e-3,
         description="eigenvalues >= -psd_rel_tol * largest are round-off, not an error",
     )
+
+    def most_draws(self) -> int:
+        """The most draws a run may make (the adaptive cap, or exactly `draws`)."""
+        return max(self.draws, self.max_draws) if self.adaptive else self.draws
 
 
 @runtime_checkable
@@ -102,41 +110,6 @@ DEFAULT_UNCERTAINTY = UncertaintyParams()
 
 
 @dataclass(frozen=True)
-class FigureUncertainty:
-    """Monte Carlo result for one figure (method) of one scope ('all' or a panel label).
-
-    Attributes:
-        scope, method: 'all' or the panel label; 'exact' (minimum zone) or 'lsq' (P-V).
-        value_mm: the figure of the measured points, mm.
-        u_mm: standard uncertainty of the corrected estimate: u_mc_mm and u_bias_mm combined, mm.
-        u_mc_mm: standard deviation of the draws (GUM S1's standard uncertainty), mm.
-        u_bias_mm: standard uncertainty of the bias correction, U_BIAS_FRACTION x bias_mm, mm.
-        mc_mean_mm: mean of the draws, mm.
-        mc_bias_mm: mc_mean_mm - value_mm, mm.
-        bias_mm: estimated noise bias of value_mm: max(0, mc_bias_mm) / (sqrt(2) - 1), mm.
-        corrected_mm: value_mm - bias_mm, clamped at 0: the estimate of the true figure, mm.
-        ci95_mm: (low, high) bias-corrected 95 % coverage interval for the true figure, mm.
-        mc_interval_mm: (low, high) GUM S1 probabilistically symmetric 95 % interval of the
-            draws themselves (not bias-corrected), mm.
-        draws: Monte Carlo trials.
-    """
-
-    scope: str
-    method: Method
-    value_mm: float
-    u_mm: float
-    u_mc_mm: float
-    u_bias_mm: float
-    mc_mean_mm: float
-    mc_bias_mm: float
-    bias_mm: float
-    corrected_mm: float
-    ci95_mm: tuple[float, float]
-    mc_interval_mm: tuple[float, float]
-    draws: int
-
-
-@dataclass(frozen=True)
 class FlatnessUncertainty:
     """All figures' Monte Carlo results, with what they came from."""
 
@@ -146,6 +119,9 @@ class FlatnessUncertainty:
     seed: int
     rank: int
     min_eigenvalue_mm2: float
+    # Why the draws stopped: "stable" (adaptive, GUM S1 7.9), "cap" (max_draws reached before
+    # stability: the standard errors say how far from it), "fixed" (adaptive off).
+    stop: str = "fixed"
 
     def get(self, scope: str = "all", method: Method = "exact") -> FigureUncertainty:
         for f in self.figures:
@@ -164,6 +140,21 @@ class FlatnessUncertainty:
             out[f"{prefix}_bias_mm"] = f.bias_mm
             out[f"{prefix}_corrected_mm"] = f.corrected_mm
             out[f"{prefix}_mc_interval_mm"] = list(f.mc_interval_mm)
+            # The measurand's estimate and its interval as estimate - U-, estimate + U+.
+            out[f"{prefix}_estimate_mm"] = f.corrected_mm
+            out[f"{prefix}_expanded_mm"] = list(f.expanded_mm)
+            out[f"{prefix}_noise_dominated"] = f.noise_dominated
+            # None: too few draws for a standard error (JSON has no infinity).
+            out[f"{prefix}_mc_se_mm"] = {
+                k: (v if np.isfinite(v) else None)
+                for k, v in (
+                    ("estimate", f.se_corrected_mm),
+                    ("u", f.se_u_mm),
+                    ("ci95_low", f.se_low_mm),
+                    ("ci95_high", f.se_high_mm),
+                )
+            }
+            out[f"{prefix}_draws"] = f.draws
         return out
 
     def describe(self) -> dict[str, Any]:
@@ -171,6 +162,7 @@ class FlatnessUncertainty:
             "method": "Monte Carlo (GUM Supplement 1), noise bias corrected (see flatness.uncertainty)",
             "source": self.source,
             "draws": self.draws,
+            "draws_stopped": self.stop,
             "seed": self.seed,
             "covariance_rank": self.rank,
             "min_eigenvalue_mm2": self.min_eigenvalue_mm2,
@@ -223,31 +215,21 @@ def _figures(points: FloatArray) -> tuple[float, float]:
     return minimum_zone(points, fit).flatness_mm, fit.flatness_mm
 
 
-def _summarise(scope: str, method: Method, value: float, draws: FloatArray) -> FigureUncertainty:
-    lo, hi = (float(q) for q in np.quantile(draws, [0.025, 0.975]))
-    mean = float(draws.mean())
-    mc_bias = mean - value
-    bias = max(0.0, mc_bias) * BIAS_SCALE
-    u_bias = U_BIAS_FRACTION * bias
-    u_mc = float(draws.std(ddof=1))
-    corrected = value - bias
-    below = float(np.hypot(hi - mean, 1.96 * u_bias))
-    above = float(np.hypot(mean - lo, 1.96 * u_bias))
-    return FigureUncertainty(
-        scope=scope,
-        method=method,
-        value_mm=value,
-        u_mm=float(np.hypot(u_mc, u_bias)),
-        u_mc_mm=u_mc,
-        u_bias_mm=float(u_bias),
-        mc_mean_mm=mean,
-        mc_bias_mm=mc_bias,
-        bias_mm=bias,
-        corrected_mm=max(0.0, corrected),
-        ci95_mm=(max(0.0, corrected - below), max(0.0, corrected + above)),
-        mc_interval_mm=(lo, hi),
-        draws=len(draws),
-    )
+def draw_deltas(
+    rng: np.random.Generator, m: int, factor: FloatArray | None, scale: FloatArray | None
+) -> FloatArray:
+    """(m, 3n) coordinate errors of m draws: z @ L^T for a covariance factor L (3n, r), else
+    z * sigmas (3n,) for independent sigmas; z standard normal from `rng`, in order. The one
+    place where draws are made (a sparse covariance would change only this)."""
+    if factor is not None:
+        return rng.standard_normal((m, factor.shape[1])) @ factor.T
+    assert scale is not None
+    return rng.standard_normal((m, len(scale))) * scale
+
+
+def _stable(f: FigureUncertainty, rel_tol: float) -> bool:
+    """GUM S1 7.9.4: 2 standard errors of every reported value within the numerical tolerance."""
+    return 2.0 * f.max_se_mm() <= rel_tol * f.u_mm
 
 
 def _panel_members(panel: ArrayLike | None, n: int) -> dict[str, NDArray[np.intp]]:
@@ -290,12 +272,14 @@ def flatness_uncertainty(
 
     Args:
         points_mm: (n, 3) float64 measured points, mm (validated as for evaluate_flatness).
-        params: draws, seed, PSD tolerance.
+        params: draws (the first round; adaptive: doubled until stable or max_draws), seed,
+            PSD tolerance.
         covariance_mm2: (3n, 3n) covariance, mm^2, coordinates ordered x0, y0, z0, x1, ...,
             or a `PointSampler` of the n points (a large network's factored covariance).
         sigmas_mm: (n, 3) independent 1-sigma of x, y, z, mm (used when no covariance).
         panel: optional (n,) panel labels; each panel's figures are propagated too.
-        progress: called as progress(done, total) after each block of draws.
+        progress: called as progress(done, cap) after each block of draws (cap: the most
+            draws the adaptive scheme may make).
         map_blocks: ``map``-like (function, blocks) -> results in order; the builtin by
             default, a process pool's map to evaluate blocks of draws on several cores.
     Returns:
@@ -332,36 +316,52 @@ def flatness_uncertainty(
         rank, lam_min, source = int((scale > 0).sum()), float((scale**2).min()), "sigmas"
     scopes: dict[str, NDArray[np.intp] | None] = {"all": None, **_panel_members(panel, n)}
     values = {s: _figures(points if idx is None else points[idx]) for s, idx in scopes.items()}
-    out = {s: np.empty((params.draws, 2)) for s in scopes}
     rng = np.random.default_rng(params.seed)
-    # The draws come from one generator in order, so the blocks are the same wherever they
-    # are evaluated; `map_blocks` (e.g. a process pool's map) only decides where.
-    starts = list(range(0, params.draws, _BLOCK))
-    blocks = []
-    for start in starts:
-        m = min(_BLOCK, params.draws - start)
-        if sampler is not None:
-            blocks.append(sampler.draw(rng, m).reshape(m, 3 * n))
-        elif factor is not None:
-            blocks.append(rng.standard_normal((m, factor.shape[1])) @ factor.T)
-        else:
-            assert scale is not None
-            blocks.append(rng.standard_normal((m, 3 * n)) * scale)
     evaluate = functools.partial(_block_figures, points, scopes)
-    for start, figures_of_block in zip(starts, map_blocks(evaluate, blocks), strict=True):
-        for s in scopes:
-            out[s][start : start + len(figures_of_block[s])] = figures_of_block[s]
-        if progress is not None:
-            progress(start + len(figures_of_block["all"]), params.draws)
-    figures = tuple(
-        _summarise(s, method, values[s][col], out[s][:, col])
-        for s in scopes
-        for col, method in enumerate(_METHODS)
-    )
+    cap = params.most_draws()
+    chunks: dict[str, list[FloatArray]] = {s: [] for s in scopes}
+    done, target = 0, params.draws
+    while True:
+        # The draws come from one generator in order, so the blocks are the same wherever they
+        # are evaluated; `map_blocks` (e.g. a process pool's map) only decides where. At most
+        # _ROUND blocks exist at once, to bound memory at large n.
+        while done < target:
+            sizes = [min(_BLOCK, target - s) for s in range(done, target, _BLOCK)][:_ROUND]
+            blocks = [
+                sampler.draw(rng, m).reshape(m, 3 * n)
+                if sampler is not None
+                else draw_deltas(rng, m, factor, scale)
+                for m in sizes
+            ]
+            for figures_of_block in map_blocks(evaluate, blocks):
+                for s in scopes:
+                    chunks[s].append(figures_of_block[s])
+                done += len(figures_of_block["all"])
+                if progress is not None:
+                    progress(done, cap)
+        out = {s: np.concatenate(chunks[s]) for s in scopes}
+        figures = tuple(
+            summarise(s, method, values[s][col], out[s][:, col])
+            for s in scopes
+            for col, method in enumerate(_METHODS)
+        )
+        # The verdict rests on the minimum zone: its figures decide when the draws suffice.
+        exact = [f for f in figures if f.method == "exact"]
+        if not params.adaptive:
+            stop = "fixed"
+            break
+        if all(_stable(f, params.mc_rel_tol) for f in exact):
+            stop = "stable"
+            break
+        if done >= cap:
+            stop = "cap"
+            break
+        target = min(cap, 2 * target)
     return FlatnessUncertainty(
         figures=figures,
         source=source,  # type: ignore[arg-type]
-        draws=params.draws,
+        draws=done,
+        stop=stop,
         seed=params.seed,
         rank=int(rank),
         min_eigenvalue_mm2=lam_min,

@@ -46,6 +46,7 @@ from ivmp_core.photogrammetry.colmap_model import (
     to_network,
 )
 from ivmp_core.photogrammetry.colmap_rig import CAMERA_IDS, rig_from_colmap
+from ivmp_core.photogrammetry.covariance import network_sigma0
 from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
 from ivmp_core.photogrammetry.eccentricity import Eccentricity, network_eccentricity
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
@@ -407,10 +408,14 @@ def adjust(
 
     cov_panel: FactoredCovariance | None = None
     sigma0, calibration_share = float("nan"), float("nan")
-    if params.compute_covariance:
+    redundancy: int | None = None
+    if not params.compute_covariance:  # sigma0 still gates the run; no uncertainty follows
+        sigma0, redundancy = network_sigma0(net, used, params.refine_sensor_from_rig)
+    else:
         cal_cov = rig_covariance if params.propagate_calibration else None
         cov = sparse_network_covariance(net, used, panel, params.refine_sensor_from_rig, cal_cov)
         sigma0, calibration_share = cov.sigma0, cov.calibration_share
+        redundancy = cov.redundancy
         bar_rows = [
             (
                 point_of[b.target_id_a],
@@ -471,6 +476,10 @@ def adjust(
     seconds = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "sigma0": sigma0,
+        "redundancy": redundancy,
+        "covariance": "computed"
+        if params.compute_covariance
+        else "not computed (adjust.compute_covariance = false): no uncertainty",
         "iterations": rounds,
         "weighted_steps": steps,
         "n_observations": int(len(used)),
