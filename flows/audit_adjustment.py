@@ -36,9 +36,13 @@ from scipy.spatial.transform import Rotation
 from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.photogrammetry.network import observation_shapes
 from ivmp_core.photogrammetry.rays import project_px
-from tasks.covariance_table import covariance_from_table
+from tasks.covariance_table import (
+    covariance_variances,
+    read_points_covariance,
+    stored_covariance_path,
+)
 from tasks.reconstruct import stage_inputs
-from tasks.schemas import ADJUSTED_POSES, POINTS3D, POINTS3D_COVARIANCE, QA, RESIDUALS
+from tasks.schemas import ADJUSTED_POSES, POINTS3D, QA, RESIDUALS
 from tasks.store import Store
 
 RESIDUAL_TOL_PX = 1e-6
@@ -189,9 +193,9 @@ def adjustment_problems(store: Store, run: dict[str, Any]) -> list[str]:
                 f"image {r.image_id}: stored ({stored[k, 0]:.6g}, {stored[k, 1]:.6g}) px, "
                 f"recomputed ({fresh[k, 0]:.6g}, {fresh[k, 1]:.6g}) px)"
             )
-    cov_path = Path(ref.dir) / f"{POINTS3D_COVARIANCE.name}.parquet"
+    cov_path = stored_covariance_path(ref.dir)
     s0 = summary.get("sigma0")
-    if cov_path.is_file() and s0 is not None and np.isfinite(s0):
+    if cov_path is not None and s0 is not None and np.isfinite(s0):
         points = store.read_table(ref, POINTS3D)
         aniso = bool(
             (manifest.get("parameters") or {}).get("adjust", {}).get("anisotropic_weights", True)
@@ -200,10 +204,13 @@ def adjustment_problems(store: Store, run: dict[str, Any]) -> list[str]:
             used, observations, images, store.read_table(ref, ADJUSTED_POSES), points,
             Rig.model_validate(summary["rig_used"]), aniso,
         )  # fmt: skip
-        cov = covariance_from_table(
-            store.read_table(ref, POINTS3D_COVARIANCE), points["target_id"].astype(str).tolist()
+        cov = read_points_covariance(
+            ref.dir,
+            lambda schema: store.read_table(ref, schema),
+            points["target_id"].astype(str).tolist(),
         )
-        full = np.diag(cov).reshape(-1, 3).sum(axis=1)
+        assert cov is not None  # cov_path exists
+        full = covariance_variances(cov).sum(axis=1)
         ratio = float(np.nanmedian(full / alone))
         if not ratio >= COVARIANCE_RATIO_MIN:
             problems.append(

@@ -26,11 +26,16 @@ from typing import Any
 import numpy as np
 
 from ivmp_core.flatness.evaluation import FlatnessParams
-from tasks.covariance_table import covariance_from_table
-from tasks.flatness import points_input
+from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
+from tasks.covariance_table import (
+    covariance_variances,
+    read_points_covariance,
+    stored_covariance_path,
+)
+from tasks.flatness import points_input, surface_points
 from tasks.flatness_uncertainty import points_uncertainty, uncertainty_table
 from tasks.progress import Progress
-from tasks.schemas import FLATNESS_UNCERTAINTY, POINTS3D, POINTS3D_COVARIANCE
+from tasks.schemas import FLATNESS_UNCERTAINTY, POINTS3D
 from tasks.store import StageRef, Store
 
 REL_TOL = 1e-9
@@ -66,10 +71,11 @@ def _flatness_inputs(
     return ref, params, points_input(inputs)
 
 
-def sigma_column_problems(points: Any, cov_table: Any, where: Path) -> list[str]:
-    """sx, sy, sz of `points` against sqrt(diag) of the covariance table."""
-    cov = covariance_from_table(cov_table, points["target_id"].astype(str).tolist())
-    diag = np.sqrt(np.clip(np.diag(cov), 0.0, None)).reshape(-1, 3)
+def sigma_column_problems(
+    points: Any, cov: FactoredCovariance | np.ndarray, where: Path | None
+) -> list[str]:
+    """sx, sy, sz of `points` against the square roots of the stored covariance's diagonal."""
+    diag = np.sqrt(np.clip(covariance_variances(cov), 0.0, None))
     sig = points[["sx_mm", "sy_mm", "sz_mm"]].to_numpy(dtype=float)
     bad = ~np.isclose(sig, diag, rtol=1e-6, atol=1e-12)
     if not bad.any():
@@ -84,9 +90,14 @@ def sigma_column_problems(points: Any, cov_table: Any, where: Path) -> list[str]
 
 def uncertainty_problems(store: Store, run: dict[str, Any]) -> list[str]:
     ref, params, source = _flatness_inputs(store, run)
-    points = store.read_table(source, POINTS3D)
-    cov_path = Path(source.dir) / f"{POINTS3D_COVARIANCE.name}.parquet"
-    cov = store.read_table(source, POINTS3D_COVARIANCE) if cov_path.is_file() else None
+    # The flatness (and so its uncertainty) is of the on-surface points only.
+    points = surface_points(store.read_table(source, POINTS3D))
+    cov_path = stored_covariance_path(source.dir)
+    cov = read_points_covariance(
+        source.dir,
+        lambda schema: store.read_table(source, schema),
+        points["target_id"].astype(str).tolist(),
+    )
     problems = [] if cov is None else sigma_column_problems(points, cov, cov_path)
     points_path = Path(source.dir) / f"{POINTS3D.name}.parquet"
     where = f"from {points_path}" + ("" if cov is None else f" and {cov_path}")

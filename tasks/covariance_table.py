@@ -230,3 +230,19 @@ def read_points_covariance(
     if (folder / f"{POINTS3D_COVARIANCE.name}.parquet").is_file():
         return covariance_from_table(read(POINTS3D_COVARIANCE), target_ids)
     return None
+
+
+def stored_covariance_path(stage_dir: str | Path) -> Path | None:
+    """The file that holds a points stage's covariance (factored, else dense), for messages."""
+    for schema in (POINTS3D_COVARIANCE_FACTOR, POINTS3D_COVARIANCE):
+        path = Path(stage_dir) / f"{schema.name}.parquet"
+        if path.is_file():
+            return path
+    return None
+
+
+def covariance_variances(cov: FactoredCovariance | np.ndarray) -> np.ndarray:
+    """(n, 3) variances, mm^2, of each target's x, y, z from either stored form."""
+    if isinstance(cov, np.ndarray):
+        return np.diag(cov).reshape(-1, 3)
+    return np.diagonal(cov.blocks(), axis1=1, axis2=2)
