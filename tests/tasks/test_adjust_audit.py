@@ -20,12 +20,11 @@ from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
 from tasks import adjust, flatness, report
 from tasks.report_params import ReportParams
-from tasks.schemas import POINTS3D_COVARIANCE, RESIDUALS
+from tasks.schemas import POINTS3D_COVARIANCE, POINTS3D_COVARIANCE_FACTOR, RESIDUALS
 from tasks.stage import run_stage
 from tasks.store import Store, sha256_file
 
 # An observation-level inspection (reconstruct, two adjustments, report): ~2 min in all.
-pytestmark = pytest.mark.slow
 
 # 500 draws without the adaptive doubling: the fewest whose standard errors are known.
 FLAT = FlatnessParams(method="lsq", uncertainty={"draws": 500, "adaptive": False})
@@ -82,6 +81,13 @@ def pa_table(frame: pd.DataFrame, like: Any) -> Any:
     return pa.Table.from_pandas(frame, schema=like.schema, preserve_index=False)
 
 
+def _scale_covariance(t: Any) -> Any:
+    """The stored factored covariance x 0.01: every mm-valued factor (point factors, coupling,
+    low-rank and post terms; `photogrammetry.factored_covariance`) x 0.1."""
+    mm = t.part.isin(["point_factor", "coupling", "lowrank", "post"])
+    return t.assign(value=t.value.where(~mm, t.value * 0.1))
+
+
 def _copy_run(store: Store, run: dict, tmp: Path) -> tuple[Store, dict]:
     """A private copy of the store, so each forgery starts from the intact run."""
     import shutil
@@ -102,8 +108,8 @@ def test_intact_run_recomputes(runs: tuple[Store, dict, dict]) -> None:
     ("stage", "name", "edit", "named"),
     [
         # covariance x 0.01 (sigmas / 10): the interval would shrink tenfold.
-        ("adjust", f"{POINTS3D_COVARIANCE.name}.parquet",
-         lambda t: t.assign(cov_mm2=t.cov_mm2 * 0.01), "covariance does not match"),
+        ("adjust", f"{POINTS3D_COVARIANCE_FACTOR.name}.parquet", _scale_covariance,
+         "covariance does not match"),
         # every residual 0: a perfect fit.
         ("adjust", f"{RESIDUALS.name}.parquet",
          lambda t: t.assign(du_px=0.0, dv_px=0.0, residual_px=0.0), "do not reproduce"),
@@ -138,7 +144,8 @@ def test_no_covariance_is_a_labelled_run_without_uncertainty(
 ) -> None:
     store, _, bare = runs
     adjust_dir = Path(store.ref_from_run(bare, "adjust").dir)
-    assert not (adjust_dir / f"{POINTS3D_COVARIANCE.name}.parquet").exists()
+    for schema in (POINTS3D_COVARIANCE, POINTS3D_COVARIANCE_FACTOR):
+        assert not (adjust_dir / f"{schema.name}.parquet").exists()
     summary = json.loads((adjust_dir / "adjust_summary.json").read_text())
     assert summary["covariance"].startswith("not computed") and 0.5 < summary["sigma0"] < 2.0
     flat = json.loads((Path(store.ref_from_run(bare, "flatness").dir) / "summary.json").read_text())
@@ -158,8 +165,8 @@ def test_covariance_scaled_with_its_sigmas_is_caught_by_its_scale(
     # The forger scales the covariance by 0.01 and the points' sigmas by 0.1 together, so the
     # diagonal still matches; the covariance is then far below what the points' own rays imply.
     store, full = _copy_run(runs[0], runs[1], tmp_path)
-    _forge(store, full, "adjust", f"{POINTS3D_COVARIANCE.name}.parquet",
-           lambda t: t.assign(cov_mm2=t.cov_mm2 * 0.01))  # fmt: skip
+    _forge(store, full, "adjust", f"{POINTS3D_COVARIANCE_FACTOR.name}.parquet",
+           _scale_covariance)  # fmt: skip
     _forge(store, full, "adjust", "points3d.parquet",
            lambda t: t.assign(sx_mm=t.sx_mm * 0.1, sy_mm=t.sy_mm * 0.1, sz_mm=t.sz_mm * 0.1))  # fmt: skip
     problems = recompute_problems(store, full)
