@@ -24,7 +24,7 @@ from tasks.schemas import POINTS3D_COVARIANCE, POINTS3D_COVARIANCE_FACTOR, RESID
 from tasks.stage import run_stage
 from tasks.store import Store, sha256_file
 
-# An observation-level inspection (reconstruct, two adjustments, report): ~2 min in all.
+# An observation-level inspection (reconstruct, two adjustments, report): ~20 s in all.
 
 # 500 draws without the adaptive doubling: the fewest whose standard errors are known.
 FLAT = FlatnessParams(method="lsq", uncertainty={"draws": 500, "adaptive": False})
