@@ -117,7 +117,7 @@ def test_report_shows_the_excluded_targets_on_a_map() -> None:
         deviations=tables["deviations"],
         flatness_table=tables["flatness_summary"],
         convergence=tables["convergence"],
-        verdict=decide(summary["flatness_mm"], None, None, None, []),
+        verdict=decide(summary, None, []),
         all_points=all_points,
     )
     figs = figures(content, 50)
