@@ -150,7 +150,7 @@ def stage_summary(record: dict[str, Any], stage: str) -> dict[str, Any]:
         # Contract 16: PASS | FAIL | NOT PROVEN with a tolerance; the status says why not else.
         summary["verdict"] = v.get("verdict")
         summary["verdict_status"] = v["status"]
-        summary["verdict_reason"] = v["reason"]
+        summary["verdict_reason"] = v.get("reason")  # absent in reports stored before it
         summary["decision_rule"] = report.get("decision_rule")
         summary["tolerance_mm"] = report.get("tolerance_mm")
         summary["interval_validated"] = report.get("interval_validated", True)
@@ -504,23 +504,11 @@ def reprocess_command(args: argparse.Namespace) -> int:
         str(store.root), run_id, "replay", config, {"folder": str(args.folder)}, quiet=args.json
     )
     n_stations = len({f.station_id for f in replay.files})
-    flat = stage_summary({**record, "run_id": run_id}, "flatness")
-    out = {
-        **flat,
-        "run_id": run_id,
-        "run_dir": str(store.run_dir(run_id)),
-        "report": flat.get("report"),
-        "flatness_mm": flat.get("flatness_mm"),
-        "flatness_u_mm": flat.get("flatness_u_mm"),
-        "excluded_target_ids": flat.get("excluded_target_ids", []),
-        "scale": flat.get("scale"),
-        "stages": record["stages"],
-        "n_images": len(replay.files),
-        "n_stations": n_stations,
-        "excluded_images": [
-            {"image": Path(e.path).name, "reason": e.reason} for e in replay.excluded
-        ],
-    }
+    out = reprocess_output({**record, "run_id": run_id}, len(replay.files))
+    out["n_stations"] = n_stations
+    out["excluded_images"] = [
+        {"image": Path(e.path).name, "reason": e.reason} for e in replay.excluded
+    ]
     if args.json:
         _print_json(out)
     else:
@@ -528,17 +516,19 @@ def reprocess_command(args: argparse.Namespace) -> int:
             f"run {run_id}: {len(replay.files)} images replayed ({n_stations} stations, "
             f"{len(replay.excluded)} excluded); stages {', '.join(record['stages'])}"
         )
-        _print_flatness(flat)
-        if flat.get("excluded_target_ids"):
-            print(f"left out (off the surface or listed)  {', '.join(flat['excluded_target_ids'])}")
-        if flat.get("scale") == "unknown":
+        if "flatness_mm" in out:
+            _print_flatness(out)
+        if out.get("excluded_target_ids"):
+            print(f"left out (off the surface or listed)  {', '.join(out['excluded_target_ids'])}")
+        if out.get("scale") == "unknown":
             print("scale unknown: lengths and flatness are scale-free relative values")
     return 0
 
 
 def reprocess_output(record: dict[str, Any], n_images: int) -> dict[str, Any]:
-    """What `reprocess --json` prints: the run, and (when it got that far) its flatness, the
-    verdict and the report's path, as `demo --json` does."""
+    """What `reprocess --json` prints (contract 13): the run and, when it got that far, every key
+    of its flatness summary (flatness, uncertainty, verdict, report path, `excluded_target_ids`,
+    `scale`), as `demo --json` does."""
     from tasks.store import Store
 
     store = Store()
@@ -550,10 +540,9 @@ def reprocess_output(record: dict[str, Any], n_images: int) -> dict[str, Any]:
     }
     if "flatness" in record["stages"]:
         summary = stage_summary(record, "flatness")
-        out["flatness_mm"] = summary["flatness_mm"]
-        for key in ("flatness_u_mm", "report", "verdict", "decision_rule"):
-            if key in summary:
-                out[key] = summary[key]
+        out = {**summary, **out}
+        out.setdefault("excluded_target_ids", [])
+        out.setdefault("scale", None)
     return out
 
 

@@ -211,7 +211,7 @@ def pair_images(
             )
         seen[key] = n.path
     sizes: dict[str, tuple[tuple[int, int], Path]] = {}
-    hashes: dict[str, Path] = {}
+    hashes: dict[str, NamedImage] = {}
     digest = {}
     for n in named:
         size = image_size(n.path)
@@ -223,8 +223,13 @@ def pair_images(
             )
         h = sha256_file(n.path)
         if h in hashes:
-            raise InputError(f"{folder}: {hashes[h].name} and {n.path.name} are the same image")
-        hashes[h] = n.path
+            first_shot = hashes[h]
+            raise InputError(
+                f"{folder}: {first_shot.path.name} (camera {first_shot.camera} frame "
+                f"{first_shot.frame}) and {n.path.name} (camera {n.camera} frame {n.frame}) are "
+                "the same image: a duplicated image would count as an independent view"
+            )
+        hashes[h] = n
         digest[n.path] = h
     frames: dict[str, dict[str, NamedImage]] = defaultdict(dict)
     for n in named:

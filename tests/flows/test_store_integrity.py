@@ -394,10 +394,12 @@ def test_reprocess_json_carries_flatness_verdict_and_report(
     for d in (flat, report):
         d.mkdir(parents=True)
     (flat / "summary.json").write_text(json.dumps({"flatness_mm": 1.04, "flatness_u_mm": 0.02}))
-    (report / "report.json").write_text(json.dumps({"verdict": {"status": "pass"}}))
+    verdict = {"verdict": "PASS", "status": "pass", "reason": "inside the acceptance zone"}
+    (report / "report.json").write_text(json.dumps({"verdict": verdict}))
     record = {"run_id": "r1", "stages": {s: {"key": k} for s, k in keys.items()}}
     out = reprocess_output(record, 48)
     assert out["flatness_mm"] == 1.04 and out["flatness_u_mm"] == 0.02
-    assert out["verdict"] == "pass" and out["report"] == str(report / "report.html")
+    assert out["verdict"] == "PASS" and out["report"] == str(report / "report.html")
+    assert out["excluded_target_ids"] == [] and out["scale"] is None
     assert out["n_images"] == 48 and out["run_id"] == "r1"
     assert "flatness_mm" not in reprocess_output({"run_id": "r2", "stages": {}}, 2)

@@ -29,8 +29,9 @@ def test_an_image_copied_to_a_second_station_is_refused_naming_both(tmp_path: Pa
     with pytest.raises(InputError, match="same image") as err:
         replay_source(folder, "*main*.png", "*assistant*.png")
     msg = str(err.value)
-    assert "station 0 main" in msg and "s0_main.png" in msg
-    assert "station 2 main" in msg and "s2_main.png" in msg and "\n" not in msg
+    # Pairing names each copy by its camera and frame (stations are not numbered yet).
+    assert "s0_main.png (camera main frame s0_.png)" in msg
+    assert "s2_main.png (camera main frame s2_.png)" in msg and "\n" not in msg
 
 
 def test_acquired_images_with_one_content_are_refused() -> None:
