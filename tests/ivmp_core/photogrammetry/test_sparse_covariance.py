@@ -131,3 +131,30 @@ def test_sampler_of_the_wrong_size_is_refused(case: Case) -> None:
     factored = sparse_network_covariance(net, used, panel, False).points.selected(panel)
     with pytest.raises(InputError, match="191 points, expected 190"):
         flatness_uncertainty(net.X[panel[:-1]], MC, covariance_mm2=factored)
+
+
+def test_factored_equals_dense_on_a_self_calibrated_scale_free_network(case: Case) -> None:
+    """Self-calibration (every intrinsic of both cameras and the relative pose adjusted, no
+    calibration covariance, no bar: scale is a datum direction, as on a real campaign without
+    a calibration plate) must give the dense path's point covariance too."""
+    from ivmp_core.photogrammetry.network import INTRINSIC_NAMES
+    from ivmp_core.photogrammetry.sparse_covariance import sparse_network_covariance
+
+    net = _network(case, free=INTRINSIC_NAMES, sensor=True)
+    used = np.arange(len(net.uv))
+    weighted_refinement(net, used, 0, 10)
+    _, _, panel, _ = _setup(case, False)
+    dense = network_covariance(net, used, panel, True)
+    sparse = sparse_network_covariance(net, used, panel, True)
+    assert sparse.sigma0 == pytest.approx(dense.sigma0, rel=1e-12)
+    assert sparse.redundancy == dense.redundancy
+    rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
+    d_cov = dense.points_mm2[np.ix_(rows, rows)]
+    factored = sparse.points.selected(panel)
+    scale = np.abs(d_cov).max()
+    np.testing.assert_allclose(factored.blocks(), _blocks(d_cov), rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(factored.dense(), d_cov, rtol=0, atol=1e-9 * scale)
+    xyz = net.X[panel]
+    fu = flatness_uncertainty(xyz, MC, covariance_mm2=factored).get()
+    eig = flatness_uncertainty(xyz, MC, covariance_mm2=d_cov).get()
+    assert eig.u_mc_mm == pytest.approx(fu.u_mc_mm, rel=0.2)
