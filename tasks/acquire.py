@@ -50,14 +50,13 @@ from ivmp_core.simulation.scene import SceneParams, build_scene
 from tasks import compute_pool
 from tasks.image_files import refuse_duplicate_images, write_image
 from tasks.progress import Progress
+from tasks.scene_truth import write_scene_truth
 from tasks.schemas import (
     DEVICE_LOG,
     IMAGES,
     STATIONS,
     TRUTH_IMAGE_POINTS,
     TRUTH_POSES,
-    TRUTH_SCALE_BARS,
-    TRUTH_TARGETS,
 )
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.stage_params import AcquireParams, ReplaySource
@@ -386,15 +385,7 @@ def _consolidate(writer: StageWriter, done_dir: Path, scene: Any | None) -> None
     )
     writer.write_table(TRUTH_POSES, poses)
     writer.write_table(TRUTH_IMAGE_POINTS, truth)
-    targets = scene.truth_targets()
-    writer.write_table(TRUTH_TARGETS, targets.assign(target_id=targets["target_id"].astype(str)))
-    bars = scene.scale_bars_table()
-    writer.write_table(
-        TRUTH_SCALE_BARS,
-        bars.assign(
-            target_id_a=bars["target_id_a"].astype(str), target_id_b=bars["target_id_b"].astype(str)
-        ),
-    )
+    write_scene_truth(writer, scene)
     for p in done_dir.iterdir():
         p.unlink()
     done_dir.rmdir()

@@ -38,14 +38,13 @@ from ivmp_core.simulation.plate_observations import PLATE_NOISE_PX, calibrate_pr
 from ivmp_core.simulation.scene import SceneParams, build_scene
 from tasks.calibrate import RIG_FILE, _quality_rows, _view_rows
 from tasks.progress import Progress
+from tasks.scene_truth import write_scene_truth
 from tasks.schemas import (
     CALIBRATION_QUALITY,
     CALIBRATION_VIEWS,
     IMAGES,
     OBSERVATIONS,
     STATIONS,
-    TRUTH_SCALE_BARS,
-    TRUTH_TARGETS,
 )
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
@@ -109,15 +108,7 @@ def _acquire(
     images = sim.images.assign(path="", sha256="", bit_depth=np.int64(0))
     writer.write_table(IMAGES, images[IMAGES.column_names])
     writer.write_table(OBSERVATIONS, sim.observations[OBSERVATIONS.column_names])
-    targets = scene.truth_targets()
-    writer.write_table(TRUTH_TARGETS, targets.assign(target_id=targets["target_id"].astype(str)))
-    bars = scene.scale_bars_table()
-    writer.write_table(
-        TRUTH_SCALE_BARS,
-        bars.assign(
-            target_id_a=bars["target_id_a"].astype(str), target_id_b=bars["target_id_b"].astype(str)
-        ),
-    )
+    write_scene_truth(writer, scene)
     writer.write_json(
         SIMULATION_FILE,
         {
