@@ -120,29 +120,26 @@ def _refit(
     sigma_px for all; `true_rig`: the simulator's cameras instead of the run's calibration."""
     from flows.inspection_config import InspectionConfig
     from ivmp_core.photogrammetry.bundle_adjustment import adjust
-    from tasks.calibrate import read_rig, read_rig_covariance
-    from tasks.reconstruct import stage_inputs
-    from tasks.schemas import RECON_POINTS, RECON_POSES, TRACKS
+    from tasks.storage.stage_outputs import adjust_inputs
 
     refs = {
         n: store.ref_from_run(run, n) for n in ("acquire", "calibrate", "extract", "reconstruct")
     }
-    obs, images = stage_inputs(store, refs)
+    given = adjust_inputs(store, refs)
+    obs = given.observations
     if constant:
         obs = obs.assign(sigma_px=float(np.median(obs["sigma_px"])))
     cfg = InspectionConfig.model_validate(run["config"])
-    rec = refs["reconstruct"]
-    rig = cfg.rig if true_rig else read_rig(refs["calibrate"].dir)
     result = adjust(
         obs,
-        images,
-        rig,
-        store.read_table(rec, RECON_POSES),
-        store.read_table(rec, TRACKS),
-        store.read_table(rec, RECON_POINTS),
+        given.images,
+        cfg.rig if true_rig else given.rig,
+        given.recon_poses,
+        given.tracks,
+        given.recon_points,
         cfg.scale_bars(),
         cfg.adjust.params(),
-        None if true_rig else read_rig_covariance(refs["calibrate"].dir),
+        None if true_rig else given.rig_covariance,
     )
     return result.points3d, result.covariance_mm2
 

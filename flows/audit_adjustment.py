@@ -41,8 +41,8 @@ from tasks.covariance_table import (
     read_points_covariance,
     stored_covariance_path,
 )
-from tasks.reconstruct import stage_inputs
 from tasks.schemas import ADJUSTED_POSES, POINTS3D, QA, RESIDUALS
+from tasks.storage.stage_outputs import stage_inputs
 from tasks.store import Store
 
 RESIDUAL_TOL_PX = 1e-6

@@ -20,8 +20,9 @@ import numpy as np
 import pandas as pd
 
 from ivmp_core.flatness.evaluation import FlatnessParams
-from tasks.flatness import evaluate_points_table, flatness_tables, points_input, surface_points
+from tasks.flatness import evaluate_points_table, flatness_tables
 from tasks.schemas import DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
+from tasks.storage.stage_outputs import points_input, surface_points
 from tasks.store import StageRef, Store
 
 # Figures compared per summary row (scope, method); 'seconds' is a timing, not a result.

@@ -32,10 +32,10 @@ from tasks.covariance_table import (
     read_points_covariance,
     stored_covariance_path,
 )
-from tasks.flatness import points_input, surface_points
 from tasks.flatness_uncertainty import points_uncertainty, uncertainty_table
 from tasks.progress import Progress
 from tasks.schemas import FLATNESS_UNCERTAINTY, POINTS3D
+from tasks.storage.stage_outputs import points_input, surface_points
 from tasks.store import StageRef, Store
 
 REL_TOL = 1e-9

@@ -15,6 +15,7 @@ from flows.server import flow_run_link
 from tasks import sweep as sweep_stage
 from tasks.progress import Progress
 from tasks.stage import StageResult, key_for
+from tasks.storage import stage_outputs
 from tasks.store import Store, StoreError
 
 
@@ -50,7 +51,7 @@ def _sweep_flow(
     if (stored := store.lookup("sweep", key)) is not None:
         result = StageResult(stored, cached=True, seconds=0.0)
     else:
-        points = sweep_stage.points_input(inputs)
+        points = stage_outputs.points_input(inputs)
         futures = sweep_stage.setting_task.map(
             store_root, points, list(range(len(params.settings))), list(params.settings)
         )

@@ -27,25 +27,19 @@ from ivmp_core.flatness.surface_membership import SurfaceSelectionParams, select
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
-from tasks.calibrate import read_rig, read_rig_covariance
 from tasks.covariance_table import blocks_to_table, factored_to_table
-from tasks.flatness import SURFACE_SUMMARY
-from tasks.reconstruct import stage_inputs
 from tasks.schemas import (
     ADJUSTED_POSES,
     POINTS3D,
     POINTS3D_COVARIANCE_BLOCKS,
     POINTS3D_COVARIANCE_FACTOR,
     QA,
-    RECON_POINTS,
-    RECON_POSES,
     REJECTED_OBSERVATIONS,
     RESIDUALS,
     SCALE_BARS,
-    TRACKS,
 )
-from tasks.self_calibration import read_initial_rig
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.storage.stage_outputs import SURFACE_SUMMARY, adjust_inputs
 from tasks.store import StageRef, StageWriter, Store
 
 # v4: rejection bounded by adjust.max_reject_fraction (summary: rejection_bounded);
@@ -84,20 +78,17 @@ def _json_safe(obj: Any) -> Any:
 def _compute(
     writer: StageWriter, params: AdjustStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
-    observations, images = stage_inputs(store, inputs)
-    rig = read_initial_rig(inputs["reconstruct"].dir) or read_rig(inputs["calibrate"].dir)
-    rig_covariance = read_rig_covariance(inputs["calibrate"].dir)
-    recon = inputs["reconstruct"]
+    given = adjust_inputs(store, inputs)
     result = adjust(
-        observations,
-        images,
-        rig,
-        store.read_table(recon, RECON_POSES),
-        store.read_table(recon, TRACKS),
-        store.read_table(recon, RECON_POINTS),
+        given.observations,
+        given.images,
+        given.rig,
+        given.recon_poses,
+        given.tracks,
+        given.recon_points,
         params.scale_bars,
         params.adjust,
-        rig_covariance,
+        given.rig_covariance,
     )
     points = result.points3d.assign(panel=None)
     ids = points["target_id"].astype(str).tolist()

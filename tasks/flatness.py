@@ -36,6 +36,7 @@ from tasks.schemas import (
     POINTS3D,
 )
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.storage.stage_outputs import excluded_targets, points_input, surface_points
 from tasks.store import StageRef, StageWriter, Store
 
 # 2: Monte Carlo uncertainty (flatness_uncertainty table, summary keys).
@@ -43,30 +44,6 @@ from tasks.store import StageRef, StageWriter, Store
 #    only the points3d rows with on_surface (summary: excluded_target_ids, excluded_reasons,
 #    and the adjustment's `scale`).
 SPEC = StageSpec("flatness", 5)
-SURFACE_SUMMARY = "surface_selection.json"  # written by the adjust stage beside points3d
-
-
-def surface_points(points: pd.DataFrame) -> pd.DataFrame:
-    """The rows of a points3d table that enter the flatness (on_surface), in stored order."""
-    return points[points["on_surface"].astype(bool)].reset_index(drop=True)
-
-
-def excluded_targets(points: pd.DataFrame, source_dir: str | Path) -> dict[str, str]:
-    """{target_id: reason} of the points3d rows left out of the flatness, with the reason the
-    adjust stage's surface selection recorded (else a generic one)."""
-    path = Path(source_dir) / SURFACE_SUMMARY
-    stored = json.loads(path.read_text()).get("reasons", {}) if path.is_file() else {}
-    off = points.loc[~points["on_surface"].astype(bool), "target_id"].astype(str)
-    return {t: str(stored.get(t, "on_surface is false in points3d")) for t in off}
-
-
-def points_input(inputs: dict[str, StageRef]) -> StageRef:
-    """The one upstream stage that provides points3d (`adjust` in an inspection, `points` on
-    import, `network_adjust` for an imported target network)."""
-    for name in ("adjust", "network_adjust", "points"):
-        if name in inputs:
-            return inputs[name]
-    raise KeyError("flatness needs an 'adjust' or 'points' input")
 
 
 def summary_rows(result: FlatnessResult, scope: str) -> list[dict[str, object]]:

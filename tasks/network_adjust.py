@@ -30,12 +30,6 @@ from ivmp_core.photogrammetry.aicon_network import (
 from ivmp_core.photogrammetry.free_network import FreeNetworkResult
 from ivmp_core.photogrammetry.network_start import NetworkStart, NetworkStartParams, orient_network
 from ivmp_core.photogrammetry.photogrammetric_camera import INTERIOR_NAMES
-from tasks.network_import import (
-    camera_from_table,
-    distances_from_table,
-    interior_table,
-    points_from_table,
-)
 from tasks.schemas import (
     NETWORK_DISTANCES,
     NETWORK_IMAGE_POINTS,
@@ -46,6 +40,12 @@ from tasks.schemas import (
     POINTS3D_COVARIANCE,
 )
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.storage.network_tables import (
+    camera_from_table,
+    distances_from_table,
+    interior_table,
+    points_from_table,
+)
 from tasks.store import StageRef, StageWriter, Store
 
 ORIENT_SPEC = StageSpec("network_orient", 1)

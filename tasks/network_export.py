@@ -16,7 +16,6 @@ import numpy as np
 from ivmp_core.errors import InputError
 from ivmp_core.photogrammetry.aicon_format import ImagePoints, format_eor, format_obc, format_phc
 from ivmp_core.photogrammetry.photogrammetric_camera import format_ior
-from tasks.network_import import camera_from_table
 from tasks.schemas import (
     NETWORK_IMAGE_POINTS,
     NETWORK_INTERIOR,
@@ -24,6 +23,7 @@ from tasks.schemas import (
     NETWORK_RESIDUALS,
     POINTS3D,
 )
+from tasks.storage.network_tables import camera_from_table
 from tasks.store import Store
 
 

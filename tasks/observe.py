@@ -36,7 +36,6 @@ from ivmp_core.simulation.calibration_views import PlateParams, ViewParams, plat
 from ivmp_core.simulation.observations import ObservationNoise, simulate_observations
 from ivmp_core.simulation.plate_observations import PLATE_NOISE_PX, calibrate_projected_plates
 from ivmp_core.simulation.scene import SceneParams, build_scene
-from tasks.calibrate import RIG_FILE, _quality_rows, _view_rows
 from tasks.progress import Progress
 from tasks.scene_truth import write_scene_truth
 from tasks.schemas import (
@@ -47,6 +46,11 @@ from tasks.schemas import (
     STATIONS,
 )
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.storage.stage_outputs import (
+    RIG_FILE,
+    calibration_quality_rows,
+    calibration_view_rows,
+)
 from tasks.store import StageRef, StageWriter, Store
 
 LABEL = "observation-level simulation (no devices, no rendering, no extraction)"
@@ -138,9 +142,9 @@ def _calibrate(
         out[cam]["height_px"] = int(cams.intrinsics(cam).height_px)
     out["source"] = "simulated plate campaign, observation level (projected dot centres)"
     writer.write_json(RIG_FILE, out)
-    writer.write_table(CALIBRATION_QUALITY, pd.DataFrame(_quality_rows(out)))
+    writer.write_table(CALIBRATION_QUALITY, pd.DataFrame(calibration_quality_rows(out)))
     views = plate_views(cams, params.plate, params.views)
-    writer.write_table(CALIBRATION_VIEWS, _view_rows(cal, views, found))
+    writer.write_table(CALIBRATION_VIEWS, calibration_view_rows(cal, views, found))
 
 
 @task(**stage_task_options(ACQUIRE_SPEC))

@@ -16,12 +16,10 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-import pandas as pd
 from prefect import task
 
 from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
-from tasks.calibrate import read_rig
-from tasks.schemas import IMAGES, MATCH_LOG, OBSERVATIONS, RECON_POINTS, RECON_POSES, TRACKS
+from tasks.schemas import MATCH_LOG, RECON_POINTS, RECON_POSES, TRACKS
 from tasks.self_calibration import (
     INITIAL_RIG_FILE,
     rig_json,
@@ -29,19 +27,10 @@ from tasks.self_calibration import (
     with_station_relative_pose,
 )
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.store import StageRef, StageWriter, Store
 
 SPEC = StageSpec("reconstruct", 1)
-
-IMAGE_COLUMNS = ["image_id", "station_id", "camera", "width_px", "height_px"]
-
-
-def stage_inputs(store: Store, inputs: dict[str, StageRef]) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(observations, images) of the run: the extract table as stored (an observation-level
-    acquisition writes it itself, `tasks.observe`), the image index."""
-    observations = store.read_table(inputs.get("extract", inputs["acquire"]), OBSERVATIONS)
-    images = store.read_table(inputs["acquire"], IMAGES)[IMAGE_COLUMNS]
-    return observations, images
 
 
 def _summary(result: Any) -> dict[str, Any]:

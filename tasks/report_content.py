@@ -22,9 +22,9 @@ from ivmp_core.flatness.comparison import fit_rigid, match_targets
 from ivmp_core.flatness.conformance import DecisionRule
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from tasks import schemas
-from tasks.flatness import points_input, surface_points
 from tasks.flatness_uncertainty import summary_conformance
 from tasks.schemas import CONVERGENCE, DEVIATIONS, FLATNESS_SUMMARY, POINTS3D, TRUTH_TARGETS
+from tasks.storage.stage_outputs import points_input, surface_points
 from tasks.store import StageRef, Store
 
 # Modes whose 95 % interval did not cover the truth as often as it says, on rendered runs: the

@@ -1,4 +1,5 @@
-"""What a rig calibration file (`calibrate.rig_file`) must declare before its numbers are used.
+"""A rig calibration file (`ivmp calibrate --json`, `calibrate.rig_file`, a stored `rig.json`):
+the `Rig` it holds, and what it must declare before its numbers are used.
 
 `ivmp calibrate --json` writes the pixel convention and distortion model it used and, when it
 could compute one, the (24, 24) covariance of the calibrated parameters. A file from another
@@ -14,10 +15,13 @@ import re
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from ivmp_core.calibration.binocular import PIXEL_CONVENTION
 from ivmp_core.calibration.rig_quality import COVARIANCE_PARAMETERS
 from ivmp_core.errors import InputError
+from ivmp_core.geometry.camera_model import CameraIntrinsics, Rig
+from ivmp_core.params import describe_validation_error
 
 DISTORTION_MODEL = "OpenCV k1, k2, p1, p2, k3"
 # Symmetry and eigenvalue tolerances relative to the largest eigenvalue: round-off of a JSON
@@ -84,3 +88,60 @@ def covariance_status(obj: dict[str, Any], where: str) -> str:
             f"largest {eig[-1]:.3g})"
         )
     return "present"
+
+
+def _camera(obj: Any, name: str, where: str) -> CameraIntrinsics:
+    if not isinstance(obj, dict):
+        raise InputError(f"{where}: no '{name}' camera object: not an `ivmp calibrate` result")
+    size = obj.get("image_size_px")
+    width = obj.get("width_px", size[0] if isinstance(size, list) and len(size) == 2 else None)
+    height = obj.get("height_px", size[1] if isinstance(size, list) and len(size) == 2 else None)
+    try:
+        return CameraIntrinsics(
+            width_px=int(width),  # type: ignore[arg-type]
+            height_px=int(height),  # type: ignore[arg-type]
+            fx_px=float(obj["fx"]),
+            fy_px=float(obj["fy"]),
+            cx_px=float(obj["cx"]),
+            cy_px=float(obj["cy"]),
+            dist=tuple(float(d) for d in obj["dist"]),  # type: ignore[arg-type]
+        )
+    except ValidationError as exc:  # a value out of range: name the field, in one line
+        raise InputError(f"{where}: camera '{name}': {describe_validation_error(exc)}") from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(
+            f"{where}: camera '{name}' lacks a valid {exc} (fx, fy, cx, cy, dist with 5 terms, "
+            "image size): not an `ivmp calibrate` result"
+        ) from None
+
+
+def rig_from_calibration(obj: Any, where: str) -> Rig:
+    """The `Rig` of an `ivmp calibrate --json` object (or of a stored `rig.json`).
+
+    Raises InputError (naming ``where``) for anything that is not such an object.
+    """
+    if not isinstance(obj, dict) or not {"main", "assistant", "assistant_from_main"} <= set(obj):
+        raise InputError(
+            f"{where}: not a rig calibration (needs main, assistant and assistant_from_main, "
+            "as `ivmp calibrate --json` writes)"
+        )
+    xform = obj["assistant_from_main"]
+    try:
+        rot = np.asarray(xform["R"], dtype=float)
+        t = np.asarray(xform["t_mm"], dtype=float)
+        if rot.shape != (3, 3) or t.shape != (3,) or not np.all(np.isfinite(rot)):
+            raise ValueError
+        return Rig(
+            main=_camera(obj["main"], "main", where),
+            assistant=_camera(obj["assistant"], "assistant", where),
+            R=tuple(tuple(float(v) for v in row) for row in rot),  # type: ignore[arg-type]
+            t_mm=tuple(float(v) for v in t),  # type: ignore[arg-type]
+        )
+    except ValidationError as exc:
+        raise InputError(f"{where}: {describe_validation_error(exc)}") from None
+    except (KeyError, TypeError, ValueError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(
+            f"{where}: assistant_from_main needs R (3 x 3 rotation) and t_mm (3 values)"
+        ) from None

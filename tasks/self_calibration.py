@@ -71,7 +71,7 @@ def starting_rig(replay: Any, params: SelfCalibrationParams) -> tuple[Rig, dict[
 
 
 def rig_json(rig: Rig, source: str) -> dict[str, Any]:
-    """A rig in the `ivmp calibrate --json` layout that `tasks.calibrate.read_rig` reads."""
+    """A rig in the `ivmp calibrate --json` layout that `tasks.storage.stage_outputs.read_rig` reads."""
     out: dict[str, Any] = {"source": source}
     for cam in CAMERAS:
         c = rig.intrinsics(cam)
@@ -140,6 +140,6 @@ def read_initial_rig(reconstruct_dir: str | Path) -> Rig | None:
     path = Path(reconstruct_dir) / INITIAL_RIG_FILE
     if not path.is_file():
         return None
-    from tasks.calibrate import rig_from_calibration
+    from tasks.rig_file import rig_from_calibration
 
     return rig_from_calibration(json.loads(path.read_text()), str(path))

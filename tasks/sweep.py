@@ -13,9 +13,9 @@ from prefect import task
 
 from ivmp_core.flatness.evaluation import DePsoParams, FlatnessParams, evaluate_flatness
 from ivmp_core.params import Params
-from tasks.flatness import points_input, surface_points
 from tasks.schemas import POINTS3D, SWEEP_RESULTS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.storage.stage_outputs import points_input, surface_points
 from tasks.store import StageRef, StageWriter, Store
 
 SPEC = StageSpec("sweep", 1)

@@ -53,3 +53,52 @@ def test_the_checker_sees_a_violation(tmp_path: Path) -> None:
     module = tmp_path / "core_module.py"
     module.write_text("def f():\n    from flows.cli import main\n    import prefect\n")
     assert imported_roots(module) == {("flows", 2), ("prefect", 3)}
+
+
+def stage_modules() -> set[str]:
+    """The stage modules: those of `tasks` that declare a `StageSpec` at module level."""
+    found = set()
+    for path in sorted((ROOT / "tasks").rglob("*.py")):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in tree.body:
+            value = getattr(node, "value", None)
+            if isinstance(value, ast.Call) and getattr(value.func, "id", None) == "StageSpec":
+                found.add(".".join(path.relative_to(ROOT).with_suffix("").parts))
+    return found
+
+
+def imported_modules(path: Path) -> set[tuple[str, int]]:
+    """Dotted names a module imports (anywhere in it): `from a.b import c` gives a.b and a.b.c."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    found: set[tuple[str, int]] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {(alias.name, node.lineno) for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.add((node.module, node.lineno))
+            found |= {(f"{node.module}.{alias.name}", node.lineno) for alias in node.names}
+    return found
+
+
+def stage_borrowings(stages: set[str]) -> list[str]:
+    problems = []
+    for stage in sorted(stages):
+        path = ROOT / Path(*stage.split(".")).with_suffix(".py")
+        for name, line in sorted(imported_modules(path)):
+            if name in stages - {stage}:
+                problems.append(f"{path.relative_to(ROOT)}:{line} imports stage module {name}")
+    return problems
+
+
+def test_a_stage_module_imports_no_other_stage_module() -> None:
+    """A stage depends on shared infrastructure only (what it reads of another stage's output
+    comes from `tasks.storage.stage_outputs`)."""
+    stages = stage_modules()
+    assert {"tasks.adjust", "tasks.calibrate", "tasks.flatness"} <= stages
+    assert stage_borrowings(stages) == []
+
+
+def test_the_stage_checker_sees_a_borrowing(tmp_path: Path) -> None:
+    module = tmp_path / "stage.py"
+    module.write_text("def f():\n    from tasks import calibrate\n    import tasks.flatness\n")
+    assert {("tasks.calibrate", 2), ("tasks.flatness", 3)} <= imported_modules(module)

@@ -27,6 +27,7 @@ from ivmp_core.simulation.imaging import RenderParams
 from tasks import calibrate
 from tasks.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
 from tasks.stage import run_stage
+from tasks.storage import stage_outputs
 from tasks.store import Store
 
 TRUE_RIG = default_rig("quick")
@@ -79,7 +80,7 @@ def test_campaign_is_exposed_so_that_no_dot_clips() -> None:
 
 def test_simulated_campaign_recovers_the_cameras(simulated: tuple[Store, Path]) -> None:
     store, stage = simulated
-    rig = calibrate.read_rig(stage)
+    rig = stage_outputs.read_rig(stage)
     for cam in ("main", "assistant"):
         got, true = rig.intrinsics(cam), TRUE_RIG.intrinsics(cam)
         assert (got.width_px, got.height_px) == (true.width_px, true.height_px)
@@ -114,7 +115,7 @@ def test_calibration_file_round_trip_and_key(simulated: tuple[Store, Path], tmp_
         calibrate.CalibrateParams(rig_file=str(path)), TRUE_RIG, RenderParams(), 1, False
     )
     res = run_stage(store, calibrate.SPEC, params, {}, calibrate._compute)
-    assert calibrate.read_rig(res.ref.dir) == calibrate.read_rig(stage)
+    assert stage_outputs.read_rig(res.ref.dir) == stage_outputs.read_rig(stage)
     assert (Path(res.ref.dir) / "source_rig.json").read_bytes() == path.read_bytes()
     # The key covers the content: another file content -> another stage key.
     obj["rms_px"] = 0.5

@@ -18,6 +18,7 @@ from ivmp_core.simulation.scene import SceneParams
 from tasks import adjust, flatness
 from tasks.schemas import POINTS3D
 from tasks.stage import run_stage
+from tasks.storage import stage_outputs
 
 FLAT = FlatnessParams(method="exact", uncertainty=UncertaintyParams(enabled=False))
 
@@ -100,7 +101,7 @@ def test_report_shows_the_excluded_targets_on_a_map() -> None:
             "on_surface": np.r_[np.ones(n - 1, bool), False],
         }
     )
-    points = flatness.surface_points(all_points)
+    points = stage_outputs.surface_points(all_points)
     result = evaluate_points_table(points, FLAT)
     tables = flatness_tables(points, result)
     summary = {
