@@ -422,7 +422,7 @@ def rendered_errors(
 
 def rendered(run_id: str, store_root: str | None) -> None:
     """Score a stored demo run: adjust's points3d vs acquire's truth_targets (nearest match)."""
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     store = Store(store_root)
     run = store.read_run(run_id)

@@ -23,7 +23,7 @@ from ivmp_core.geometry.camera_model import default_rig  # noqa: E402
 from ivmp_core.planning.campaign_time import campaign_time  # noqa: E402
 from ivmp_core.planning.path_plan import PlanParams, plan_stations  # noqa: E402
 from ivmp_core.simulation.scene import SceneParams, TargetParams, build_scene  # noqa: E402
-from tasks.plan import kinematics_from  # noqa: E402
+from tasks.stages.plan import kinematics_from  # noqa: E402
 
 PAPER_H = {  # Table 5: targets -> (IVMP, laser scanner, API tracker 3, theodolites) hours
     50: (0.13, 0.10, 0.25, 0.33),

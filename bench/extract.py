@@ -41,7 +41,7 @@ from ivmp_core.simulation.scene import SceneParams, build_scene  # noqa: E402
 from ivmp_core.targets.centre_bias import correct_centre_bias  # noqa: E402
 from ivmp_core.targets.detection import ExtractionParams, detect_targets  # noqa: E402
 from ivmp_core.targets.grey_image import grey_for_extraction  # noqa: E402
-from tasks.image_files import read_image  # noqa: E402
+from tasks.sources.image_files import read_image  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 

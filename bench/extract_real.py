@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 from ivmp_core.targets.code_consistency import check_consistency  # noqa: E402
 from ivmp_core.targets.detection import ExtractionParams, extract_targets  # noqa: E402
 from ivmp_core.targets.family_choice import choose_family  # noqa: E402
-from tasks.image_files import read_image  # noqa: E402
+from tasks.sources.image_files import read_image  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "circ_coded_panel_mmvii" / "images"
 

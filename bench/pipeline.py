@@ -51,7 +51,7 @@ def _run(store: Any, config: Any, runner: str, reuse: dict, refresh: tuple[str, 
 
 
 def _extract_one(item: tuple[str, str], params: Any) -> pd.DataFrame:
-    from tasks.extract import extract_file
+    from tasks.stages.extract import extract_file
 
     targets, _, _, _ = extract_file(item[0], params)
     return targets.assign(image_id=item[1])
@@ -60,7 +60,7 @@ def _extract_one(item: tuple[str, str], params: Any) -> pd.DataFrame:
 def _plain_pool(acquire_dir: Path, params: Any) -> tuple[float, pd.DataFrame]:
     import multiprocessing as mp
 
-    from tasks.schemas import OBSERVATIONS
+    from tasks.storage.schemas import OBSERVATIONS
 
     images = pd.read_parquet(acquire_dir / "images.parquet")
     items = [
@@ -114,8 +114,8 @@ def main() -> int:
     from flows.server import use_server
 
     use_server(progress=False)
-    from tasks.schemas import OBSERVATIONS
-    from tasks.store import Store
+    from tasks.storage.schemas import OBSERVATIONS
+    from tasks.storage.store import Store
 
     store = Store(store_dir)
     threads = _run(store, config, "threads", {}, ())

@@ -36,8 +36,8 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.accuracy import rendered_errors  # noqa: E402
-from tasks.covariance_table import read_points_covariance  # noqa: E402
-from tasks.store import Store  # noqa: E402
+from tasks.storage.covariance_table import read_points_covariance  # noqa: E402
+from tasks.storage.store import Store  # noqa: E402
 
 AXES = "xyz"
 

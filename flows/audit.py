@@ -26,8 +26,8 @@ from typing import Any
 import pyarrow.parquet as pq
 
 from flows.cli import EXIT_AUDIT_FAILED, _print_json
-from tasks.schemas import TABLES
-from tasks.store import (
+from tasks.storage.schemas import TABLES
+from tasks.storage.store import (
     MANIFEST,
     RunRecordError,
     Store,

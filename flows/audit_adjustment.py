@@ -36,14 +36,14 @@ from scipy.spatial.transform import Rotation
 from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.photogrammetry.network import observation_shapes
 from ivmp_core.photogrammetry.rays import project_px
-from tasks.covariance_table import (
+from tasks.storage.covariance_table import (
     covariance_variances,
     read_points_covariance,
     stored_covariance_path,
 )
-from tasks.schemas import ADJUSTED_POSES, POINTS3D, QA, RESIDUALS
+from tasks.storage.schemas import ADJUSTED_POSES, POINTS3D, QA, RESIDUALS
 from tasks.storage.stage_outputs import stage_inputs
-from tasks.store import Store
+from tasks.storage.store import Store
 
 RESIDUAL_TOL_PX = 1e-6
 # Median over the targets of trace(stored covariance) / trace(own-rays covariance x sigma0^2):

@@ -20,10 +20,10 @@ import numpy as np
 import pandas as pd
 
 from ivmp_core.flatness.evaluation import FlatnessParams
-from tasks.flatness import evaluate_points_table, flatness_tables
-from tasks.schemas import DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
+from tasks.stages.flatness import evaluate_points_table, flatness_tables
+from tasks.storage.schemas import DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
 from tasks.storage.stage_outputs import points_input, surface_points
-from tasks.store import StageRef, Store
+from tasks.storage.store import StageRef, Store
 
 # Figures compared per summary row (scope, method); 'seconds' is a timing, not a result.
 _ROW_FIGURES = ("flatness_mm", "gap_to_exact_mm", "n_points", "nx", "ny", "nz")

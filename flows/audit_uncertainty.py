@@ -27,16 +27,16 @@ import numpy as np
 
 from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
-from tasks.covariance_table import (
+from tasks.flatness_uncertainty import points_uncertainty, uncertainty_table
+from tasks.progress import Progress
+from tasks.storage.covariance_table import (
     covariance_variances,
     read_points_covariance,
     stored_covariance_path,
 )
-from tasks.flatness_uncertainty import points_uncertainty, uncertainty_table
-from tasks.progress import Progress
-from tasks.schemas import FLATNESS_UNCERTAINTY, POINTS3D
+from tasks.storage.schemas import FLATNESS_UNCERTAINTY, POINTS3D
 from tasks.storage.stage_outputs import points_input, surface_points
-from tasks.store import StageRef, Store
+from tasks.storage.store import StageRef, Store
 
 REL_TOL = 1e-9
 # The summary keys the verdict and the page rest on (whole set; per panel likewise).
@@ -143,8 +143,8 @@ def uncertainty_problems(store: Store, run: dict[str, Any]) -> list[str]:
 def verdict_problems(store: Store, run: dict[str, Any]) -> list[str]:
     if "report" not in run.get("stages", {}):
         return []
-    from tasks.report import ReportStageParams
-    from tasks.report_content import NOT_VALIDATED, decide, failed_gates, read_adjust_tables
+    from tasks.reporting.content import NOT_VALIDATED, decide, failed_gates, read_adjust_tables
+    from tasks.stages.report import ReportStageParams
 
     ref = store.ref_from_run(run, "report")
     params = ReportStageParams.model_validate(store.read_manifest(ref).get("parameters", {}))

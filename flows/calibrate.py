@@ -1,6 +1,6 @@
 """`ivmp calibrate` (contract 8): binocular calibration of the main/assistant rig from board images.
 
-Reads the two globs, pairs the files by sorted order, decodes them (`tasks.image_files`), and
+Reads the two globs, pairs the files by sorted order, decodes them (`tasks.sources.image_files`), and
 hands grey arrays to `ivmp_core.calibration.binocular.calibrate_rig`. Prints a table, or with --json one
 JSON object (`RigCalibration.to_dict` plus the file lists). Bad input is one line on stderr and
 exit 2 (raised as InputError, turned into that line by `flows.cli.main`).
@@ -27,7 +27,7 @@ def _expand(pattern: str, option: str) -> list[str]:
 
 
 def _grey(path: str) -> np.ndarray:
-    from tasks.image_files import read_image, to_grey
+    from tasks.sources.image_files import read_image, to_grey
 
     image = read_image(path)
     if image.ndim == 3 and image.shape[2] > 1:

@@ -28,8 +28,8 @@ def write_reference(record: dict[str, Any], path: Path, model: TrackerModel) -> 
     import numpy as np
 
     from ivmp_core.simulation.scene import SceneParams, build_scene
-    from tasks.schemas import TRUTH_TARGETS
-    from tasks.store import Store
+    from tasks.storage.schemas import TRUTH_TARGETS
+    from tasks.storage.store import Store
 
     store = Store()
     if "acquire" not in record.get("stages", {}) or not record.get("config", {}).get("scene"):
@@ -55,7 +55,7 @@ def demo_campaign(args: argparse.Namespace) -> int:
         print_repeatability,
     )
     from ivmp_core.flatness.uncertainty import UncertaintyParams
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     n = int(args.repeat)
     if not 1 <= n <= MAX_REPEAT:

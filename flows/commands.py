@@ -68,7 +68,7 @@ def _print_flatness(summary: dict[str, Any]) -> None:
 
 def flatness_command(args: argparse.Namespace) -> int:
     from flows.run_config import PointsConfig
-    from tasks.point_files import read_points_file
+    from tasks.sources.point_files import read_points_file
 
     sets = [*([f'flatness.method="{args.method}"'] if args.method else []), *args.set]
     if args.tolerance_mm is not None:
@@ -116,15 +116,15 @@ def flatness_command(args: argparse.Namespace) -> int:
 def run_points_pipeline(
     path: Path, config: Any, quiet: bool = False, refresh: bool = False
 ) -> dict[str, Any]:
-    from tasks.point_files import read_points_file
+    from tasks.sources.point_files import read_points_file
 
     read_points_file(path)  # fail on bad input before anything is started or stored
     from flows.server import use_server
 
     use_server(progress=not quiet)
     from flows.pipeline import run_flow
-    from tasks.points import source_params
-    from tasks.store import Store
+    from tasks.stages.points import source_params
+    from tasks.storage.store import Store
 
     store = Store()
     run_id = store.new_run_id()
@@ -136,7 +136,7 @@ def run_points_pipeline(
 
 
 def stage_summary(record: dict[str, Any], stage: str) -> dict[str, Any]:
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     store = Store()
     ref = store.ref_from_run(record, stage)
@@ -179,7 +179,7 @@ def _rerun_source(parent: dict[str, Any], sets: list[str]) -> tuple[dict[str, An
             continue
         if str(parent.get("pipeline", "")).partition(":")[0] != pipeline:
             raise ConfigError(f"--set {key.strip()}: only for a {pipeline} run")
-        from tasks.point_files import read_points_file, source_params
+        from tasks.sources.point_files import read_points_file, source_params
 
         path = Path(str(parse_value(raw.strip()))).resolve()
         read_points_file(path)  # a bad file fails before anything is started or stored
@@ -192,7 +192,7 @@ def rerun_config(parent_id: str, sets: list[str]) -> tuple[dict[str, Any], Any, 
     """The stored run `parent_id`, its config and its source with `sets` applied (no Prefect,
     no server)."""
     from flows.run_config import config_model
-    from tasks.store import Store, validate_run_id
+    from tasks.storage.store import Store, validate_run_id
 
     validate_run_id(parent_id)
     parent = Store().read_run(parent_id)
@@ -217,7 +217,7 @@ def rerun_run(
     summary. `flow`: `run_flow` with a task runner (`--runner`), default the thread pool.
     `run_id`: the new run's id (the nightly derives it, so a retry rewrites the same run).
     """
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     store = Store()
     parent, config, source = rerun_config(parent_id, sets)
@@ -295,7 +295,7 @@ def run_status(record: dict[str, Any]) -> str:
 
 
 def runs_command(args: argparse.Namespace) -> int:
-    from tasks.store import Store, StoreError
+    from tasks.storage.store import Store, StoreError
 
     store = Store()
     rows: list[dict[str, Any]] = []
@@ -392,7 +392,7 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     server = use_server_soon(progress=not args.json)
     config = demo_config(args)
     from flows.pipeline import stage_names
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     store = Store()
     run_id = store.new_run_id()
@@ -401,7 +401,7 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     )
     redo = tuple(stage_names(pipeline)) if args.refresh else ()
     flow = _flow_with_runner(args)
-    from tasks import compute_pool
+    from tasks.parallel import compute_pool
 
     compute_pool.warm_up()  # the workers import while the server finishes its start
     server.wait()
@@ -428,7 +428,7 @@ def demo_command(args: argparse.Namespace) -> int:
 
     summary.update(run_keys(record))
     if getattr(args, "simulate", "images") == "observations":
-        from tasks.observe import LABEL
+        from tasks.stages.observe import LABEL
 
         summary["simulation"] = "observations"
         summary["simulation_label"] = LABEL
@@ -463,7 +463,7 @@ def reprocess_command(args: argparse.Namespace) -> int:
 
     from flows.config import apply_overrides, build, merge
     from flows.inspection_config import InspectionConfig
-    from tasks.image_pairing import pair_images
+    from tasks.sources.image_pairing import pair_images
 
     rp, base = _reprocess_config(args)
     replay = pair_images(
@@ -496,7 +496,7 @@ def reprocess_command(args: argparse.Namespace) -> int:
     from flows.server import use_server
 
     use_server(progress=not args.json)
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     store = Store()
     run_id = store.new_run_id()
@@ -529,7 +529,7 @@ def reprocess_output(record: dict[str, Any], n_images: int) -> dict[str, Any]:
     """What `reprocess --json` prints (contract 13): the run and, when it got that far, every key
     of its flatness summary (flatness, uncertainty, verdict, report path, `excluded_target_ids`,
     `scale`), as `demo --json` does."""
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     store = Store()
     out: dict[str, Any] = {
@@ -562,8 +562,8 @@ def extract_command(args: argparse.Namespace) -> int:
     from ivmp_core.targets.code_consistency import demote_inconsistent
     from ivmp_core.targets.detection import Extraction, ExtractionParams, extract_targets
     from ivmp_core.targets.family_choice import choose_family
-    from tasks.image_files import read_image
     from tasks.progress import Progress
+    from tasks.sources.image_files import read_image
 
     given = {"code_bits": args.code_bits, "code_family": args.code_family}
     try:
@@ -606,7 +606,7 @@ def extract_command(args: argparse.Namespace) -> int:
             tables[k] = t.assign(image_id=str(k))
     demoted: dict[int, int] = {}
     if params.code_family is not None and tables:
-        # The run-level check of the extract stage (`tasks.extract.cross_check`).
+        # The run-level check of the extract stage (`tasks.stages.extract.cross_check`).
         both = pd.concat(tables.values(), ignore_index=True)
         checked, _ = demote_inconsistent(both)
         start = 0

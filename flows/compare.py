@@ -35,9 +35,9 @@ from ivmp_core.flatness.comparison import (
 )
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
-from tasks.covariance_table import read_points_covariance
-from tasks.schemas import POINTS3D
-from tasks.store import StageRef, Store, validate_run_id
+from tasks.storage.covariance_table import read_points_covariance
+from tasks.storage.schemas import POINTS3D
+from tasks.storage.store import StageRef, Store, validate_run_id
 
 POINT_STAGES = ("adjust", "points")
 _XYZ = ["x_mm", "y_mm", "z_mm"]

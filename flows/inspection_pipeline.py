@@ -7,9 +7,9 @@ from __future__ import annotations
 from typing import Any
 
 from flows.step import Step
-from tasks import acquire, adjust, calibrate, extract, plan, reconstruct
-from tasks import flatness as flatness_stage
-from tasks import report as report_stage
+from tasks.stages import acquire, adjust, calibrate, extract, plan, reconstruct
+from tasks.stages import flatness as flatness_stage
+from tasks.stages import report as report_stage
 
 
 def _calibrate_params(cfg: Any, src: Any) -> calibrate.CalibrateStageParams:

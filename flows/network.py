@@ -34,9 +34,9 @@ class NetworkConfig(Params):
 def network_pipeline() -> tuple[Any, ...]:
     # imported here: Prefect must not load before `use_server` has set its API URL
     from flows.step import Step
-    from tasks import flatness as flatness_stage
-    from tasks import network_adjust, network_import
-    from tasks import report as report_stage
+    from tasks.stages import flatness as flatness_stage
+    from tasks.stages import network_adjust, network_import
+    from tasks.stages import report as report_stage
 
     return (
         Step(
@@ -93,7 +93,7 @@ def _precheck(files: dict[str, Path], config: NetworkConfig) -> None:
 
 
 def network_command(args: argparse.Namespace) -> int:
-    from tasks.network_files import project_files, source_params
+    from tasks.sources.network_files import project_files, source_params
 
     config = load_model(NetworkConfig, args.config, args.set)
     files = project_files(Path(args.folder))
@@ -103,7 +103,7 @@ def network_command(args: argparse.Namespace) -> int:
     use_server(progress=not args.json)
     from flows.commands import stage_summary
     from flows.pipeline import run_flow
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     store = Store()
     run_id = store.new_run_id()

@@ -32,8 +32,8 @@ from ivmp_core.errors import InputError
 
 def _worker(args: argparse.Namespace, config: NightlyConfig) -> int:
     """`ivmp nightly worker`: a Prefect process worker polling the pool, in this process."""
-    from tasks.ledger import check_store
-    from tasks.store import Store
+    from tasks.storage.ledger import check_store
+    from tasks.storage.store import Store
 
     if config.pool is None:
         raise InputError(f"{args.config or 'configs/nightly.toml'}: no `pool` to poll (set pool)")
@@ -73,7 +73,7 @@ def nightly_command(args: argparse.Namespace) -> int:
     if args.action == "deploy" and config.pool is None:
         raise InputError(f"{args.config or 'configs/nightly.toml'}: no `pool` to deploy to")
     from flows.server import use_server
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     info = use_server(progress=not args.json)
     if config.pool is not None and args.action in ("deploy", "serve"):  # run-now: the flow does

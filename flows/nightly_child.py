@@ -3,7 +3,7 @@
 The nightly parent (flows.nightly_flow) starts one child flow run per selected stored run, on a
 work pool (flows.nightly_pool) or in its own process. A child checks that it can reach the
 store, reruns the run with the run id derived from (nightly flow run, source run), compares
-the rerun with its parent and writes the ledger record (tasks.ledger) exactly once; a retried
+the rerun with its parent and writes the ledger record (tasks.storage.ledger) exactly once; a retried
 child whose earlier attempt wrote the record returns that record untouched.
 
 Imported only after `use_server` (CLI) or by a worker's flow-run process (Prefect env set).
@@ -19,7 +19,7 @@ from prefect import flow
 
 from flows.config import build
 from flows.nightly_config import CHILD_FLOW_NAME, NightlyConfig
-from tasks.ledger import NightlyLedger, check_store, rerun_run_id
+from tasks.storage.ledger import NightlyLedger, check_store, rerun_run_id
 
 
 def reprocess(

@@ -139,7 +139,7 @@ def select_runs(config: NightlyConfig) -> list[str]:
     """The run ids the nightly reruns (see the module docstring for the rule)."""
     if config.select != "latest":
         return list(config.select)
-    from tasks.store import Store, StoreError
+    from tasks.storage.store import Store, StoreError
 
     store = Store()
     chosen: list[str] = []

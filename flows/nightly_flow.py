@@ -19,8 +19,8 @@ from flows.config import build
 from flows.nightly_child import reprocess
 from flows.nightly_config import FLOW_NAME, NightlyConfig, select_runs
 from flows.server import flow_run_link
-from tasks.ledger import NightlyLedger
-from tasks.store import Store
+from tasks.storage.ledger import NightlyLedger
+from tasks.storage.store import Store
 
 ARTIFACT_KEY = "ivmp-nightly"
 
@@ -80,7 +80,7 @@ def nightly_flow(store_root: str, settings: dict[str, Any], quiet: bool = False)
 
     With `pool` in the config each run is a child flow run on that work pool
     (flows.nightly_pool), else all run in this process. Either way every rerun's outcome is
-    recorded once in the store's nightly ledger (tasks.ledger) and the summary lists each
+    recorded once in the store's nightly ledger (tasks.storage.ledger) and the summary lists each
     selected run exactly once: `nightly/<flow run id>/summary.json` and artifact `ivmp-nightly`.
     """
     link = flow_run_link()

@@ -1,7 +1,7 @@
 """The observation-level inspection pipeline (`ivmp demo --simulate observations`): plan ->
 acquire (projected centres, no devices, no images) -> calibrate (projected plate dots) ->
 reconstruct -> adjust -> flatness -> report. No rendering and no extraction: the acquire stage
-writes the observations the extract stage would (`tasks.observe`).
+writes the observations the extract stage would (`tasks.stages.observe`).
 """
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ from typing import Any
 
 from flows.inspection_pipeline import _PLAN, _adjust_params
 from flows.step import Step
-from tasks import adjust, observe, reconstruct
-from tasks import flatness as flatness_stage
-from tasks import report as report_stage
+from tasks.stages import adjust, observe, reconstruct
+from tasks.stages import flatness as flatness_stage
+from tasks.stages import report as report_stage
 
 
 def _acquire_params(cfg: Any, src: Any) -> observe.ObservationAcquireParams:

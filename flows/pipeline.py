@@ -28,12 +28,12 @@ from flows.server import flow_run_link
 from flows.server_watch import ServerWatch
 from flows.step import Step
 from ivmp_core.params import Params
-from tasks import flatness as flatness_stage
-from tasks import points as points_stage
-from tasks import report as report_stage
-from tasks import sweep as sweep_stage
 from tasks.stage import StageResult, check_outside_inputs
-from tasks.store import StageRef, Store, StoreError, code_version
+from tasks.stages import flatness as flatness_stage
+from tasks.stages import points as points_stage
+from tasks.stages import report as report_stage
+from tasks.stages import sweep as sweep_stage
+from tasks.storage.store import StageRef, Store, StoreError, code_version
 
 POINTS_PIPELINE: tuple[Step, ...] = (
     Step(

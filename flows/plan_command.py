@@ -12,7 +12,7 @@ from typing import Any
 
 def stage_params(cfg: Any) -> Any:
     """The plan stage's parameters of a resolved inspection config (as the pipeline builds them)."""
-    from tasks import plan
+    from tasks.stages import plan
 
     return plan.PlanStageParams(
         scene=cfg.scene,
@@ -29,7 +29,7 @@ def apply_design(cfg: Any) -> Any:
     design moves and the calibration's plate views, so the whole run follows the design."""
     if cfg.plan.target_flatness_u_mm is None:
         return cfg
-    from tasks import plan
+    from tasks.stages import plan
 
     design = plan.design_config(stage_params(cfg))
     calibrate = cfg.calibrate.model_copy(update={"views": design.views})
@@ -50,8 +50,8 @@ def run_keys(record: dict[str, Any]) -> dict[str, Any]:
     """The demo JSON's prediction keys (contract 15): ``predicted_flatness_u_mm``,
     ``predicted_campaign_s`` from the plan stage, ``campaign_s`` = the simulated clock at the
     acquisition's last trigger (physical seconds since the simulators started)."""
-    from tasks.schemas import IMAGES
-    from tasks.store import Store
+    from tasks.storage.schemas import IMAGES
+    from tasks.storage.store import Store
 
     store = Store()
     out: dict[str, Any] = {}
@@ -70,7 +70,7 @@ def run_keys(record: dict[str, Any]) -> dict[str, Any]:
 
 
 def plan_command(args: argparse.Namespace) -> int:
-    from tasks import plan
+    from tasks.stages import plan
 
     params = plan_stage_params(args)
     result, reasons, pred, ct = plan.plan_and_predict(params)

@@ -7,8 +7,8 @@ and run.json lists every finished stage. So a watcher thread probes the server o
 after a few consecutive *refused* connections (the server process is gone; a slow answer on a
 loaded machine does not count) it records the run as interrupted, prints one line saying how to
 finish it (`ivmp rerun RUN --from STAGE`) and ends the process: a stage cut off mid-way leaves
-only its temporary folder, which the store cleans (`tasks.store`), and the compute workers exit
-with their parent (`tasks.compute_pool`).
+only its temporary folder, which the store cleans (`tasks.storage.store`), and the compute workers exit
+with their parent (`tasks.parallel.compute_pool`).
 """
 
 from __future__ import annotations

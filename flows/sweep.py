@@ -78,7 +78,7 @@ def check_dask_address(address: str, timeout_s: float = 3.0) -> tuple[str, int]:
 
 
 def sweep_command(args: argparse.Namespace) -> int:
-    from tasks.store import Store, validate_run_id
+    from tasks.storage.store import Store, validate_run_id
 
     validate_run_id(args.run_id)
     store = Store()
@@ -102,7 +102,7 @@ def sweep_command(args: argparse.Namespace) -> int:
         store, parent, settings, runner=args.runner, address=args.address, quiet=args.json
     )
     ref = store.ref_from_run(record, "sweep")
-    from tasks.schemas import SWEEP_RESULTS
+    from tasks.storage.schemas import SWEEP_RESULTS
 
     table = store.read_table(ref, SWEEP_RESULTS)
     if args.json:

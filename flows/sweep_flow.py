@@ -12,11 +12,11 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from flows.pipeline import new_run_record, pipeline_steps
 from flows.run_config import config_model
 from flows.server import flow_run_link
-from tasks import sweep as sweep_stage
 from tasks.progress import Progress
 from tasks.stage import StageResult, key_for
+from tasks.stages import sweep as sweep_stage
 from tasks.storage import stage_outputs
-from tasks.store import Store, StoreError
+from tasks.storage.store import Store, StoreError
 
 
 @flow(name="ivmp-sweep", validate_parameters=False)

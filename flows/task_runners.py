@@ -1,7 +1,7 @@
 """Where a flow's per-item tasks run: `--runner threads|processes|dask [--address tcp://...]`.
 
 - ``threads`` (default): Prefect's thread pool runs the tasks (one task run per image, recorded
-  as usual); their CPU-bound bodies (render, extract, find the plate) go to `tasks.compute_pool`,
+  as usual); their CPU-bound bodies (render, extract, find the plate) go to `tasks.parallel.compute_pool`,
   one spawned process per core, because rendering and extraction hold the GIL for much of their
   time and on threads alone would use one core. ``IVMP_WORKERS=N`` sets the number of
   workers (and threads); ``IVMP_WORKERS=1`` runs everything in the CLI's process.
@@ -82,7 +82,7 @@ def make_task_runner(runner: str = "threads", address: str | None = None) -> Any
         )
     from prefect.task_runners import ThreadPoolTaskRunner
 
-    from tasks import compute_pool
+    from tasks.parallel import compute_pool
 
     compute_pool.enable(workers)
     return ThreadPoolTaskRunner(max_workers=workers)

@@ -1,5 +1,5 @@
 """The CPU-bound bodies of per-item tasks: functions of picklable arguments, run by
-`tasks.compute_pool` in a worker process or inline.
+`tasks.parallel.compute_pool` in a worker process or inline.
 
 No Prefect here, so the pool's processes start on the imports the work needs. Each function is
 deterministic in its arguments: where it runs never changes what it returns.
@@ -17,7 +17,7 @@ from ivmp_core.calibration.board import BoardNotFound, BoardView, detect_board
 from ivmp_core.errors import InputError
 from ivmp_core.simulation.calibration_views import render_plate_view
 from ivmp_core.targets.detection import Extraction, ExtractionParams, extract_targets
-from tasks.image_files import read_image
+from tasks.sources.image_files import read_image
 
 if TYPE_CHECKING:
     from ivmp_core.simulation.calibration_views import CalibrationView

@@ -1,6 +1,6 @@
 """The flatness stage's Monte Carlo uncertainty: choosing its source, its table and JSON keys.
 
-Prefect-free (unlike `tasks.flatness`) so that `ivmp flatness POINTS` reports the uncertainty of
+Prefect-free (unlike `tasks.stages.flatness`) so that `ivmp flatness POINTS` reports the uncertainty of
 a point file with sx_mm, sy_mm, sz_mm columns without importing the orchestration.
 Source, in order: the adjust stage's covariance (factored, or the dense table of older runs:
 `covariance_table.read_points_covariance`), else the sigma
@@ -25,9 +25,9 @@ from ivmp_core.flatness.conformance import (
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult
 from ivmp_core.flatness.uncertainty import FlatnessUncertainty, flatness_uncertainty
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
-from tasks import compute_pool
-from tasks.covariance_table import covariance_from_table
-from tasks.schemas import FLATNESS_UNCERTAINTY
+from tasks.parallel import compute_pool
+from tasks.storage.covariance_table import covariance_from_table
+from tasks.storage.schemas import FLATNESS_UNCERTAINTY
 
 _SIGMAS = ["sx_mm", "sy_mm", "sz_mm"]
 

@@ -16,15 +16,15 @@ import numpy as np
 from ivmp_core.errors import InputError
 from ivmp_core.photogrammetry.aicon_format import ImagePoints, format_eor, format_obc, format_phc
 from ivmp_core.photogrammetry.photogrammetric_camera import format_ior
-from tasks.schemas import (
+from tasks.storage.network_tables import camera_from_table
+from tasks.storage.schemas import (
     NETWORK_IMAGE_POINTS,
     NETWORK_INTERIOR,
     NETWORK_POSES,
     NETWORK_RESIDUALS,
     POINTS3D,
 )
-from tasks.storage.network_tables import camera_from_table
-from tasks.store import Store
+from tasks.storage.store import Store
 
 
 def export_aicon(store: Store, record: dict[str, Any], out: Path) -> list[Path]:

@@ -140,6 +140,6 @@ def read_initial_rig(reconstruct_dir: str | Path) -> Rig | None:
     path = Path(reconstruct_dir) / INITIAL_RIG_FILE
     if not path.is_file():
         return None
-    from tasks.rig_file import rig_from_calibration
+    from tasks.sources.rig_file import rig_from_calibration
 
     return rig_from_calibration(json.loads(path.read_text()), str(path))

@@ -37,7 +37,7 @@ from prefect.context import TaskRunContext
 
 from ivmp_core.errors import InputError
 from ivmp_core.params import Params
-from tasks.store import (
+from tasks.storage.store import (
     OutsideInput,
     StageRef,
     StageWriter,
@@ -59,7 +59,7 @@ class StageSpec:
     version: int
     outside: OutsideDeclaration | None = None
     # Files that record how the work went (a device log), not what it produced: a recomputation
-    # under the same key may differ in them (see tasks.store on recomputation).
+    # under the same key may differ in them (see tasks.storage.store on recomputation).
     volatile_files: tuple[str, ...] = ()
 
     def outside_inputs(self, params: Params, runtime: Mapping[str, Any]) -> list[OutsideInput]:

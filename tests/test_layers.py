@@ -56,15 +56,12 @@ def test_the_checker_sees_a_violation(tmp_path: Path) -> None:
 
 
 def stage_modules() -> set[str]:
-    """The stage modules: those of `tasks` that declare a `StageSpec` at module level."""
-    found = set()
-    for path in sorted((ROOT / "tasks").rglob("*.py")):
-        tree = ast.parse(path.read_text(), filename=str(path))
-        for node in tree.body:
-            value = getattr(node, "value", None)
-            if isinstance(value, ast.Call) and getattr(value.func, "id", None) == "StageSpec":
-                found.add(".".join(path.relative_to(ROOT).with_suffix("").parts))
-    return found
+    """The stage modules: every module of the `tasks.stages` package (one per pipeline stage)."""
+    return {
+        f"tasks.stages.{path.stem}"
+        for path in (ROOT / "tasks" / "stages").glob("*.py")
+        if path.stem != "__init__"
+    }
 
 
 def imported_modules(path: Path) -> set[tuple[str, int]]:
@@ -94,11 +91,23 @@ def test_a_stage_module_imports_no_other_stage_module() -> None:
     """A stage depends on shared infrastructure only (what it reads of another stage's output
     comes from `tasks.storage.stage_outputs`)."""
     stages = stage_modules()
-    assert {"tasks.adjust", "tasks.calibrate", "tasks.flatness"} <= stages
+    assert {"tasks.stages.adjust", "tasks.stages.calibrate", "tasks.stages.flatness"} <= stages
     assert stage_borrowings(stages) == []
 
 
 def test_the_stage_checker_sees_a_borrowing(tmp_path: Path) -> None:
-    module = tmp_path / "stage.py"
-    module.write_text("def f():\n    from tasks import calibrate\n    import tasks.flatness\n")
-    assert {("tasks.calibrate", 2), ("tasks.flatness", 3)} <= imported_modules(module)
+    """The rule can fail: a stage module that borrows from another (lazily too) is caught."""
+    stages = tmp_path / "tasks" / "stages"
+    stages.mkdir(parents=True)
+    (stages / "one.py").write_text("def f():\n    from tasks.stages import two\n")
+    (stages / "two.py").write_text("import tasks.stages.one\n")
+    global ROOT
+    real, ROOT = ROOT, tmp_path
+    try:
+        found = stage_borrowings(stage_modules())
+    finally:
+        ROOT = real
+    assert found == [
+        "tasks/stages/one.py:2 imports stage module tasks.stages.two",
+        "tasks/stages/two.py:1 imports stage module tasks.stages.one",
+    ]

@@ -8,7 +8,7 @@ used. Exposure settings scale the light (exposure time relative to 10 ms) and th
 shrinks the full well in electrons. Each frame's noise is seeded by ``(seed, camera,
 frame_id)``, so a rerun yields the same images.
 
-With an ``executor`` (a process pool: `tasks.compute_pool`), the render starts at the trigger
+With an ``executor`` (a process pool: `tasks.parallel.compute_pool`), the render starts at the trigger
 and `grab` waits for it, so both cameras of a station, triggered together as the rig's trigger
 line does, render at once on two cores. The image is the same with or without one.
 """

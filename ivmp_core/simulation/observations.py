@@ -54,7 +54,7 @@ class SimulatedObservations:
 
 
 def image_id_for(station_id: int, camera: str) -> str:
-    """The acquisition's image naming (`tasks/acquire.py`): ``s012_main``."""
+    """The acquisition's image naming (`tasks/stages/acquire.py`): ``s012_main``."""
     return f"s{station_id:03d}_{camera}"
 
 

@@ -1,7 +1,7 @@
 """The grey image target extraction works on: colour conversion and validation.
 
 Reading files is the caller's job (the extract task and CLI decode PNG/TIFF/JPEG); this module
-converts a colour array (channel order RGB(A), as `tasks.image_files.read_image` returns it) to
+converts a colour array (channel order RGB(A), as `tasks.sources.image_files.read_image` returns it) to
 grey, checks the array it is given and says in one line what is wrong with it.
 """
 

@@ -12,7 +12,7 @@ import pandas as pd
 
 from ivmp_core.photogrammetry.aicon_format import Distance, ImagePoints
 from ivmp_core.photogrammetry.photogrammetric_camera import INTERIOR_NAMES, PhotogrammetricCamera
-from tasks.schemas import NETWORK_INTERIOR
+from tasks.storage.schemas import NETWORK_INTERIOR
 
 _SENSOR = ("r0", "sensor_width", "sensor_height", "width_px", "height_px")
 

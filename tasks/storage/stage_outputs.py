@@ -23,8 +23,9 @@ from ivmp_core.calibration.rig_quality import COVARIANCE_PARAMETERS
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, Rig
 from ivmp_core.simulation.calibration_views import CalibrationView
-from tasks.rig_file import rig_from_calibration
-from tasks.schemas import (
+from tasks.self_calibration import read_initial_rig
+from tasks.sources.rig_file import rig_from_calibration
+from tasks.storage.schemas import (
     CALIBRATION_VIEWS,
     IMAGES,
     OBSERVATIONS,
@@ -32,8 +33,7 @@ from tasks.schemas import (
     RECON_POSES,
     TRACKS,
 )
-from tasks.self_calibration import read_initial_rig
-from tasks.store import StageRef, Store
+from tasks.storage.store import StageRef, Store
 
 RIG_FILE = "rig.json"  # in the calibrate stage: the processing rig (`ivmp calibrate --json` form)
 SURFACE_SUMMARY = "surface_selection.json"  # written by the adjust stage beside points3d
@@ -152,7 +152,7 @@ def calibration_view_rows(
 # -- the run's observations and the points ---------------------------------------------------
 def stage_inputs(store: Store, inputs: dict[str, StageRef]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(observations, images) of the run: the extract table as stored (an observation-level
-    acquisition writes it itself, `tasks.observe`), the image index."""
+    acquisition writes it itself, `tasks.stages.observe`), the image index."""
     observations = store.read_table(inputs.get("extract", inputs["acquire"]), OBSERVATIONS)
     images = store.read_table(inputs["acquire"], IMAGES)[IMAGE_COLUMNS]
     return observations, images

@@ -366,7 +366,7 @@ def _write(path: Path, text: str) -> Path:
 )
 def test_point_file_messages_name_the_problem(tmp_path: Path, make, words: str) -> None:
     from ivmp_core.errors import InputError
-    from tasks.point_files import read_points_file
+    from tasks.sources.point_files import read_points_file
 
     with pytest.raises(InputError) as exc:
         read_points_file(make(tmp_path))

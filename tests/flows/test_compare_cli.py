@@ -24,12 +24,12 @@ from flows.nightly_config import NightlyConfig, NightlyTolerances
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from ivmp_core.flatness.uncertainty import UncertaintyParams
-from tasks import flatness as flatness_stage
-from tasks import points as points_stage
-from tasks.point_files import source_params
-from tasks.schemas import POINTS3D
+from tasks.sources.point_files import source_params
 from tasks.stage import run_stage
-from tasks.store import Store, sha256_file
+from tasks.stages import flatness as flatness_stage
+from tasks.stages import points as points_stage
+from tasks.storage.schemas import POINTS3D
+from tasks.storage.store import Store, sha256_file
 from tests.flows.test_cli import ivmp
 from tests.ivmp_core.flatness.flatness_cases import deformed_panel
 

@@ -10,7 +10,7 @@ import time
 from flows.pipeline import new_run_record, pipeline_steps, record_server_lost
 from flows.run_config import config_model
 from flows.server_watch import EXIT_SERVER_LOST, ServerWatch, refused
-from tasks.store import Store
+from tasks.storage.store import Store
 
 
 def _free_port() -> int:

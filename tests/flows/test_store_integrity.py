@@ -22,7 +22,7 @@ import pytest
 from ivmp_core.errors import InputError
 from ivmp_core.params import Params
 from tasks.stage import StageSpec, check_outside_inputs, run_stage
-from tasks.store import OutsideInput, Store, StoreError
+from tasks.storage.store import OutsideInput, Store, StoreError
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -164,9 +164,9 @@ def _images(folder: Path, n: int = 2) -> Path:
 def test_replay_of_a_changed_image_is_refused_and_a_new_replay_is_a_new_key(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from tasks import acquire, extract
-    from tasks.image_files import replay_source
+    from tasks.sources.image_files import replay_source
     from tasks.stage_params import AcquireParams
+    from tasks.stages import acquire, extract
 
     folder = _images(tmp_path / "imgs")
     store = Store(tmp_path / "store")
@@ -331,7 +331,7 @@ def test_changed_point_file_cannot_poison_the_cache(
 
 def _flatness(path: Path) -> float:
     from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
-    from tasks.point_files import read_points_file
+    from tasks.sources.point_files import read_points_file
 
     xyz = read_points_file(path)[["x_mm", "y_mm", "z_mm"]].to_numpy()
     return evaluate_flatness(xyz, FlatnessParams(method="exact")).flatness_mm
@@ -369,7 +369,7 @@ def test_damaged_reused_stage_met_by_rerun_is_one_line_and_records_nothing(
 
 def test_audit_of_a_killed_run_says_interrupted_and_counts_its_leftovers(tmp_path: Path) -> None:
     from flows.audit import audit_run
-    from tasks.store import Store
+    from tasks.storage.store import Store
 
     store = tmp_path / "store"
     dead = subprocess.Popen([sys.executable, "-c", "pass"])

@@ -24,7 +24,7 @@ from ivmp_core.targets.detection import (
     extract_targets,
 )
 from ivmp_core.targets.grey_image import grey_for_extraction, validate_grey_image
-from tasks.image_files import read_image
+from tasks.sources.image_files import read_image
 
 DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"real data not found at {DATA}")
