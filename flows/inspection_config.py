@@ -16,8 +16,9 @@ from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from ivmp_core.planning.path_plan import PlanParams
 from ivmp_core.simulation.scene import SceneParams, build_scene
 from ivmp_core.targets.detection import ExtractionParams
-from tasks.calibrate_params import CalibrateParams
-from tasks.stage_params import AcquireParams, ReportParams
+from tasks.stages.acquire import AcquireParams
+from tasks.stages.calibrate import CalibrateParams
+from tasks.stages.report import ReportParams
 
 
 class AdjustConfig(AdjustParams):

@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 from flows.step import Step
+from tasks import prefect_tasks
 from tasks.stages import acquire, adjust, calibrate, extract, plan, reconstruct
 from tasks.stages import flatness as flatness_stage
 from tasks.stages import report as report_stage
@@ -45,7 +46,7 @@ PHOTOGRAMMETRY = ("acquire", "calibrate", "extract")
 
 _PLAN = Step(
     plan.SPEC,
-    plan.plan_task,
+    prefect_tasks.plan_task,
     lambda cfg, src: plan.PlanStageParams(
         scene=cfg.scene,
         rig=cfg.rig,
@@ -57,24 +58,31 @@ _PLAN = Step(
 )
 _ACQUIRE = Step(
     acquire.SPEC,
-    acquire.acquire_task,
+    prefect_tasks.acquire_task,
     lambda cfg, src: cfg.acquire,
     inputs=("plan",),
     runtime=lambda src: {"quiet": bool(src.get("quiet", False))},
 )
 _DOWNSTREAM: tuple[Step, ...] = (
-    Step(calibrate.SPEC, calibrate.calibrate_task, _calibrate_params),
-    Step(extract.SPEC, extract.extract_task, lambda cfg, src: cfg.extract, inputs=("acquire",)),
+    Step(calibrate.SPEC, prefect_tasks.calibrate_task, _calibrate_params),
+    Step(
+        extract.SPEC, prefect_tasks.extract_task, lambda cfg, src: cfg.extract, inputs=("acquire",)
+    ),
     Step(
         reconstruct.SPEC,
-        reconstruct.reconstruct_task,
+        prefect_tasks.reconstruct_task,
         lambda cfg, src: cfg.reconstruct,
         inputs=PHOTOGRAMMETRY,
     ),
-    Step(adjust.SPEC, adjust.adjust_task, _adjust_params, inputs=(*PHOTOGRAMMETRY, "reconstruct")),
+    Step(
+        adjust.SPEC,
+        prefect_tasks.adjust_task,
+        _adjust_params,
+        inputs=(*PHOTOGRAMMETRY, "reconstruct"),
+    ),
     Step(
         flatness_stage.SPEC,
-        flatness_stage.flatness_task,
+        prefect_tasks.flatness_task,
         lambda cfg, src: cfg.flatness.params(),
         inputs=("adjust",),
     ),
@@ -84,7 +92,7 @@ _DOWNSTREAM: tuple[Step, ...] = (
 def _report(inputs: tuple[str, ...]) -> Step:
     return Step(
         report_stage.SPEC,
-        report_stage.report_task,
+        prefect_tasks.report_task,
         lambda cfg, src: report_stage.stage_params(cfg, dict(src)),
         inputs=inputs,
     )
@@ -103,7 +111,7 @@ INSPECTION_PIPELINE: tuple[Step, ...] = (
 # Reprocessing stored images: the acquisition replays them (no plan, no devices); the rig comes
 # from `calibrate.rig_file`.
 REPLAY_PIPELINE: tuple[Step, ...] = (
-    Step(acquire.SPEC, acquire.acquire_task, lambda cfg, src: cfg.acquire),
+    Step(acquire.SPEC, prefect_tasks.acquire_task, lambda cfg, src: cfg.acquire),
     *_DOWNSTREAM,
     _report(_REPORT_INPUTS),
 )

@@ -20,7 +20,7 @@ from flows.config import load_model
 from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.aicon_network import NetworkParams
-from tasks.report_params import ReportParams
+from tasks.stages.report import ReportParams
 
 
 class NetworkConfig(Params):
@@ -34,6 +34,7 @@ class NetworkConfig(Params):
 def network_pipeline() -> tuple[Any, ...]:
     # imported here: Prefect must not load before `use_server` has set its API URL
     from flows.step import Step
+    from tasks import prefect_tasks
     from tasks.stages import flatness as flatness_stage
     from tasks.stages import network_adjust, network_import
     from tasks.stages import report as report_stage
@@ -41,13 +42,13 @@ def network_pipeline() -> tuple[Any, ...]:
     return (
         Step(
             network_import.SPEC,
-            network_import.network_import_task,
+            prefect_tasks.network_import_task,
             lambda cfg, src: network_import.NetworkSource(**src["network"]),
             runtime=lambda src: {"paths": src["network_paths"]},
         ),
         Step(
             network_adjust.ORIENT_SPEC,
-            network_adjust.network_orient_task,
+            prefect_tasks.network_orient_task,
             lambda cfg, src: network_adjust.NetworkOrientParams(
                 exclude_points=cfg.network.exclude_points, start=cfg.network.start
             ),
@@ -55,19 +56,19 @@ def network_pipeline() -> tuple[Any, ...]:
         ),
         Step(
             network_adjust.ADJUST_SPEC,
-            network_adjust.network_adjust_task,
+            prefect_tasks.network_adjust_task,
             lambda cfg, src: cfg.network,
             inputs=("network_import", "network_orient"),
         ),
         Step(
             flatness_stage.SPEC,
-            flatness_stage.flatness_task,
+            prefect_tasks.flatness_task,
             lambda cfg, src: cfg.flatness,
             inputs=("network_adjust",),
         ),
         Step(
             report_stage.SPEC,
-            report_stage.report_task,
+            prefect_tasks.report_task,
             report_stage.stage_params,
             inputs=("network_adjust", "flatness"),
         ),

@@ -10,6 +10,7 @@ from typing import Any
 
 from flows.inspection_pipeline import _PLAN, _adjust_params
 from flows.step import Step
+from tasks import prefect_tasks
 from tasks.stages import adjust, observe, reconstruct
 from tasks.stages import flatness as flatness_stage
 from tasks.stages import report as report_stage
@@ -40,24 +41,26 @@ _OBSERVED = ("acquire", "calibrate")
 
 OBSERVATION_PIPELINE: tuple[Step, ...] = (
     _PLAN,
-    Step(observe.ACQUIRE_SPEC, observe.observe_task, _acquire_params, inputs=("plan",)),
-    Step(observe.CALIBRATE_SPEC, observe.observe_calibrate_task, _calibrate_params),
+    Step(observe.ACQUIRE_SPEC, prefect_tasks.observe_task, _acquire_params, inputs=("plan",)),
+    Step(observe.CALIBRATE_SPEC, prefect_tasks.observe_calibrate_task, _calibrate_params),
     Step(
         reconstruct.SPEC,
-        reconstruct.reconstruct_task,
+        prefect_tasks.reconstruct_task,
         lambda cfg, src: cfg.reconstruct,
         inputs=_OBSERVED,
     ),
-    Step(adjust.SPEC, adjust.adjust_task, _adjust_params, inputs=(*_OBSERVED, "reconstruct")),
+    Step(
+        adjust.SPEC, prefect_tasks.adjust_task, _adjust_params, inputs=(*_OBSERVED, "reconstruct")
+    ),
     Step(
         flatness_stage.SPEC,
-        flatness_stage.flatness_task,
+        prefect_tasks.flatness_task,
         lambda cfg, src: cfg.flatness.params(),
         inputs=("adjust",),
     ),
     Step(
         report_stage.SPEC,
-        report_stage.report_task,
+        prefect_tasks.report_task,
         lambda cfg, src: report_stage.stage_params(cfg, dict(src)),
         inputs=("acquire", "calibrate", "reconstruct", "adjust", "flatness"),
     ),

@@ -28,6 +28,7 @@ from flows.server import flow_run_link
 from flows.server_watch import ServerWatch
 from flows.step import Step
 from ivmp_core.params import Params
+from tasks import prefect_tasks
 from tasks.stage import StageResult, check_outside_inputs
 from tasks.stages import flatness as flatness_stage
 from tasks.stages import points as points_stage
@@ -38,19 +39,19 @@ from tasks.storage.store import StageRef, Store, StoreError, code_version
 POINTS_PIPELINE: tuple[Step, ...] = (
     Step(
         points_stage.SPEC,
-        points_stage.points_task,
+        prefect_tasks.points_task,
         lambda cfg, src: points_stage.PointsSource(**src["points"]),
         runtime=lambda src: {"path": src["points_path"]},
     ),
     Step(
         flatness_stage.SPEC,
-        flatness_stage.flatness_task,
+        prefect_tasks.flatness_task,
         lambda cfg, src: cfg.flatness,
         inputs=("points",),
     ),
     Step(
         report_stage.SPEC,
-        report_stage.report_task,
+        prefect_tasks.report_task,
         report_stage.stage_params,
         inputs=("points", "flatness"),
     ),
@@ -83,7 +84,7 @@ def pipeline_steps(pipeline: str) -> tuple[Step, ...]:
     flat = steps[names.index("flatness")]
     sweep = Step(
         sweep_stage.SPEC,
-        sweep_stage.sweep_task,
+        prefect_tasks.sweep_task,
         lambda cfg, src: sweep_stage.SweepParams(settings=tuple(src["sweep_settings"])),
         inputs=flat.inputs,
     )

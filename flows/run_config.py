@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.params import Params
-from tasks.report_params import ReportParams
+from tasks.stages.report import ReportParams
 
 
 class PointsConfig(Params):

@@ -12,6 +12,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from flows.pipeline import new_run_record, pipeline_steps
 from flows.run_config import config_model
 from flows.server import flow_run_link
+from tasks import prefect_tasks
 from tasks.progress import Progress
 from tasks.stage import StageResult, key_for
 from tasks.stages import sweep as sweep_stage
@@ -52,7 +53,7 @@ def _sweep_flow(
         result = StageResult(stored, cached=True, seconds=0.0)
     else:
         points = stage_outputs.points_input(inputs)
-        futures = sweep_stage.setting_task.map(
+        futures = prefect_tasks.setting_task.map(
             store_root, points, list(range(len(params.settings))), list(params.settings)
         )
         rows = []
@@ -62,7 +63,7 @@ def _sweep_flow(
             if not quiet:
                 progress.update(i)
         progress.close()
-        result = sweep_stage.sweep_task(store_root, params, inputs, rows=rows)
+        result = prefect_tasks.sweep_task(store_root, params, inputs, rows=rows)
     record["stages"]["sweep"] = {
         "key": result.ref.key,
         "dir": result.ref.dir,

@@ -1,9 +1,10 @@
-"""How a pipeline stage runs: explicit key, store lookup, lock, atomic write, Prefect cache policy.
+"""How a pipeline stage runs: explicit key, store lookup, lock, atomic write (no Prefect here).
 
-Every stage module in `tasks/` declares a `StageSpec` and a compute function
+Every stage module in `tasks/stages/` declares a `StageSpec` and a compute function
 `compute(writer, params, inputs, store, **runtime)`; `run_stage` does the rest. The Prefect cache
-policy returns the same stage key, but only while the stage directory is intact: a missing or
-damaged directory yields no key, so Prefect runs the task and the task recomputes the stage.
+policy (`tasks.prefect_tasks.StageCachePolicy`) returns the same stage key, but only while the
+stage directory is intact: a missing or damaged directory yields no key, so Prefect runs the task
+and the task recomputes the stage.
 
 Outside inputs. A stage that reads a file from outside the store (a point file, a replayed image,
 a user's calibration JSON) must let its key cover that file's content. It declares them:
@@ -25,15 +26,11 @@ refuses before anything is recorded).
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-from prefect.cache_policies import CachePolicy
-from prefect.context import TaskRunContext
 
 from ivmp_core.errors import InputError
 from ivmp_core.params import Params
@@ -173,38 +170,6 @@ def run_stage_naming_errors(
         raise InputError(f"stage {spec.name}: {exc}") from None
 
 
-@dataclass
-class StageCachePolicy(CachePolicy):
-    """Prefect cache policy keyed by the stage key (plus the store root), valid only while intact."""
-
-    spec: StageSpec | None = None
-
-    def compute_key(
-        self,
-        task_ctx: TaskRunContext,
-        inputs: dict[str, Any],
-        flow_parameters: dict[str, Any],
-        **kwargs: Any,
-    ) -> str | None:
-        assert self.spec is not None
-        store = Store(inputs["store_root"])
-        key = key_for(self.spec, inputs["params"], inputs.get("inputs") or {})
-        if inputs.get("refresh") or store.lookup(self.spec.name, key) is None:
-            return None
-        root_tag = hashlib.sha256(str(store.root.resolve()).encode()).hexdigest()[:8]
-        return f"ivmp-{root_tag}-{self.spec.name}-{key}"
-
-
-def stage_task_options(spec: StageSpec) -> dict[str, Any]:
-    """Keyword arguments for `@task` shared by every stage task."""
-    return {
-        "name": spec.name,
-        "cache_policy": StageCachePolicy(spec=spec),
-        "persist_result": True,
-        "task_run_name": f"{spec.name}",
-    }
-
-
 __all__ = [
     "OutsideInput",
     "StageResult",
@@ -213,5 +178,4 @@ __all__ = [
     "check_outside_inputs",
     "key_for",
     "run_stage",
-    "stage_task_options",
 ]

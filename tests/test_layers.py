@@ -111,3 +111,35 @@ def test_the_stage_checker_sees_a_borrowing(tmp_path: Path) -> None:
         "tasks/stages/one.py:2 imports stage module tasks.stages.two",
         "tasks/stages/two.py:1 imports stage module tasks.stages.one",
     ]
+
+
+# The tasks/ modules that may import Prefect: the one module that wraps the stages as Prefect
+# tasks, and the fan-out of per-item work onto the flow's task runner (lazily, in a flow only).
+PREFECT_IN_TASKS = {"tasks.prefect_tasks", "tasks.parallel.fan_out"}
+
+
+def test_only_the_wrapper_imports_prefect_in_tasks() -> None:
+    importing = {
+        ".".join(path.relative_to(ROOT).with_suffix("").parts)
+        for path in (ROOT / "tasks").rglob("*.py")
+        if any(name in ("prefect", "prefect_dask") for name, _ in imported_roots(path))
+    }
+    assert importing <= PREFECT_IN_TASKS
+    assert not importing & stage_modules()
+
+
+def test_importing_every_stage_module_does_not_load_prefect() -> None:
+    """Stage modules are Prefect-free all the way down (a config, a compute-pool worker or a test
+    importing them never starts Prefect)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import importlib, sys\n"
+        f"for m in {sorted(stage_modules())!r}: importlib.import_module(m)\n"
+        "print('prefect' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "False"

@@ -11,9 +11,9 @@ are bit-identical with and without the pool.
 
 The workers are spawned on first use (never at import or for a flow without per-item work),
 one per core, and kept for the life of the process: a CLI command pays their start (~1 s of
-imports each) once. They ignore Ctrl-C (the parent stops them), exit within a second when the parent dies (even by
-SIGKILL) and import only what the work
-needs (`tasks.cpu_work`: no Prefect).
+imports each) once. They ignore Ctrl-C (the parent stops them), exit within a second when the
+parent dies (even by SIGKILL) and import only what the work needs (the stage modules that hold
+it, `tasks.stages.extract` and `tasks.stages.calibrate`: no Prefect).
 """
 
 from __future__ import annotations
@@ -126,7 +126,8 @@ def run(fn: Callable[..., T], *args: Any) -> T:
 
 # What the per-item work imports, loaded by `warm_up` (a worker's first job would otherwise pay it).
 WORK_MODULES = (
-    "tasks.cpu_work",
+    "tasks.stages.extract",
+    "tasks.stages.calibrate",
     "ivmp_core.simulation.render",
     "ivmp_core.calibration.binocular",
     "ivmp_core.flatness.uncertainty",

@@ -8,13 +8,18 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from devices.image_bytes import decode_image, truncated_png
 from ivmp_core.errors import InputError
-from tasks.stage_params import ReplaySource
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from tasks.sources.replay import ReplaySource
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm")
 
@@ -80,3 +85,15 @@ def refuse_duplicate_images(images: Iterable[tuple[str, str]]) -> None:
                 "image would count as an independent view; replace or remove one"
             )
         seen[sha] = what
+
+
+def refuse_duplicate_rows(images: pd.DataFrame, column: str) -> None:
+    """`refuse_duplicate_images` over the rows of an images table, by its content-hash `column`
+    (``sha256`` or ``source_sha256``), each described by station, camera and source path."""
+    where = images.get("source_path", images["path"])
+    refuse_duplicate_images(
+        (str(sha), f"station {st} {cam} ({p})")
+        for sha, st, cam, p in zip(
+            images[column], images["station_id"], images["camera"], where, strict=True
+        )
+    )

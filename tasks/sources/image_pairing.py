@@ -28,7 +28,7 @@ from PIL import Image
 
 from ivmp_core.errors import InputError
 from tasks.sources.image_files import IMAGE_SUFFIXES
-from tasks.stage_params import ExcludedFile, ReplayFile, ReplaySource
+from tasks.sources.replay import ExcludedFile, ReplayFile, ReplaySource
 from tasks.storage.store import sha256_file
 
 EXIF_DATETIME = 306  # TIFF/EXIF tag DateTime

@@ -31,27 +31,28 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
-from prefect import task
 
-from devices.camera import Camera
+from devices.camera import Camera, CameraConfig, CameraSettings
 from devices.camera_backends import make_camera
-from devices.camera_replay import ReplayCamera
+from devices.config import DevicesConfig
 from devices.modbus import DeviceLog
 from devices.platform import Platform, Station
 from devices.sim.camera import SimulatedCamera
-from devices.sim.cli import run_simulators
+from devices.sim.cli import quick_config, run_simulators
 from ivmp_core.geometry.camera_model import CAMERAS, Rig
 from ivmp_core.geometry.kinematics import PlatformMount, pose_record, world_from_rig
+from ivmp_core.params import Params
+from ivmp_core.simulation.imaging import RenderParams
 from ivmp_core.simulation.scene import SceneParams, build_scene
 from tasks.parallel import compute_pool
 from tasks.progress import Progress
-from tasks.sources.image_files import refuse_duplicate_images, write_image
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
-from tasks.stage_params import AcquireParams, ReplaySource
+from tasks.sources.image_files import refuse_duplicate_rows, write_image
+from tasks.sources.replay import ReplaySource, replay_images
+from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.scene_truth import write_scene_truth
 from tasks.storage.schemas import DEVICE_LOG, IMAGES, STATIONS, TRUTH_IMAGE_POINTS, TRUTH_POSES
 from tasks.storage.store import (
@@ -62,6 +63,28 @@ from tasks.storage.store import (
     sha256_file,
     write_json_atomic,
 )
+
+
+class AcquireParams(Params):
+    """`[acquire]`: devices (simulated on ptys, or real ports), cameras, rendering, seed."""
+
+    # True: start the device simulators and render at the achieved pose (with truth). False: the
+    # ports of `devices` and the camera backends of `cameras` (a "sim" backend then renders at
+    # the pose the devices read back).
+    simulate: bool = True
+    devices: DevicesConfig = DevicesConfig()
+    time_scale: float = 50.0  # simulated seconds per wall second (simulation only)
+    camera: CameraSettings = CameraSettings()
+    cameras: CameraConfig = CameraConfig()
+    render: RenderParams = RenderParams()
+    image_format: Literal["png", "tiff"] = "png"
+    seed: int = 0
+    replay: ReplaySource | None = None  # set: replay stored images, no devices, no plan
+
+    def fast_simulation(self) -> AcquireParams:
+        """Simulated physics `time_scale` x faster, driver timeouts and polling tightened to match
+        (ptys answer in milliseconds): for demos and tests with simulated devices."""
+        return self.model_copy(update={"devices": quick_config(self.devices, self.time_scale)})
 
 
 def _outside(params: AcquireParams, runtime: Any) -> list[OutsideInput]:
@@ -215,40 +238,6 @@ def _read_station(exposure: _Exposure, params: AcquireParams, out: Path) -> dict
     return {"images": images, "truth_points": truth_points, "poses": poses}
 
 
-def _replay(writer: StageWriter, replay: ReplaySource, params: AcquireParams) -> None:
-    """Copy stored images into the stage; each file is read once, hashed as read and checked
-    against the key (the replay camera serves the very bytes that were hashed)."""
-    rows = []
-    for cam_name in CAMERAS:
-        files = [f for f in replay.files if f.camera == cam_name]
-        data = [writer.read_outside(f"{cam_name}/{f.station_id}") for f in files]
-        with ReplayCamera.from_bytes(data, [f.path for f in files], cam_name) as cam:
-            for f in files:
-                cam.trigger()
-                frame = cam.grab()
-                image_id = f"s{f.station_id:03d}_{cam_name}"
-                rel = f"images/{image_id}.{params.image_format}"
-                write_image(writer.file(rel), frame.image)
-                rows.append(
-                    {
-                        "image_id": image_id,
-                        "station_id": f.station_id,
-                        "camera": cam_name,
-                        "path": rel,
-                        "sha256": sha256_file(writer.path / rel),
-                        "width_px": int(frame.image.shape[1]),
-                        "height_px": int(frame.image.shape[0]),
-                        "bit_depth": int(frame.image.dtype.itemsize * 8),
-                        "source_path": f.path,
-                        "source_sha256": f.sha256,
-                        "grey_conversion": str(frame.meta.get("grey_conversion", "none")),
-                    }
-                )
-    table = pd.DataFrame(rows).sort_values(["station_id", "camera"], ignore_index=True)
-    _refuse_duplicates(table, "source_sha256")
-    writer.write_table(IMAGES, table)
-
-
 def _compute(
     writer: StageWriter,
     params: AcquireParams,
@@ -258,7 +247,7 @@ def _compute(
     quiet: bool = False,
 ) -> None:
     if params.replay is not None:
-        _replay(writer, params.replay, params)
+        replay_images(writer, params.replay, params.image_format)
         return
     plan_ref = inputs["plan"]
     plan_params = store.read_manifest(plan_ref)["parameters"]
@@ -350,21 +339,11 @@ def _cut_off_attempts(marker: Path) -> int:
         return 1
 
 
-def _refuse_duplicates(images: pd.DataFrame, column: str) -> None:
-    where = images.get("source_path", images["path"])
-    refuse_duplicate_images(
-        (str(sha), f"station {st} {cam} ({p})")
-        for sha, st, cam, p in zip(
-            images[column], images["station_id"], images["camera"], where, strict=True
-        )
-    )
-
-
 def _consolidate(writer: StageWriter, done_dir: Path, scene: Any | None) -> None:
     """Turn the per-station records into the stage's tables and remove the scratch files."""
     records = [json.loads(p.read_text()) for p in sorted(done_dir.glob("*.json"))]
     images = pd.DataFrame([img for r in records for img in r["images"]])
-    _refuse_duplicates(images, "sha256")  # a camera that served a stale frame
+    refuse_duplicate_rows(images, "sha256")  # a camera that served a stale frame
     logs = [pd.read_parquet(p) for p in sorted(done_dir.glob("*_log.parquet"))]
     writer.write_table(IMAGES, images)
     writer.write_table(DEVICE_LOG, pd.concat(logs, ignore_index=True))
@@ -385,8 +364,7 @@ def _consolidate(writer: StageWriter, done_dir: Path, scene: Any | None) -> None
     done_dir.rmdir()
 
 
-@task(**stage_task_options(SPEC))
-def acquire_task(
+def run(
     store_root: str,
     params: AcquireParams,
     inputs: dict[str, StageRef],

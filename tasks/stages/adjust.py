@@ -21,13 +21,12 @@ import sys
 from typing import Any
 
 import numpy as np
-from prefect import task
 
 from ivmp_core.flatness.surface_membership import SurfaceSelectionParams, select_surface
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
-from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
 from tasks.storage.covariance_table import blocks_to_table, factored_to_table
 from tasks.storage.schemas import (
     ADJUSTED_POSES,
@@ -140,8 +139,7 @@ def _compute(
         )
 
 
-@task(**stage_task_options(SPEC))
-def adjust_task(
+def run(
     store_root: str,
     params: AdjustStageParams,
     inputs: dict[str, StageRef],

@@ -21,29 +21,32 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
-from prefect import task
 
 from ivmp_core.calibration.binocular import (
     PIXEL_CONVENTION,
+    CalibrationParams,
     calibrate_rig_from_views,
 )
-from ivmp_core.calibration.board import BoardNotFound, BoardView
+from ivmp_core.calibration.board import BoardNotFound, BoardView, detect_board
+from ivmp_core.calibration.self_calibration import SelfCalibrationParams
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, Rig
+from ivmp_core.params import Params
 from ivmp_core.simulation.calibration_views import (
     CalibrationView,
+    PlateParams,
+    ViewParams,
     campaign_exposure,
     plate_views,
+    render_plate_view,
 )
 from ivmp_core.simulation.imaging import RenderParams
-from tasks.calibrate_params import CalibrateParams, CalibrateStageParams, SimulatedCampaign
-from tasks.cpu_work import plate_view_boards
 from tasks.parallel import compute_pool
-from tasks.parallel.fan_out import map_items
+from tasks.parallel.fan_out import ItemWork, map_items
 from tasks.progress import Progress
 from tasks.sources.rig_file import (
     DISTORTION_MODEL,
@@ -51,7 +54,7 @@ from tasks.sources.rig_file import (
     covariance_status,
     rig_from_calibration,
 )
-from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
 from tasks.storage.schemas import CALIBRATION_QUALITY, CALIBRATION_VIEWS
 from tasks.storage.stage_outputs import (
     RIG_FILE,
@@ -59,6 +62,42 @@ from tasks.storage.stage_outputs import (
     calibration_view_rows,
 )
 from tasks.storage.store import OutsideInput, StageRef, StageWriter, Store, sha256_file
+
+
+class CalibrateParams(Params):
+    """`[calibrate]`: a calibration file (real runs), or the simulated plate campaign."""
+
+    rig_file: str | None = None
+    """`ivmp calibrate --json` output; required when the images are not simulated."""
+    mode: Literal["campaign", "self"] = "campaign"
+    """campaign: a calibration file or the simulated plate; self: self-calibration from the
+    inspection's own images (`tasks.self_calibration`), starting from `nominal`."""
+    nominal: SelfCalibrationParams = SelfCalibrationParams()
+    plate: PlateParams = PlateParams()
+    views: ViewParams = ViewParams()
+    calibration: CalibrationParams = CalibrationParams()
+
+
+class SimulatedCampaign(Params):
+    """What the simulated campaign depends on: the simulator's cameras, plate, poses, sensor."""
+
+    cameras: Rig  # the simulation's true cameras: they take the pictures, nothing reads them
+    plate: PlateParams
+    views: ViewParams
+    render: RenderParams
+    seed: int
+
+
+class CalibrateStageParams(Params):
+    """The stage key's parameters: exactly one of a file (path + sha256) or a campaign."""
+
+    rig_file: str | None = None
+    rig_file_sha256: str | None = None
+    campaign: SimulatedCampaign | None = None
+    calibration: CalibrationParams = CalibrationParams()
+    self_rig: Rig | None = None  # self mode: the starting rig (intrinsics from EXIF / config)
+    self_params: SelfCalibrationParams | None = None
+    self_note: str | None = None  # where the starting values came from
 
 
 def stage_params(
@@ -129,7 +168,7 @@ def _simulate(writer: StageWriter, params: CalibrateStageParams) -> None:
     )
     campaign = campaign.model_copy(update={"render": exposed})
     found = map_items(
-        _view_task,
+        PLATE_VIEW,
         list(enumerate(views)),
         campaign,
         progress=Progress("calibrate", len(views), unit="plate view"),
@@ -161,13 +200,25 @@ def _simulate(writer: StageWriter, params: CalibrateStageParams) -> None:
     writer.write_table(CALIBRATION_VIEWS, calibration_view_rows(cal, views, found))
 
 
-@task(name="calibration-view", task_run_name="calibration-view-{item[0]}")
-def _view_task(
+def plate_view_boards(
+    index: int, view: CalibrationView, campaign: SimulatedCampaign
+) -> tuple[BoardView | BoardNotFound, BoardView | BoardNotFound]:
+    """Plate presentation `index` at `view`: both cameras' images rendered, the plate found in each."""
+    seed = int(np.random.SeedSequence([campaign.seed, 7001, index]).generate_state(1)[0])
+    images = render_plate_view(campaign.cameras, campaign.plate, view, campaign.render, seed)
+    board = campaign.plate.board()
+    return detect_board(images["main"], board), detect_board(images["assistant"], board)
+
+
+def _plate_view(
     item: tuple[int, CalibrationView], campaign: SimulatedCampaign
 ) -> tuple[BoardView | BoardNotFound, BoardView | BoardNotFound]:
     """One plate presentation (index, pose): both cameras' images, the plate found in each."""
     index, view = item
     return compute_pool.run(plate_view_boards, index, view, campaign)
+
+
+PLATE_VIEW = ItemWork(_plate_view, name="calibration-view", run_name="calibration-view-{item[0]}")
 
 
 def _from_file(writer: StageWriter, params: CalibrateStageParams) -> None:
@@ -242,8 +293,7 @@ def _compute(
         raise InputError("calibrate: neither a calibration file nor a simulated campaign")
 
 
-@task(**stage_task_options(SPEC))
-def calibrate_task(
+def run(
     store_root: str,
     params: CalibrateStageParams,
     inputs: dict[str, StageRef],

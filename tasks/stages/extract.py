@@ -15,26 +15,43 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
-from prefect import task
 
 from ivmp_core.errors import InputError
 from ivmp_core.targets.code_consistency import demote_inconsistent
-from ivmp_core.targets.detection import ExtractionParams, empty_targets_table
+from ivmp_core.targets.detection import (
+    Extraction,
+    ExtractionParams,
+    empty_targets_table,
+    extract_targets,
+)
 from ivmp_core.targets.family_choice import FamilyChoice, choose_family
-from tasks.cpu_work import extract_image_file
 from tasks.parallel import compute_pool
-from tasks.parallel.fan_out import map_items
+from tasks.parallel.fan_out import ItemWork, map_items
 from tasks.progress import Progress
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.sources.image_files import read_image
+from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import EXTRACTION_STATUS, IMAGES, OBSERVATIONS
 from tasks.storage.store import StageRef, StageWriter, Store
 
 SPEC = StageSpec("extract", 2)
 SUMMARY_FILE = "extract_summary.json"
 _FAMILY_PREFIX = "_family:"
+
+
+def extract_image_file(
+    path: Path | str, params: ExtractionParams
+) -> tuple[Extraction | None, str | None, float, float]:
+    """(targets found or None, one-line error or None, wall s, CPU s) for one image file."""
+    t0, c0 = time.perf_counter(), time.thread_time()
+    try:
+        found, error = extract_targets(read_image(path), params), None
+    except InputError as exc:
+        found, error = None, str(exc)
+    return found, error, time.perf_counter() - t0, time.thread_time() - c0
 
 
 def extract_file(
@@ -45,10 +62,7 @@ def extract_file(
     return (found.targets if found else empty_targets_table()), error, seconds, cpu_seconds
 
 
-@task(name="extract-image", task_run_name="extract-{image[1]}")
-def extract_image_task(
-    image: tuple[str, str], params: ExtractionParams
-) -> tuple[pd.DataFrame, dict]:
+def extract_image(image: tuple[str, str], params: ExtractionParams) -> tuple[pd.DataFrame, dict]:
     """One image (path, image_id): its targets (with image_id; one ``_family:NAME`` column of
     code IDs per family read when ``params.code_family`` is set) and its status row."""
     path, image_id = image
@@ -73,6 +87,9 @@ def extract_image_task(
         "uncoded_reasons": json.dumps(found.uncoded or {}, sort_keys=True) if found else None,
     }
     return targets, status
+
+
+EXTRACT_IMAGE = ItemWork(extract_image, name="extract-image", run_name="extract-{image[1]}")
 
 
 def apply_family_choice(
@@ -159,7 +176,7 @@ def _compute(
     images = store.read_table(acquire, IMAGES)
     paths = [str(Path(acquire.dir) / p) for p in images["path"]]
     results = map_items(
-        extract_image_task,
+        EXTRACT_IMAGE,
         list(zip(paths, images["image_id"], strict=True)),
         params,
         progress=Progress("extract", len(paths), unit="image"),
@@ -196,8 +213,7 @@ def _compute(
     writer.write_json(SUMMARY_FILE, summary)
 
 
-@task(**stage_task_options(SPEC))
-def extract_task(
+def run(
     store_root: str, params: ExtractionParams, inputs: dict[str, StageRef], refresh: bool = False
 ) -> StageResult:
     try:

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from prefect import task
 
 from ivmp_core.flatness.evaluation import FlatnessParams, FlatnessResult, evaluate_flatness
 from tasks.flatness_uncertainty import (
@@ -27,7 +26,7 @@ from tasks.flatness_uncertainty import (
     uncertainty_table,
 )
 from tasks.progress import Progress
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.covariance_table import read_points_covariance
 from tasks.storage.schemas import (
     CONVERGENCE,
@@ -151,8 +150,7 @@ def _compute(
     writer.write_json("summary.json", summary)
 
 
-@task(**stage_task_options(SPEC))
-def flatness_task(
+def run(
     store_root: str, params: FlatnessParams, inputs: dict[str, StageRef], refresh: bool = False
 ) -> StageResult:
     return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)

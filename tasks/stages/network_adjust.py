@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from prefect import task
 from pydantic import Field
 
 from ivmp_core.params import Params
@@ -30,7 +29,7 @@ from ivmp_core.photogrammetry.aicon_network import (
 from ivmp_core.photogrammetry.free_network import FreeNetworkResult
 from ivmp_core.photogrammetry.network_start import NetworkStart, NetworkStartParams, orient_network
 from ivmp_core.photogrammetry.photogrammetric_camera import INTERIOR_NAMES
-from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
 from tasks.storage.network_tables import (
     camera_from_table,
     distances_from_table,
@@ -254,8 +253,7 @@ def _adjust(
     )
 
 
-@task(**stage_task_options(ORIENT_SPEC))
-def network_orient_task(
+def run_orient(
     store_root: str, params: NetworkOrientParams, inputs: dict[str, StageRef], refresh: bool = False
 ) -> StageResult:
     return run_stage_naming_errors(
@@ -263,8 +261,7 @@ def network_orient_task(
     )
 
 
-@task(**stage_task_options(ADJUST_SPEC))
-def network_adjust_task(
+def run_adjust(
     store_root: str, params: NetworkParams, inputs: dict[str, StageRef], refresh: bool = False
 ) -> StageResult:
     return run_stage_naming_errors(

@@ -14,14 +14,13 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from prefect import task
 
 from ivmp_core.photogrammetry.aicon_format import parse_phc, parse_scale
 from ivmp_core.photogrammetry.photogrammetric_camera import (
     parse_ior,
 )
 from tasks.sources.network_files import ROLES, NetworkSource, project_files, source_params
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.network_tables import interior_table
 from tasks.storage.schemas import NETWORK_DISTANCES, NETWORK_IMAGE_POINTS, NETWORK_INTERIOR
 from tasks.storage.store import OutsideInput, StageRef, StageWriter, Store
@@ -97,8 +96,7 @@ def _compute(
     writer.write_json("files.json", {role: names[role] for role in paths})
 
 
-@task(**stage_task_options(SPEC))
-def network_import_task(
+def run(
     store_root: str,
     params: NetworkSource,
     inputs: dict[str, StageRef],
@@ -110,4 +108,4 @@ def network_import_task(
     )
 
 
-__all__ = ["SPEC", "NetworkSource", "network_import_task", "project_files", "source_params"]
+__all__ = ["SPEC", "NetworkSource", "run", "project_files", "source_params"]

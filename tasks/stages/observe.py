@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from prefect import task
 from pydantic import Field
 
 from ivmp_core.calibration.binocular import CalibrationParams
@@ -37,7 +36,7 @@ from ivmp_core.simulation.observations import ObservationNoise, simulate_observa
 from ivmp_core.simulation.plate_observations import PLATE_NOISE_PX, calibrate_projected_plates
 from ivmp_core.simulation.scene import SceneParams, build_scene
 from tasks.progress import Progress
-from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
 from tasks.storage.scene_truth import write_scene_truth
 from tasks.storage.schemas import (
     CALIBRATION_QUALITY,
@@ -147,8 +146,7 @@ def _calibrate(
     writer.write_table(CALIBRATION_VIEWS, calibration_view_rows(cal, views, found))
 
 
-@task(**stage_task_options(ACQUIRE_SPEC))
-def observe_task(
+def run_acquire(
     store_root: str,
     params: ObservationAcquireParams,
     inputs: dict[str, StageRef],
@@ -159,8 +157,7 @@ def observe_task(
     )
 
 
-@task(**stage_task_options(CALIBRATE_SPEC))
-def observe_calibrate_task(
+def run_calibrate(
     store_root: str,
     params: ObservationCalibrateParams,
     inputs: dict[str, StageRef],

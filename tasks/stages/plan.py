@@ -16,8 +16,6 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from prefect import task
-
 from devices.config import DevicesConfig
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import Rig
@@ -28,7 +26,7 @@ from ivmp_core.planning.network_design import Prediction, PredictionParams, pred
 from ivmp_core.planning.path_plan import Plan, PlanParams
 from ivmp_core.simulation.calibration_views import PlateParams, ViewParams
 from ivmp_core.simulation.scene import SceneParams, build_scene
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import COVERAGE, PLAN_IMAGES, PREDICTED_POINTS, STATIONS
 from tasks.storage.store import StageRef, StageWriter, Store
 
@@ -162,8 +160,7 @@ def _compute(
     writer.write_json("plan.json", out)
 
 
-@task(**stage_task_options(SPEC))
-def plan_task(
+def run(
     store_root: str, params: PlanStageParams, inputs: dict[str, StageRef], refresh: bool = False
 ) -> StageResult:
     return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)

@@ -12,10 +12,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from prefect import task
-
 from tasks.sources.point_files import PointsSource, read_points_file, source_params
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import POINTS3D
 from tasks.storage.store import OutsideInput, StageRef, StageWriter, Store
 
@@ -39,8 +37,7 @@ def _compute(
     writer.write_table(POINTS3D, df)
 
 
-@task(**stage_task_options(SPEC))
-def points_task(
+def run(
     store_root: str,
     params: PointsSource,
     inputs: dict[str, StageRef],
@@ -50,4 +47,4 @@ def points_task(
     return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh, path=path)
 
 
-__all__ = ["SPEC", "PointsSource", "points_task", "source_params"]
+__all__ = ["SPEC", "PointsSource", "run", "source_params"]

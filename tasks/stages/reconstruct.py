@@ -16,8 +16,6 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from prefect import task
-
 from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
 from tasks.self_calibration import (
     INITIAL_RIG_FILE,
@@ -25,7 +23,7 @@ from tasks.self_calibration import (
     self_calibration_of,
     with_station_relative_pose,
 )
-from tasks.stage import StageResult, StageSpec, run_stage_naming_errors, stage_task_options
+from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
 from tasks.storage.schemas import MATCH_LOG, RECON_POINTS, RECON_POSES, TRACKS
 from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.storage.store import StageRef, StageWriter, Store
@@ -77,8 +75,7 @@ def _compute(
         print(f"reconstruct: station {station} not registered: {reason}", file=sys.stderr)
 
 
-@task(**stage_task_options(SPEC))
-def reconstruct_task(
+def run(
     store_root: str,
     params: ReconstructParams,
     inputs: dict[str, StageRef],

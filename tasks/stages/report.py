@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from prefect import task
+from pydantic import Field
 
-from ivmp_core.flatness.conformance import RULE_TEXT
+from ivmp_core.flatness.conformance import RULE_TEXT, DecisionRule
 from ivmp_core.params import Params
 from tasks.parallel import compute_pool
 from tasks.reporting import design as report_design
@@ -30,14 +30,27 @@ from tasks.reporting.content import NOT_VALIDATED, ReportContent, collect
 from tasks.reporting.html import render_page
 from tasks.reporting.thumbnails import thumbnails
 from tasks.reporting.verdict import headline_figure
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
-from tasks.stage_params import ReportParams
-from tasks.storage.schemas import FLATNESS_SUMMARY, IMAGES
+from tasks.stage import StageResult, StageSpec, run_stage
+from tasks.storage.schemas import IMAGES
 from tasks.storage.store import StageRef, StageWriter, Store, code_version
 
 # 3: ISO 14253-1 decision rule on the bias-corrected estimate (report.decision_rule);
 # 4: the block of targets left out of the flatness (tasks.reporting.selection).
 SPEC = StageSpec("report", 4)
+
+
+class ReportParams(Params):
+    """`[report]`: the inspection report. Without `tolerance_mm` the verdict says so (never pass)."""
+
+    title: str = Field(default="IVMP flatness inspection", min_length=1, max_length=200)
+    tolerance_mm: float | None = Field(default=None, gt=0.0, le=1000.0, allow_inf_nan=False)
+    decision_rule: DecisionRule = Field(
+        default="iso14253-1",
+        description="iso14253-1 (uncertainty against the claim) | simple-acceptance (does not"
+        " guard against a wrong PASS); see ivmp_core.flatness.conformance",
+    )
+    figure_dpi: int = Field(default=110, ge=50, le=300)
+    max_table_rows: int = Field(default=200, ge=10, le=100_000)  # long tables are cut on the page
 
 
 class ReportStageParams(Params):
@@ -150,7 +163,7 @@ def _compute(
     )
 
 
-def _markdown(report: dict[str, Any], path: Path) -> str:
+def artifact_markdown(report: dict[str, Any], path: Path) -> str:
     s, v = report["summary"], report["verdict"]
     tol = report["tolerance_mm"]
     rows = [
@@ -179,45 +192,7 @@ def _markdown(report: dict[str, Any], path: Path) -> str:
     return f"## {v['headline']}: panel flatness\n\n| | |\n|---|---|\n{table}\n"
 
 
-def publish_artifacts(store: Store, result: StageResult, flatness: StageRef) -> None:
-    """Prefect artifacts of the run: a markdown summary, the flatness table, a link to the page."""
-    import json
-
-    from prefect.artifacts import (
-        create_link_artifact,
-        create_markdown_artifact,
-        create_table_artifact,
-    )
-
-    stage_dir = Path(result.ref.dir)
-    report = json.loads((stage_dir / "report.json").read_text())
-    path = stage_dir / "report.html"
-    create_markdown_artifact(
-        key="ivmp-report", markdown=_markdown(report, path), description="IVMP inspection summary"
-    )
-    flat = store.read_table(flatness, FLATNESS_SUMMARY)
-    rows = [
-        {str(k): (None if isinstance(v, float) and v != v else v) for k, v in r.items()}
-        for r in flat[["scope", "method", "flatness_mm", "gap_to_exact_mm", "n_points"]].to_dict(
-            orient="records"
-        )
-    ]
-    create_table_artifact(
-        key="ivmp-flatness", table=rows, description="Flatness by scope and method (mm)"
-    )
-    create_link_artifact(
-        key="ivmp-report-link",
-        link=path.as_uri(),
-        link_text=f"inspection report ({report['verdict']['headline']})",
-        # The UI shows no href for a file:// link, so the path is spelled out for copying.
-        description=f"Self-contained HTML report, on the store's machine: {path}",
-    )
-
-
-@task(**stage_task_options(SPEC))
-def report_task(
+def run(
     store_root: str, params: ReportStageParams, inputs: dict[str, StageRef], refresh: bool = False
 ) -> StageResult:
-    result = run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)
-    publish_artifacts(Store(store_root), result, inputs["flatness"])
-    return result
+    return run_stage(Store(store_root), SPEC, params, inputs, _compute, refresh=refresh)

@@ -9,13 +9,13 @@ threads or a Dask cluster.
 from __future__ import annotations
 
 import pandas as pd
-from prefect import task
 
 from ivmp_core.flatness.evaluation import DePsoParams, FlatnessParams, evaluate_flatness
 from ivmp_core.params import Params
-from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
+from tasks.parallel.fan_out import ItemWork
+from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import POINTS3D, SWEEP_RESULTS
-from tasks.storage.stage_outputs import points_input, surface_points
+from tasks.storage.stage_outputs import surface_points
 from tasks.storage.store import StageRef, StageWriter, Store
 
 SPEC = StageSpec("sweep", 1)
@@ -25,8 +25,7 @@ class SweepParams(Params):
     settings: tuple[DePsoParams, ...]
 
 
-@task(name="de-pso-setting", task_run_name="de-pso-setting-{index}")
-def setting_task(
+def setting(
     store_root: str, points: StageRef, index: int, setting: DePsoParams
 ) -> dict[str, object]:
     """One grid setting: DE-PSO against the exact minimum zone on the same points."""
@@ -45,6 +44,10 @@ def setting_task(
     }
 
 
+# Mapped by the sweep flow over the settings (one task run per setting).
+SETTING = ItemWork(setting, name="de-pso-setting", run_name="de-pso-setting-{index}")
+
+
 def _compute(
     writer: StageWriter,
     params: SweepParams,
@@ -60,8 +63,7 @@ def _compute(
     writer.write_table(SWEEP_RESULTS, table[SWEEP_RESULTS.column_names])
 
 
-@task(**stage_task_options(SPEC))
-def sweep_task(
+def run(
     store_root: str,
     params: SweepParams,
     inputs: dict[str, StageRef],
@@ -73,4 +75,4 @@ def sweep_task(
     )
 
 
-__all__ = ["SPEC", "SweepParams", "points_input", "setting_task", "sweep_task"]
+__all__ = ["SETTING", "SPEC", "SweepParams", "run", "setting"]

@@ -165,8 +165,8 @@ def test_replay_of_a_changed_image_is_refused_and_a_new_replay_is_a_new_key(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from tasks.sources.image_files import replay_source
-    from tasks.stage_params import AcquireParams
     from tasks.stages import acquire, extract
+    from tasks.stages.acquire import AcquireParams
 
     folder = _images(tmp_path / "imgs")
     store = Store(tmp_path / "store")

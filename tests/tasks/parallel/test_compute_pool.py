@@ -10,8 +10,8 @@ import pytest
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
 from ivmp_core.targets.detection import ExtractionParams
-from tasks.cpu_work import extract_image_file
 from tasks.parallel import compute_pool
+from tasks.stages.extract import extract_image_file
 
 
 @pytest.fixture

@@ -10,8 +10,8 @@ import pandas as pd
 import pytest
 
 from ivmp_core.errors import InputError
+from tasks.sources.image_files import refuse_duplicate_rows as _refuse_duplicates
 from tasks.sources.image_files import replay_source
-from tasks.stages.acquire import _refuse_duplicates
 
 
 def _folder(tmp_path: Path, n: int = 3) -> Path:
@@ -50,8 +50,8 @@ def test_acquired_images_with_one_content_are_refused() -> None:
 
 def test_a_colour_replay_says_it_was_made_grey_on_acquisition(tmp_path: Path) -> None:
     from tasks.stage import run_stage
-    from tasks.stage_params import AcquireParams
     from tasks.stages import acquire, extract
+    from tasks.stages.acquire import AcquireParams
     from tasks.storage.schemas import EXTRACTION_STATUS, IMAGES
     from tasks.storage.store import Store
 

@@ -22,7 +22,7 @@ _ACQUIRE = textwrap.dedent("""
     from ivmp_core.simulation.scene import SceneParams
     from tasks.stages import acquire, plan
     from tasks.stage import run_stage
-    from tasks.stage_params import AcquireParams
+    from tasks.stages.acquire import AcquireParams
     from tasks.storage.store import Store
 
     store = Store(sys.argv[1])
@@ -157,8 +157,8 @@ def test_acquisition_on_ports_from_config(tmp_path: Path) -> None:
     from ivmp_core.planning.path_plan import PlanParams
     from ivmp_core.simulation.scene import SceneParams
     from tasks.stage import run_stage
-    from tasks.stage_params import AcquireParams
     from tasks.stages import acquire, plan
+    from tasks.stages.acquire import AcquireParams
     from tasks.storage.store import Store
 
     store = Store(tmp_path)

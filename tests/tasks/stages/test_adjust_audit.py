@@ -18,9 +18,9 @@ from test_reconstruct_stage import Upstream, run_reconstruct, simulated_upstream
 from flows.audit_recompute import recompute_problems
 from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
-from tasks.report_params import ReportParams
 from tasks.stage import run_stage
 from tasks.stages import adjust, flatness, report
+from tasks.stages.report import ReportParams
 from tasks.storage.schemas import POINTS3D_COVARIANCE, POINTS3D_COVARIANCE_FACTOR, RESIDUALS
 from tasks.storage.store import Store, sha256_file
 

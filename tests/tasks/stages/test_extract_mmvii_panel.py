@@ -19,13 +19,8 @@ import pytest
 from ivmp_core.errors import InputError
 from ivmp_core.targets.code_consistency import check_consistency
 from ivmp_core.targets.detection import ExtractionParams
-from tasks.stages.extract import (
-    SUMMARY_FILE,
-    apply_family_choice,
-    cross_check,
-    extract_image_task,
-    extract_task,
-)
+from tasks.prefect_tasks import extract_image_task, extract_task
+from tasks.stages.extract import SUMMARY_FILE, apply_family_choice, cross_check
 from tasks.storage.schemas import IMAGES, OBSERVATIONS
 from tasks.storage.store import StageRef, Store
 from tests.conftest import shared_data

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from ivmp_core.targets.detection import ExtractionParams
-from tasks.stages.extract import extract_image_task
+from tasks.prefect_tasks import extract_image_task
 from tasks.storage.schemas import EXTRACTION_STATUS
 
 DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
