@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from devices.config import DevicesConfig  # noqa: E402
 from devices.modbus import DeviceLog, RtuClient  # noqa: E402
 from devices.platform import Platform, Station  # noqa: E402
-from devices.sim.cli import quick_config, run_simulators  # noqa: E402
 from devices.sim.motion_profile import travel_time  # noqa: E402
+from devices.sim.simulator_set import quick_config, run_simulators  # noqa: E402
 
 PAPER_INSPECTION_S = 0.13 * 3600.0  # Table 5: IVMP, 50-150 feature points
 

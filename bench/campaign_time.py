@@ -18,7 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from devices.config import load_devices_config  # noqa: E402
-from devices.sim.cli import DEFAULT_CONFIG_DIR  # noqa: E402
+from devices.sim.simulator_set import DEFAULT_CONFIG_DIR  # noqa: E402
 from ivmp_core.geometry.camera_model import default_rig  # noqa: E402
 from ivmp_core.planning.campaign_time import campaign_time  # noqa: E402
 from ivmp_core.planning.path_plan import PlanParams, plan_stations  # noqa: E402

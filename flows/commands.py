@@ -353,7 +353,7 @@ def demo_config(args: argparse.Namespace) -> Any:
         # binned cameras to ~0.05 px; the full campaign has 16).
         data["calibrate"] = {"views": {"n_views": 10}}
     from devices.config import load_devices_config
-    from devices.sim.cli import DEFAULT_CONFIG_DIR
+    from devices.sim.simulator_set import DEFAULT_CONFIG_DIR
 
     if DEFAULT_CONFIG_DIR.is_dir():  # the vendor register maps and wiring of configs/devices/
         data["acquire"]["devices"] = load_devices_config(DEFAULT_CONFIG_DIR).model_dump(mode="json")

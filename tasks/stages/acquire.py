@@ -41,8 +41,8 @@ from devices.camera_backends import make_camera
 from devices.config import DevicesConfig
 from devices.modbus import DeviceLog
 from devices.platform import Platform, Station
+from devices.platform_backends import open_platform
 from devices.sim.camera import SimulatedCamera
-from devices.sim.cli import quick_config, run_simulators
 from ivmp_core.geometry.camera_model import CAMERAS, Rig
 from ivmp_core.geometry.kinematics import PlatformMount, pose_record, world_from_rig
 from ivmp_core.params import Params
@@ -84,6 +84,8 @@ class AcquireParams(Params):
     def fast_simulation(self) -> AcquireParams:
         """Simulated physics `time_scale` x faster, driver timeouts and polling tightened to match
         (ptys answer in milliseconds): for demos and tests with simulated devices."""
+        from devices.sim.simulator_set import quick_config
+
         return self.model_copy(update={"devices": quick_config(self.devices, self.time_scale)})
 
 
@@ -268,14 +270,13 @@ def _compute(
     progress = Progress("acquire", len(stations), unit="station")
     if todo:
         with contextlib.ExitStack() as stack:
-            sims, cameras = None, None
-            if params.simulate:
-                sims = stack.enter_context(run_simulators(params.devices, seed=params.seed))
-                platform = stack.enter_context(
-                    Platform(params.devices.platform, ports=sims, log=DeviceLog())
+            platform, sims = stack.enter_context(
+                open_platform(
+                    params.devices, simulate=params.simulate, seed=params.seed, log=DeviceLog()
                 )
-            else:  # the ports and camera backends named in the device config
-                platform = stack.enter_context(Platform(params.devices.platform, log=DeviceLog()))
+            )
+            cameras = None
+            if not params.simulate:  # the camera backends named in the device config
                 cameras = {}
                 for name in CAMERAS:
                     cam = make_camera(

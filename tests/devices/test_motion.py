@@ -21,8 +21,8 @@ from devices.errors import (
 from devices.modbus import DeviceLog, RtuClient
 from devices.platform import Platform
 from devices.registers import encode_value
-from devices.sim.cli import SimulatorSet, quick_config, run_simulators
 from devices.sim.motion import MotionSim
+from devices.sim.simulator_set import SimulatorSet, quick_config, run_simulators
 from ivmp_core.errors import InputError
 
 CFG = quick_config(time_scale=50.0)

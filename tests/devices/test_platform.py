@@ -18,10 +18,10 @@ from devices.errors import (
 )
 from devices.modbus import DeviceLog
 from devices.platform import STATION_FIELDS, Platform, Station
-from devices.sim.cli import SimulatorSet, quick_config, run_simulators
 from devices.sim.config import FaultRates, Obstacle
 from devices.sim.devices import TriggerSim
 from devices.sim.motion import MotionSim
+from devices.sim.simulator_set import SimulatorSet, quick_config, run_simulators
 from ivmp_core.errors import InputError
 
 CFG = quick_config(time_scale=50.0)

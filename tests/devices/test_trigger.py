@@ -9,9 +9,9 @@ import pytest
 
 from devices.errors import DeviceError, DeviceFaultError
 from devices.platform import Platform
-from devices.sim.cli import SimulatorSet, quick_config, run_simulators
 from devices.sim.devices import TriggerSim
 from devices.sim.relay import Fault
+from devices.sim.simulator_set import SimulatorSet, quick_config, run_simulators
 
 CFG = quick_config(time_scale=50.0)
 BUS = CFG.platform.buses["trigger"]

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from devices.platform import Platform, Station
-from devices.sim.cli import quick_config
+from devices.sim.simulator_set import quick_config
 
 ROOT = Path(__file__).resolve().parents[3]
 

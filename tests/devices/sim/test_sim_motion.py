@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from devices.registers import MotionMap, encode_value
-from devices.sim.cli import quick_config
 from devices.sim.config import Obstacle
 from devices.sim.motion import MotionSim
+from devices.sim.simulator_set import quick_config
 
 
 class ScriptedClock:

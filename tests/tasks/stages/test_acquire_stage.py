@@ -152,7 +152,7 @@ def test_acquired_stage_contents_and_positioning_truth(tmp_path: Path) -> None:
 def test_acquisition_on_ports_from_config(tmp_path: Path) -> None:
     """simulate=False: the drivers open the ports named in the device config (here: simulators
     started apart, as real devices would be) and the configured camera backend captures."""
-    from devices.sim.cli import run_simulators
+    from devices.sim.simulator_set import run_simulators
     from ivmp_core.geometry.camera_model import default_rig
     from ivmp_core.planning.path_plan import PlanParams
     from ivmp_core.simulation.scene import SceneParams
