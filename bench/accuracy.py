@@ -40,8 +40,10 @@ from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness  # n
 from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty  # noqa: E402
 from ivmp_core.geometry.camera_model import Rig, default_rig  # noqa: E402
 from ivmp_core.geometry.kinematics import rotation_from_rotvec  # noqa: E402
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust  # noqa: E402
-from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct  # noqa: E402
+from ivmp_core.photogrammetry.adjust_params import AdjustParams  # noqa: E402
+from ivmp_core.photogrammetry.bundle_adjustment import adjust  # noqa: E402
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams  # noqa: E402
+from ivmp_core.photogrammetry.reconstruction import reconstruct  # noqa: E402
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec  # noqa: E402
 from ivmp_core.planning.path_plan import PlanParams, plan_stations, planned_pose  # noqa: E402
 from ivmp_core.simulation.deformation import DeformationParams  # noqa: E402

@@ -132,8 +132,10 @@ class AdjustedMeasurement:
         import pandas as pd
 
         from bench.accuracy import noisy
-        from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
-        from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
+        from ivmp_core.photogrammetry.adjust_params import AdjustParams
+        from ivmp_core.photogrammetry.bundle_adjustment import adjust
+        from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
+        from ivmp_core.photogrammetry.reconstruction import reconstruct
 
         t = self.truth
         obs = noisy(t, 10_000 + rep)

@@ -36,7 +36,7 @@ from bench.accuracy import (  # noqa: E402
     simulate,
 )
 from ivmp_core.geometry.camera_model import default_rig  # noqa: E402
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams  # noqa: E402
+from ivmp_core.photogrammetry.adjust_params import AdjustParams  # noqa: E402
 from ivmp_core.planning.design_search import poses_of  # noqa: E402
 from ivmp_core.planning.network_design import PredictionParams, predict  # noqa: E402
 from ivmp_core.planning.observation_sigma import SigmaModel  # noqa: E402

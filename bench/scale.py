@@ -57,9 +57,11 @@ def one(size: int, path: str, draws: int) -> dict[str, Any]:
     from bench.accuracy import noisy, simulate
     from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
     from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
+    from ivmp_core.photogrammetry import adjust_params
     from ivmp_core.photogrammetry import bundle_adjustment as ba
     from ivmp_core.photogrammetry import covariance as dense_cov
-    from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
+    from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
+    from ivmp_core.photogrammetry.reconstruction import reconstruct
     from ivmp_core.simulation.scene import SceneParams
 
     scene = SceneParams.model_validate(tomllib.loads(SCENES[size].read_text()))
@@ -103,7 +105,7 @@ def one(size: int, path: str, draws: int) -> dict[str, Any]:
         ba.add_bar_scale_uncertainty_factored = timed(ba.add_bar_scale_uncertainty_factored)  # type: ignore[assignment]
 
     rec = step("reconstruct", reconstruct, obs, truth.images, truth.rig, ReconstructParams())
-    params = ba.AdjustParams()
+    params = adjust_params.AdjustParams()
     args = (obs, truth.images, truth.rig, rec.poses, rec.tracks, rec.points, truth.bars, params)
     r = step("adjust", ba.adjust, *args)
     seconds["adjust"] -= seconds["covariance"]

@@ -16,6 +16,10 @@ input flush: RTU carries no transaction id.)
 Worst-case time of one call, the bound the tests check:
   (retries + 1) * (2 * timeout_s + frame wire time) + timeout_s + busy_max_wait_s
   + reconnect_attempts * reconnect_delay_s.
+
+Framing, retries, back-off, reconnects and the exchange log act on one serial line's state and
+are one protocol; the module stays whole at ~400 lines (reading and writing quantities of a
+register map is `register_io`).
 """
 
 from __future__ import annotations

@@ -10,8 +10,8 @@ from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.flatness.surface_membership import SurfaceParams, SurfaceSelectionParams
 from ivmp_core.geometry.camera_model import Rig, default_rig
 from ivmp_core.params import Params
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
-from ivmp_core.photogrammetry.reconstruction import ReconstructParams
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from ivmp_core.planning.path_plan import PlanParams
 from ivmp_core.simulation.scene import SceneParams, build_scene

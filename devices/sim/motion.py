@@ -10,6 +10,9 @@ accuracy from a generator seeded by (seed, device, target) -- not by the move hi
 resumed acquisition reaches exactly the poses of an uninterrupted one. At rest the readback is
 `truth + encoder offset` (fixed per move, ~N(0, noise)); while moving it is the instantaneous
 position plus fresh noise. `true_position()` is the physical pose (no encoder offset).
+
+One controller's register map, motion profile, physics and fault injection drive one state machine
+(the simulated time advances all of them together), so they stay in one module of ~400 lines.
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ OpenCV does the numerics:
    (`ivmp_core.calibration.rig_quality`); the mono ones (from `calibrateCameraExtended`) stay in the
    report beside the mono values;
 6. circle boards: the dot centres are corrected for perspective eccentricity with the poses
-   and dot size of the solution (`ivmp_core.calibration.eccentricity`) and steps 2-5 run again,
+   and dot size of the solution (`ivmp_core.calibration.plate_eccentricity`) and steps 2-5 run again,
    twice (`CalibrationParams.eccentricity_passes`); on the simulated 28 mm plate this moved the
    baseline by ~40 ppm and the focal lengths by ~0.08 px, 14-39 of their sigmas.
 
@@ -34,6 +34,10 @@ Frames and units: `assistant_from_main` maps main-camera coordinates to assistan
 coordinates, x_a = R x_m + t, t in mm (OpenCV stereoCalibrate's R, T). Distortion in OpenCV
 order (k1, k2, p1, p2, k3). Pixel convention: the centre of the first (top-left) pixel is
 (0, 0), u to the right, v down -- OpenCV's and Bouguet's toolbox's convention.
+
+The rig calibration, its eccentricity passes and the covariance of its parameters are one
+estimation (~550 lines) whose pieces share the board views and the solver state; the plate
+eccentricity is `plate_eccentricity` and the quality figures `rig_quality`.
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ import numpy as np
 from pydantic import Field
 
 from ivmp_core.calibration.board import Board, BoardNotFound, BoardView, detect_board
-from ivmp_core.calibration.eccentricity import debias_views
+from ivmp_core.calibration.plate_eccentricity import debias_views
 from ivmp_core.calibration.rig_quality import (
     COVARIANCE_PARAMETERS,
     angle_deg,
@@ -76,7 +80,7 @@ class CalibrationParams(Params):
     """Least number of board points a view (or a pair, in common) must show."""
     eccentricity_passes: int = Field(default=2, ge=0, le=10)
     """Circle boards: correct the dot centres for perspective eccentricity and calibrate again,
-    this many times (`ivmp_core.calibration.eccentricity`); 0 = use the ellipse centres."""
+    this many times (`ivmp_core.calibration.plate_eccentricity`); 0 = use the ellipse centres."""
     max_pair_rotation_deg: float = Field(default=10.0, gt=0)
     max_pair_offset_fraction: float = Field(default=0.25, gt=0)
     """A pair's own relative pose may differ from the pairs' medoid by at most this rotation

@@ -32,6 +32,9 @@ re-solved in the frame of its own normal until the normal is stable. The vertica
 a tilted normal is the Euclidean width times sqrt(1 + slope^2), never less, and equal at zero
 slope; so in a frame whose z is the true normal the LP's optimum is the exact zone, and each
 re-solve shrinks the error to second order in the remaining tilt.
+
+The exact algorithm (hull, antipodal pairs, the certificate of optimality) is one proof-carrying
+computation of ~420 lines; its pieces are not used apart.
 """
 
 from __future__ import annotations

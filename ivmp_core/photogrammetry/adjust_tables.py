@@ -11,17 +11,15 @@ the rig is not refined).
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, Rig
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from ivmp_core.photogrammetry.network import Network, residuals_px
-
-if TYPE_CHECKING:
-    from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
 
 RESIDUAL_COLUMNS = (
     "obs_index",

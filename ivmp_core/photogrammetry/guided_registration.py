@@ -13,8 +13,6 @@ projection tolerance, with RANSAC on all those correspondences. What fails keeps
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from ivmp_core.geometry.camera_model import Rig
@@ -29,10 +27,8 @@ from ivmp_core.photogrammetry.rays import (
     triangulate,
     world_rays,
 )
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.registration import PoseSolver, Registration, triangulate_codes
-
-if TYPE_CHECKING:
-    from ivmp_core.photogrammetry.reconstruction import ReconstructParams
 
 _SPAN_MM = 50.0  # second principal extent below which coded targets count as collinear
 _VOTE_BIN_DEG = 0.5

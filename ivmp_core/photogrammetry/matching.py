@@ -23,12 +23,14 @@ Tolerances come from the data: the epipolar one from the coded pairs' epipolar d
 (this is where a calibration error shows), the projection one from the coded points'
 reprojection residuals (pose and point quality), each ``tolerance_sigma_factor`` robust sigmas,
 bounded below and above by the parameters.
+
+The four steps share one tolerance model and hand their tracks on in order; the module is read
+top to bottom and stays whole at ~410 lines (its parameters are `reconstruct_params`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -48,10 +50,8 @@ from ivmp_core.photogrammetry.rays import (
     triangulate_robust,
     world_rays,
 )
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.registration import Registration, outlier_limit_px
-
-if TYPE_CHECKING:
-    from ivmp_core.photogrammetry.reconstruction import ReconstructParams
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,6 @@ Each station that stays unregistered keeps its reason.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pycolmap
@@ -37,9 +36,7 @@ from ivmp_core.photogrammetry.rays import (
     reprojection_px,
     triangulate_robust,
 )
-
-if TYPE_CHECKING:
-    from ivmp_core.photogrammetry.reconstruction import ReconstructParams
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 
 
 @dataclass

@@ -18,6 +18,10 @@ same is done for the calibration (`calibration.rig_quality.rig_std`).
 The surface the Monte Carlo evaluates is the scene's declared antenna (design geometry and its
 declared deformation), as a user would enter the CAD shape and expected form; the prediction
 uses no measurement.
+
+The predicted network, its normal equations and the propagation to the flatness are one
+computation (~410 lines) that must stay identical in its assumptions to the adjustment it
+predicts; it is not split so that they are checked side by side.
 """
 
 from __future__ import annotations

@@ -26,6 +26,9 @@ Coverage. A target counts as seen in an image when it projects inside the image 
 ``max_range_mm``. A plan is rejected (`InputError`) unless every target is seen in at least
 ``min_images`` images from ``min_stations`` stations with a best intersection angle (largest
 angle between two of its rays) of at least ``min_angle_deg``.
+
+Stations, detection attitudes, route and coverage are the paper's one planning model (section
+3.1): each step reads the previous one's geometry, so the ~510 lines stay together.
 """
 
 from __future__ import annotations

@@ -18,6 +18,9 @@ circle's centre (perspective eccentricity, up to ~0.1 px for large oblique targe
   fit converges to);
 - ``uc_px, vc_px``: area centroid of the dot's distorted image (what an intensity-weighted
   centroid of the uniformly bright dot converges to; within ~0.004 px of ``ue`` here).
+
+One signal chain, read top to bottom (light -> optics -> sensor -> quantisation): ~410 lines
+kept together so that every noise term is seen beside the others.
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ Target IDs: a coded target's ID is its code ID (1..147 for 12 bits, 1..516 for 1
 decoded by `ivmp_core.targets.codes`); uncoded targets are numbered from
 ``targets.uncoded_id_start`` (1001). Scale-bar end targets are coded, with the IDs that follow
 the panel's coded targets.
+
+Panels, deformation, targets and scale bars build one frozen `Scene` and their layouts depend on
+each other (targets on the deformed panels, bars beside them): ~450 lines kept together.
 """
 
 from __future__ import annotations

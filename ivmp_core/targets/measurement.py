@@ -3,6 +3,9 @@
 Called by `ivmp_core.targets.detection.detect_targets` for each candidate from
 `ivmp_core.targets.candidates`; see that module's docstring for the whole pipeline.
 Pixel convention: the centre of the first pixel is (0, 0), u right, v down.
+
+The per-candidate measurement is one pipeline of small steps, applied in order (~420 lines);
+splitting it would scatter one candidate's state over modules.
 """
 
 from __future__ import annotations

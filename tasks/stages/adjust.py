@@ -24,7 +24,8 @@ import numpy as np
 
 from ivmp_core.flatness.surface_membership import SurfaceSelectionParams, select_surface
 from ivmp_core.params import Params
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
+from ivmp_core.photogrammetry.bundle_adjustment import adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
 from tasks.storage.covariance_table import blocks_to_table, factored_to_table

@@ -16,7 +16,8 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from ivmp_core.photogrammetry.reconstruction import ReconstructParams, reconstruct
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
+from ivmp_core.photogrammetry.reconstruction import reconstruct
 from tasks.self_calibration import (
     INITIAL_RIG_FILE,
     rig_json,

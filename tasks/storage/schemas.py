@@ -3,6 +3,9 @@
 Writers cast a DataFrame to its schema (missing or extra columns are an error); readers check the
 schema version and columns of what they load. Bump a table's version when its meaning changes.
 Units are in the column names (`x_mm`, `u_px`, `angle_deg`, `t_ns`).
+
+Over 400 lines by rule: every table's schema is declared once, here, and only here (the house
+rule of one schema file; `docs/tables.md` is generated from it).
 """
 
 from __future__ import annotations

@@ -26,6 +26,10 @@ A key must always name the same content:
   is moved aside as `.damaged-*`; different content is refused (`StoreError`) and the new files
   are left in `.rejected-*` for inspection - non-determinism or a changed input, never silently
   a replacement.
+
+The write protocol (per-key locks, atomic stage writes, manifests, run records, recomputation
+checks) is one set of invariants kept in one module of ~480 lines; the stage files
+(`stage_files`) and the write errors (`store_write_errors`) are already their own modules.
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ from adjust_sim import Case, errors, initial, make_case, noisy
 
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CameraIntrinsics
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, AdjustResult, adjust
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
+from ivmp_core.photogrammetry.bundle_adjustment import AdjustResult, adjust
 from ivmp_core.photogrammetry.colmap_model import pose_matrix
 
 NOISE_PX = 0.015  # extraction's full-resolution RMSE

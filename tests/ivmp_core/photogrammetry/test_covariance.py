@@ -9,7 +9,8 @@ import pytest
 from adjust_sim import Case, errors, initial, make_case, noisy
 
 from ivmp_core.geometry.kinematics import rotation_from_rotvec
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
+from ivmp_core.photogrammetry.bundle_adjustment import adjust
 from ivmp_core.photogrammetry.colmap_model import build_model, to_network
 from ivmp_core.photogrammetry.covariance import datum_basis, network_covariance
 from ivmp_core.photogrammetry.network import INTRINSIC_NAMES, Network, jacobian

@@ -10,7 +10,7 @@ from recon_sim import Sim, simulate
 from ivmp_core.geometry.camera_model import CameraIntrinsics, Rig, default_rig
 from ivmp_core.photogrammetry.matching import epipolar_tolerance_px, match_uncoded
 from ivmp_core.photogrammetry.rays import epipolar_distance_px, prepare_views
-from ivmp_core.photogrammetry.reconstruction import ReconstructParams
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.registration import register_coded
 
 RIG = default_rig("full")

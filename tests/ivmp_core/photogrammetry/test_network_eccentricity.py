@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from adjust_sim import Case, errors, initial, make_case, noisy
 
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams, adjust
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
+from ivmp_core.photogrammetry.bundle_adjustment import adjust
 from ivmp_core.photogrammetry.colmap_model import build_model, to_network
-from ivmp_core.photogrammetry.eccentricity import local_normals, network_eccentricity
+from ivmp_core.photogrammetry.network_eccentricity import local_normals, network_eccentricity
 
 
 @pytest.fixture(scope="module")

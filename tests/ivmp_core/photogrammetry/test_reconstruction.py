@@ -18,11 +18,8 @@ from recon_sim import (
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CameraIntrinsics, default_rig
 from ivmp_core.photogrammetry.colmap_rig import from_colmap_pixels
-from ivmp_core.photogrammetry.reconstruction import (
-    InitialReconstruction,
-    ReconstructParams,
-    reconstruct,
-)
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
+from ivmp_core.photogrammetry.reconstruction import InitialReconstruction, reconstruct
 
 CALIBRATED = default_rig("full")  # what the user's calibration says
 PARAMS = ReconstructParams()

@@ -11,7 +11,8 @@ from ivmp_core.geometry.kinematics import rotation_from_rotvec, transform
 from ivmp_core.photogrammetry.guided_registration import _line_pose, register_guided
 from ivmp_core.photogrammetry.matching import match_uncoded
 from ivmp_core.photogrammetry.rays import prepare_views
-from ivmp_core.photogrammetry.reconstruction import ReconstructParams, _poses_table
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
+from ivmp_core.photogrammetry.reconstruction import _poses_table
 from ivmp_core.photogrammetry.registration import register_coded
 
 RIG = default_rig("full")

@@ -17,7 +17,7 @@ from test_reconstruct_stage import Upstream, run_reconstruct, simulated_upstream
 
 from flows.audit_recompute import recompute_problems
 from ivmp_core.flatness.evaluation import FlatnessParams
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from tasks.stage import run_stage
 from tasks.stages import adjust, flatness, report
 from tasks.stages.report import ReportParams

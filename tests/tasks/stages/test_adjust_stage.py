@@ -11,7 +11,7 @@ import pytest
 from test_reconstruct_stage import Upstream, run_reconstruct, simulated_upstream
 
 from flows.inspection_config import InspectionConfig
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from tasks.stage import run_stage

@@ -17,7 +17,7 @@ import pytest
 
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import Rig, default_rig
-from ivmp_core.photogrammetry.reconstruction import ReconstructParams
+from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.planning.path_plan import PlanParams, plan_stations, planned_pose
 from ivmp_core.simulation.observations import ObservationNoise, simulate_observations
 from ivmp_core.simulation.scene import Scene, SceneParams, build_scene

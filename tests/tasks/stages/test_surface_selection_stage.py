@@ -13,7 +13,7 @@ from test_reconstruct_stage import Upstream, run_reconstruct, simulated_upstream
 from flows.inspection_config import FlatnessConfig, InspectionConfig
 from ivmp_core.flatness.evaluation import FlatnessParams
 from ivmp_core.flatness.uncertainty import UncertaintyParams
-from ivmp_core.photogrammetry.bundle_adjustment import AdjustParams
+from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from ivmp_core.simulation.scene import SceneParams
 from tasks.stage import run_stage
 from tasks.stages import adjust, flatness

@@ -12,7 +12,7 @@ from known_rig import D_ASSI, D_MAIN, K_ASSI, K_MAIN, R_RIG, SIZE, T_RIG
 
 from ivmp_core.calibration.binocular import CalibrationParams, calibrate_rig_from_views
 from ivmp_core.calibration.board import Board, BoardView
-from ivmp_core.calibration.eccentricity import debias_views
+from ivmp_core.calibration.plate_eccentricity import debias_views
 from ivmp_core.targets.centre_bias import centre_bias_px, ellipse_axes_px
 
 BOARD = Board(kind="circles", cols=9, rows=7, spacing_mm=30.0)
