@@ -106,7 +106,7 @@ def main() -> int:
     store_dir = Path(args.store or tempfile.mkdtemp(prefix="ivmp-bench-"))
     os.environ["IVMP_STORE"] = str(store_dir)
 
-    from flows.commands import demo_config
+    from flows.demo_config import demo_config
 
     config = demo_config(
         argparse.Namespace(scene=args.scene, seed=args.seed, quick=args.quick, set=[])

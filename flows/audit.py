@@ -1,4 +1,4 @@
-"""`ivmp audit RUN_ID`: prove that a stored run is intact and its lineage complete.
+"""The checks of `ivmp audit RUN_ID`: prove that a stored run is intact and its lineage complete.
 
 Checks, for every stage of the run's pipeline: the run record's shape (an object, its own
 `run_id`, stage keys of 20 hex digits whose `dir` is this store's directory for the key); the
@@ -17,7 +17,6 @@ Further checks plug in through `audit_run(..., checks=...)`: each is called as
 
 from __future__ import annotations
 
-import argparse
 import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -25,7 +24,6 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
-from flows.cli import EXIT_AUDIT_FAILED, _print_json
 from tasks.schemas import TABLES
 from tasks.store import (
     MANIFEST,
@@ -178,7 +176,7 @@ def audit_run(
     problems = [f"{rpath}: {p}" for p in store.run_record_problems(run_id, run, strict=True)]
     if problems:
         return problems, 0
-    from flows.commands import run_status  # "interrupted" for a run whose process is gone
+    from flows.run_summary import run_status  # "interrupted" for a run whose process is gone
 
     if (status := run_status(run)) != "complete":
         stale = len(store.stale_tmp_dirs()) if status == "interrupted" else 0
@@ -221,9 +219,9 @@ def audit_run(
     return problems, n_files
 
 
-def audit_checks(args: argparse.Namespace) -> list[AuditCheck]:
+def audit_checks(recompute: bool = False) -> list[AuditCheck]:
     """The optional checks the command line asks for (contract 12: `--recompute`)."""
-    if not getattr(args, "recompute", False):
+    if not recompute:
         return []
     try:
         from flows.audit_recompute import recompute_problems
@@ -232,28 +230,4 @@ def audit_checks(args: argparse.Namespace) -> list[AuditCheck]:
     return [recompute_problems]
 
 
-def audit_command(args: argparse.Namespace) -> int:
-    store = Store()
-    problems, n_files = audit_run(store, args.run_id, audit_checks(args))
-    if args.json:
-        _print_json(
-            {
-                "run_id": args.run_id,
-                "ok": not problems,
-                "files_verified": n_files,
-                "problems": problems,
-            }
-        )
-    elif problems:
-        for p in problems:
-            print(p)
-        print(f"audit FAILED: run {args.run_id}: {len(problems)} problem(s)")
-    else:
-        print(
-            f"audit OK: run {args.run_id}: {n_files} files match their manifests; lineage complete "
-            f"({Path(store.run_dir(args.run_id))})"
-        )
-    return EXIT_AUDIT_FAILED if problems else 0
-
-
-__all__ = ["AuditCheck", "StoreError", "audit_checks", "audit_command", "audit_run"]
+__all__ = ["AuditCheck", "StoreError", "audit_checks", "audit_run"]

@@ -16,7 +16,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from flows.cli import _print_json
 from ivmp_core.errors import InputError
 from ivmp_core.simulation.tracker import TrackerModel, tracker_reference
 
@@ -46,14 +45,12 @@ def write_reference(record: dict[str, Any], path: Path, model: TrackerModel) -> 
     return path
 
 
-def demo_campaign(args: argparse.Namespace) -> int:
-    from flows.commands import run_demo, stage_summary
-    from flows.compare import (
-        compare_reference,
-        compare_runs,
-        print_reference,
-        print_repeatability,
-    )
+def run_campaign(args: argparse.Namespace, quiet: bool = False) -> dict[str, Any]:
+    """`ivmp demo --repeat N [--reference-out FILE]`: N inspections (one line each on stderr
+    unless `quiet`), their comparison (`compare`) and the reference's (`reference_compare`)."""
+    from flows.compare import compare_reference, compare_runs
+    from flows.launch import run_demo
+    from flows.run_summary import stage_summary
     from ivmp_core.flatness.uncertainty import UncertaintyParams
     from tasks.store import Store
 
@@ -69,7 +66,7 @@ def demo_campaign(args: argparse.Namespace) -> int:
         summary = stage_summary(record, "flatness")
         records.append(record)
         summaries.append(summary)
-        if not args.json:
+        if not quiet:
             print(
                 f"inspection {k + 1}/{n}: run {record['run_id']} flatness "
                 f"{summary['flatness_mm']:.6f} mm",
@@ -84,16 +81,9 @@ def demo_campaign(args: argparse.Namespace) -> int:
     if n >= 2:
         rep = compare_runs(store, [r["run_id"] for r in records])
         out["compare"] = {k: v for k, v in rep.items() if k != "per_target_std"}
-        if not args.json:
-            print_repeatability(rep)
     if args.reference_out:
         path = write_reference(records[0], Path(args.reference_out), TrackerModel(seed=args.seed))
         ref = compare_reference(store, records[0]["run_id"], path, UncertaintyParams(draws=200))
         out["reference"] = str(path)
         out["reference_compare"] = {k: v for k, v in ref.items() if k != "per_target"}
-        if not args.json:
-            print_reference(ref)
-            print(f"reference written to {path} (tracker model 15 um + 6 um/m, k = 2)")
-    if args.json:
-        _print_json(out)
-    return 0
+    return out

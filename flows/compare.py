@@ -1,4 +1,4 @@
-"""`ivmp compare`: the paper's experiments as commands (section 4-5, Tables 2-4; contract 11).
+"""The comparisons of `ivmp compare`: the paper's experiments (section 4-5, Tables 2-4; contract 11).
 
     ivmp compare RUN RUN [RUN...] [--json]        repeatability of inspections of one panel
     ivmp compare RUN --reference FILE [--json]    against a reference instrument's CSV
@@ -14,7 +14,6 @@ run, >= 4 in common, and the same shape and unit by the same test.
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from flows.cli import _print_json
 from ivmp_core.errors import InputError
 from ivmp_core.flatness.comparison import (
     MIN_COMMON,
@@ -290,59 +288,6 @@ def compare_reference(
             for t, (a, b, c) in zip(theirs["target_id"], d, strict=True)
         ],
     }
-
-
-def _fmt(v: Any, spec: str = ".4f") -> str:
-    return "-" if v is None else format(v, spec)
-
-
-def print_repeatability(out: dict[str, Any]) -> None:
-    print("Flatness detection repetition (paper Table 2 layout), mm")
-    print(f"{'run':<28} {'flatness':>9} {'largest dev':>12} {'smallest dev':>13} {'u':>8}")
-    for r in out["runs"]:
-        print(
-            f"{r['run_id']:<28} {r['flatness_mm']:9.4f} {_fmt(r['max_dev_mm'], '+12.4f')}"
-            f" {_fmt(r['min_dev_mm'], '+13.4f')} {_fmt(r['flatness_u_mm'], '8.4f')}"
-        )
-    sx, sy, sz = out["coord_std_mm"]
-    print(
-        f"flatness std {out['flatness_std_mm']:.4f}  range {out['flatness_range_mm']:.4f};"
-        f" {out['n_common_targets']} common targets, coordinate std (RMS over targets)"
-        f" x {sx:.4f} y {sy:.4f} z {sz:.4f}"
-    )
-
-
-def print_reference(out: dict[str, Any]) -> None:
-    print("Flatness detection compared with a reference (paper Tables 3-4 layout), mm")
-    print(f"{'detection':<12} {'flatness':>9} {'largest dev':>12} {'smallest dev':>13}")
-    for r in out["rows"]:
-        print(
-            f"{r['detection']:<12} {r['flatness_mm']:9.4f} {r['max_dev_mm']:+12.4f}"
-            f" {r['min_dev_mm']:+13.4f}"
-        )
-    print(
-        f"difference {out['difference_mm']:+.4f} mm, combined u {_fmt(out['difference_u_mm'])}"
-        f" mm (En {_fmt(out['en'], '.2f')}); {out['n_common']} common targets; RMSE after rigid"
-        f" fit x {out['rmse_mm'][0]:.4f} y {out['rmse_mm'][1]:.4f} z {out['rmse_mm'][2]:.4f}"
-    )
-
-
-def compare_command(args: argparse.Namespace) -> int:
-    store = Store()
-    if args.reference:
-        if len(args.runs) != 1:
-            raise InputError("compare --reference takes exactly one run")
-        if not 50 <= args.draws <= 200_000:
-            raise InputError(f"--draws {args.draws}: between 50 and 200000")
-        params = UncertaintyParams(draws=args.draws, adaptive=False)  # exactly --draws
-        out = compare_reference(store, args.runs[0], Path(args.reference), params)
-        (_print_json if args.json else print_reference)(out)
-    else:
-        if len(args.runs) < 2:
-            raise InputError("compare needs at least 2 runs (or one run and --reference FILE)")
-        out = compare_runs(store, args.runs)
-        (_print_json if args.json else print_repeatability)(out)
-    return 0
 
 
 def _qa_gates(store: Store, run_id: str) -> dict[str, bool]:

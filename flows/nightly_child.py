@@ -26,8 +26,8 @@ def reprocess(
     store_root: str, nightly_id: str, stamp: str, parent: str, config: NightlyConfig
 ) -> dict[str, Any]:
     """Rerun `parent` once for nightly flow run `nightly_id`; its ledger record (a row)."""
-    from flows.commands import rerun_run
     from flows.compare import changes_from_parent
+    from flows.rerun import rerun_run
 
     store = check_store(store_root)
     os.environ["IVMP_STORE"] = str(store.root)  # rerun_run and the stages read it

@@ -1,4 +1,4 @@
-"""The Prefect flow `ivmp-nightly` (see flows.nightly for the config and the CLI verb).
+"""The Prefect flow `ivmp-nightly` (its config: flows.nightly_config; its verb: flows.cli.nightly).
 
 Imported only after `use_server` has pointed Prefect at the server.
 """

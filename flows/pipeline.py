@@ -67,7 +67,7 @@ def pipeline_steps(pipeline: str) -> tuple[Step, ...]:
 
         PIPELINES.update(inspection=INSPECTION_PIPELINE, replay=REPLAY_PIPELINE)
     if base == "network" and base not in PIPELINES:
-        from flows.network import network_pipeline
+        from flows.network_config import network_pipeline
 
         PIPELINES["network"] = network_pipeline()
     if base == "observations" and base not in PIPELINES:

@@ -33,7 +33,7 @@ def config_model(pipeline: str) -> type[Params]:
     if base in ("inspection", "replay", "observations"):  # observations: --simulate observations
         return inspection_config_model()
     if base == "network":
-        from flows.network import NetworkConfig
+        from flows.network_config import NetworkConfig
 
         return NetworkConfig
     from flows.config import ConfigError

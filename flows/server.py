@@ -9,7 +9,6 @@ else a local one that the CLI starts itself (SQLite under the project-local IVMP
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -370,36 +369,8 @@ def use_server_soon(progress: bool = True) -> PendingServer:
     return pending
 
 
-def _ui_note(api_url: str) -> str:
+def ui_note(api_url: str) -> str:
     state = _read_state()
     if state and state.get("api_url") == api_url and not state.get("ui", False):
         return "UI off: `ivmp server stop`, then start without --no-ui"
     return f"UI {api_url.rstrip('/').removesuffix('/api')}/v2/runs"
-
-
-def server_command(args: argparse.Namespace) -> int:
-    """`ivmp server start|stop|status|reset`."""
-    action = args.action
-    if action == "start":
-        info = start(ui=not getattr(args, "no_ui", False))
-        print(
-            f"Prefect server running at {info.api_url} (pid {info.pid}, database {info.database});"
-            f" {_ui_note(info.api_url)}"
-        )
-    elif action == "reset":
-        print(reset())
-    elif action == "stop":
-        print(
-            "Prefect server stopped" if stop() else "no Prefect server started by ivmp is running"
-        )
-    else:
-        info_or_none = status()
-        if info_or_none is None:
-            note = foreign_server_note()
-            print(f"no Prefect server of this home reachable{'; ' + note if note else ''}")
-            return 1
-        pid = f" (pid {info_or_none.pid})" if info_or_none.pid else ""
-        print(
-            f"Prefect server reachable at {info_or_none.api_url}{pid}; {_ui_note(info_or_none.api_url)}"
-        )
-    return 0

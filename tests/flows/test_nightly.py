@@ -11,7 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
-from test_cli import ROOT, _record, _run, ivmp, two_plane_points
+
+from tests.flows.ivmp_process import ROOT, _record, _run, ivmp, two_plane_points
 
 DEPLOYMENT = "ivmp-nightly/nightly"
 

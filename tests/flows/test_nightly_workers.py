@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_cli import ROOT, _record, ivmp
+
+from tests.flows.ivmp_process import ROOT, _record, ivmp
 
 # Creates n point-file runs with `ivmp flatness --store` in one process (one Prefect import, not
 # n): prints their run ids as JSON.

@@ -88,7 +88,7 @@ def postgres(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 
 @pytest.mark.server
 def test_prefect_on_postgres_records_every_task_run(postgres: str, tmp_path: Path) -> None:
-    from test_cli import two_plane_points
+    from tests.flows.ivmp_process import two_plane_points
 
     env = {
         **os.environ,

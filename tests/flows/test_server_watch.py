@@ -87,11 +87,12 @@ def test_the_run_is_recorded_interrupted_with_the_rerun_that_finishes_it(tmp_pat
 
 def test_a_server_gone_before_the_run_started_is_one_line_exit_2(monkeypatch, capsys):
     from flows import cli
+    from flows.cli import runs
 
     def verb(args):
         raise RuntimeError("Failed to reach API at http://127.0.0.1:4391/api/")
 
-    monkeypatch.setattr(cli, "_verb", lambda name: verb)
+    monkeypatch.setattr(runs, "run", verb)
     monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:4391/api")
     assert cli.main(["runs"]) == 2
     err = capsys.readouterr().err

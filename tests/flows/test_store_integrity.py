@@ -384,7 +384,7 @@ def test_audit_of_a_killed_run_says_interrupted_and_counts_its_leftovers(tmp_pat
 def test_reprocess_json_carries_flatness_verdict_and_report(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from flows.commands import reprocess_output
+    from flows.run_summary import reprocess_output
 
     store = tmp_path / "store"
     monkeypatch.setenv("IVMP_STORE", str(store))

@@ -1,11 +1,10 @@
-"""`ivmp plan [--scene FILE] [--target-u-mm U] [--set k=v] [--json]`: the plan, its predicted
-flatness uncertainty and campaign time, without a server, a store or any image (contract 15)."""
+"""Network design: a config designed to its target flatness uncertainty, the plan stage's
+parameters `ivmp plan` predicts from, and the prediction keys of a run (contract 15)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +37,7 @@ def apply_design(cfg: Any) -> Any:
 
 def plan_stage_params(args: argparse.Namespace) -> Any:
     """The plan stage's parameters as `ivmp demo` would resolve them, designed to the target."""
-    from flows.commands import demo_config
+    from flows.demo_config import demo_config
 
     demo_args = argparse.Namespace(
         scene=args.scene, seed=0, quick=False, set=list(args.set), target_u_mm=args.target_u_mm
@@ -67,33 +66,3 @@ def run_keys(record: dict[str, Any]) -> dict[str, Any]:
         if "trigger_device_time_us" in images:
             out["campaign_s"] = float(images["trigger_device_time_us"].max()) / 1e6
     return out
-
-
-def plan_command(args: argparse.Namespace) -> int:
-    from tasks import plan
-
-    params = plan_stage_params(args)
-    result, reasons, pred, ct = plan.plan_and_predict(params)
-    out = plan.summary(result, pred, ct, params)
-    if args.json:
-        print(json.dumps(out, default=float))
-        return 0
-    print(
-        f"{out['n_stations']} stations, {out['n_images']} images, {out['plate_views']} plate views"
-    )
-    if "predicted_flatness_u_mm" in out:
-        mode = out["predicted_weakest_mode"]
-        worst = out["predicted_worst_sigma"]
-        print(
-            f"predicted flatness u {out['predicted_flatness_u_mm']:.4f} mm; weakest mode: "
-            f"{mode['shape']} ({mode['sigma_mm']:.4f} mm at its peak); worst sigma z "
-            f"{worst['sz_mm']:.4f} mm at x={worst['x_mm']:.0f} y={worst['y_mm']:.0f} mm "
-            f"(prediction {out['prediction_seconds']:.1f} s)"
-        )
-    else:
-        print(out.get("prediction_note", "no prediction"))
-    parts = ", ".join(f"{k} {v:.0f} s" for k, v in out["campaign_breakdown_s"].items())
-    print(f"predicted campaign {out['predicted_campaign_s']:.0f} s ({parts})")
-    if out["design_moves"]:
-        print(f"design moves: {', '.join(out['design_moves'])}", file=sys.stderr)
-    return 0

@@ -12,11 +12,25 @@ import argparse
 import glob
 import os
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from ivmp_core.errors import InputError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+NAME = "calibrate"
+HELP = "binocular calibration from board images"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--main", required=True, metavar="GLOB")
+    p.add_argument("--assistant", required=True, metavar="GLOB")
+    p.add_argument("--board", choices=["chessboard", "circles"], required=True)
+    p.add_argument("--cols", type=int, required=True)
+    p.add_argument("--rows", type=int, required=True)
+    p.add_argument("--spacing-mm", type=float, required=True)
+    p.add_argument("--json", action="store_true")
 
 
 def _expand(pattern: str, option: str) -> list[str]:
@@ -47,8 +61,8 @@ def _check_sizes(files: list[str], images: list[np.ndarray], camera: str) -> Non
             )
 
 
-def calibrate_command(args: argparse.Namespace) -> int:
-    from flows.cli import _print_json
+def run(args: argparse.Namespace) -> int:
+    from flows.cli.output import print_json
     from ivmp_core.calibration.binocular import calibrate_rig
     from ivmp_core.calibration.board import check_board_args
 
@@ -74,7 +88,7 @@ def calibrate_command(args: argparse.Namespace) -> int:
     out["main"]["files"] = main_files
     out["assistant"]["files"] = assistant_files
     if args.json:
-        _print_json(out)
+        print_json(out)
     else:
         _print_table(out)
     return 0

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 DATA = ROOT.parent / "shared" / "data"
 BOUGUET = DATA / "stereo_chessboard_bouguet"
 DICE = DATA / "stereo_dots_dice"

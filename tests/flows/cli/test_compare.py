@@ -30,7 +30,7 @@ from tasks.point_files import source_params
 from tasks.schemas import POINTS3D
 from tasks.stage import run_stage
 from tasks.store import Store, sha256_file
-from tests.flows.test_cli import ivmp
+from tests.flows.ivmp_process import ivmp
 from tests.ivmp_core.flatness.flatness_cases import deformed_panel
 
 N, N_CODED, SIGMA = 80, 20, 0.01

@@ -10,7 +10,8 @@ import json
 from pathlib import Path
 
 import pytest
-from test_cli import ROOT, ivmp
+
+from tests.flows.ivmp_process import ROOT, ivmp
 
 SHARED = ROOT.parent / "shared" / "data"
 SHEET = SHARED / "coded_targets_tu_dresden" / "in.jpg"

@@ -1,7 +1,7 @@
 """Nightly reprocessing: a Prefect deployment `ivmp-nightly/nightly` on a cron schedule from config.
 
 Each night the flow reruns the selected stored runs from one stage with fixed overrides, exactly
-as `ivmp rerun RUN --from STAGE --set ...` does (`flows.commands.rerun_run`), records parent ->
+as `ivmp rerun RUN --from STAGE --set ...` does (`flows.rerun.rerun_run`), records parent ->
 new run in a Prefect markdown artifact and in the store (`nightly/<flow run id>/summary.json`),
 carries on past a run that fails and ends Failed if any did. `ivmp nightly serve` keeps the
 deployment served (the process must stay running); `ivmp nightly run-now` runs the same flow
@@ -23,15 +23,31 @@ import argparse
 import os
 import socket
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from flows.cli import _print_json
-from flows.nightly_config import DEPLOYMENT_NAME, FLOW_NAME, NightlyConfig, load_nightly
-from ivmp_core.errors import InputError
+from flows.cli.arguments import add_store_argument
+
+if TYPE_CHECKING:
+    from flows.nightly_config import NightlyConfig
+
+NAME = "nightly"
+HELP = "nightly reprocessing: serve (on its cron) | run-now | deploy (work pool) | worker"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=["serve", "run-now", "deploy", "worker"])
+    p.add_argument("--config", metavar="FILE", help="nightly TOML (default: configs/nightly.toml)")
+    p.add_argument("--json", action="store_true", help="run-now, deploy: print one JSON object")
+    p.add_argument("--name", metavar="NAME", help="worker: its name (default: host-pid)")
+    p.add_argument(
+        "--limit", type=int, default=1, metavar="N", help="worker: flow runs at once (default 1)"
+    )
+    add_store_argument(p)
 
 
 def _worker(args: argparse.Namespace, config: NightlyConfig) -> int:
     """`ivmp nightly worker`: a Prefect process worker polling the pool, in this process."""
+    from ivmp_core.errors import InputError
     from tasks.ledger import check_store
     from tasks.store import Store
 
@@ -65,8 +81,12 @@ def _worker(args: argparse.Namespace, config: NightlyConfig) -> int:
     os.execve(sys.executable, cmd, env)  # signals reach the worker itself; never returns
 
 
-def nightly_command(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """`ivmp nightly serve|run-now|deploy|worker [--config FILE] [--json]`."""
+    from flows.cli.output import print_json
+    from flows.nightly_config import DEPLOYMENT_NAME, FLOW_NAME, load_nightly
+    from ivmp_core.errors import InputError
+
     config = load_nightly(args.config)
     if args.action == "worker":
         return _worker(args, config)
@@ -82,7 +102,7 @@ def nightly_command(args: argparse.Namespace) -> int:
         out = deploy(config)
         if args.action == "deploy":
             if args.json:
-                _print_json(out)
+                print_json(out)
             else:
                 print(
                     f"deployed {out['deployment']} on work pool {out['pool']} (concurrency"
@@ -99,7 +119,7 @@ def nightly_command(args: argparse.Namespace) -> int:
         if isinstance(rows, BaseException):  # e.g. no worker polled the pool in time
             raise rows
         if args.json:
-            _print_json({"state": state.name, "runs": rows})
+            print_json({"state": state.name, "runs": rows})
         else:
             for r in rows:
                 tail = r.get("run_id") or f"FAILED: {r.get('error')}"
@@ -124,7 +144,7 @@ def nightly_command(args: argparse.Namespace) -> int:
         parameters=params,
         paused=False,  # a restart re-activates the schedule the last shutdown paused
         description="IVMP nightly reprocessing (configs/nightly.toml)",
-        entrypoint_type=EntrypointType.MODULE_PATH,  # flows.nightly:nightly_flow, importable
+        entrypoint_type=EntrypointType.MODULE_PATH,  # flows.nightly_flow:nightly_flow, importable
         print_starting_message=False,
     )
     print("nightly: stopped serving", file=sys.stderr, flush=True)

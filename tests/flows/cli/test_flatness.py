@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from ivmp_core.flatness.minimum_zone import minimum_zone
-from tests.flows.test_cli import ivmp
+from tests.flows.ivmp_process import ivmp
 from tests.ivmp_core.flatness.flatness_cases import deformed_panel
 
 

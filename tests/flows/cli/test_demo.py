@@ -18,10 +18,10 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy.spatial import cKDTree
-from test_cli import ROOT, ivmp
 
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from ivmp_core.geometry.camera_model import default_rig
+from tests.flows.ivmp_process import ROOT, ivmp
 
 SHARED = ROOT.parent / "shared" / "data"
 SMALL_SCENE = ROOT / "configs" / "scenes" / "small_dent.toml"

@@ -12,7 +12,7 @@ import pytest
 from ivmp_core.photogrammetry.aicon_format import ImagePoints, format_phc, parse_obc, parse_phc
 from ivmp_core.photogrammetry.photogrammetric_camera import format_ior
 from ivmp_core.simulation.target_network import simulate
-from tests.flows.test_cli import ivmp
+from tests.flows.ivmp_process import ivmp
 
 
 def write_project(folder: Path, camera_of_last_row: int = 1) -> tuple[Path, int]:

@@ -14,35 +14,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.flows.ivmp_process import ROOT, _record, _run, ivmp, two_plane_points
+
 VERBS = ("flatness", "demo", "rerun", "audit", "sweep", "extract", "calibrate", "server", "sim")
-
-
-def ivmp(
-    *args: str, env: dict[str, str] | None = None, timeout: float = 300
-) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "flows.cli", *args],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-
-
-def two_plane_points(path: Path, gap_mm: float = 0.5, n: int = 200, seed: int = 1) -> Path:
-    """Points strictly between z=0 and z=gap, plus three on each plane: minimum zone = gap."""
-    rng = np.random.default_rng(seed)
-    xy = rng.uniform(0, 1000, size=(n, 2))
-    z = rng.uniform(0.05, gap_mm - 0.05, size=n)
-    lower = np.array([[0, 0, 0], [1000, 0, 0], [500, 1000, 0]], float)
-    upper = np.array([[0, 1000, gap_mm], [1000, 1000, gap_mm], [500, 0, gap_mm]], float)
-    pts = np.vstack([np.column_stack([xy, z]), lower, upper])
-    pd.DataFrame(pts, columns=["x", "y", "z"]).assign(id=[f"T{i}" for i in range(len(pts))]).to_csv(
-        path, index=False
-    )
-    return path
 
 
 def test_help_lists_every_verb() -> None:
@@ -118,16 +92,6 @@ def test_bad_input_is_one_line_and_nonzero(tmp_path: Path, kind: str, words: str
 @pytest.fixture
 def store_env(prefect_server: dict[str, str], tmp_path: Path) -> dict[str, str]:
     return {**prefect_server, "IVMP_STORE": str(tmp_path / "store")}
-
-
-def _run(env: dict[str, str], *args: str) -> dict[str, object]:
-    out = ivmp(*args, "--json", env=env)
-    assert out.returncode == 0, out.stderr
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def _record(env: dict[str, str], run_id: str) -> dict:
-    return json.loads((Path(env["IVMP_STORE"]) / "runs" / run_id / "run.json").read_text())
 
 
 @pytest.mark.server
@@ -456,7 +420,7 @@ _ORDER_PROBE = textwrap.dedent("""
         seen["prefect_imported"] = any(m == "prefect" or m.startswith("prefect.") for m in sys.modules)
         raise SystemExit(0 if not seen["prefect_imported"] else 9)
     flows.server.use_server = fake_use_server
-    from flows.sweep import sweep_command
+    from flows.cli.sweep import run as sweep_command
     sweep_command(argparse.Namespace(run_id="r1", grid=sys.argv[1], runner="dask",
                                      address=None, json=True))
 """)
