@@ -8,7 +8,7 @@ server was started and stopped once before, so its SQLite database exists (every
 machine's first); `new`: the first run on a fresh machine, whose server start also creates the
 database (Prefect's migrations, ~10 s more). Baseline: ``IVMP_WORKERS=1``, i.e. everything in the
 CLI's one process as before the compute pool (`tasks/compute_pool.py`) and the early start of
-the calibration (`flows/pipeline.py: run_concurrently`); the early server start applies to both.
+the calibration (`flows/pipeline_flow.py: run_concurrently`); the early server start applies to both.
 Prints the wall times, the time to the flow run's start (the server start), the stage times
 of the last repetition and the ratios baseline / ours. The flatness must be the same number
 in every run (same seed, same keys): the pool changes where the work runs, never its result.

@@ -36,7 +36,7 @@ DOWNSTREAM = ("calibrate", "extract", "reconstruct", "adjust", "flatness", "repo
 
 
 def _run(store: Any, config: Any, runner: str, reuse: dict, refresh: tuple[str, ...]) -> dict:
-    from flows.pipeline import run_flow
+    from flows.pipeline_flow import run_flow
     from flows.task_runners import make_task_runner
 
     run_id = store.new_run_id()

@@ -190,7 +190,7 @@ def audit_run(
             )
         )
 
-    from flows.pipeline import pipeline_steps
+    from flows.pipelines import pipeline_steps
     from flows.run_config import config_model
 
     try:

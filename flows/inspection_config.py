@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, field_validator
 
@@ -143,3 +143,86 @@ class InspectionConfig(Params):
             )
             for b in build_scene(self.scene).bars
         )
+
+
+# -- config -> stage parameters: each stage's once, read from the sections above ----------------
+# (the stage modules are imported here, not at the top: they import Prefect, which must not load
+# before `use_server` has set its API URL)
+
+
+def plan_params(cfg: InspectionConfig) -> Any:
+    """The plan stage's `PlanStageParams` of a resolved config (`ivmp plan` predicts from it)."""
+    from tasks import plan
+
+    return plan.PlanStageParams(
+        scene=cfg.scene,
+        rig=cfg.rig,
+        plan=cfg.plan,
+        kinematics=plan.kinematics_from(cfg.acquire.devices),
+        plate=cfg.calibrate.plate,
+        views=cfg.calibrate.views,
+    )
+
+
+def calibrate_params(cfg: InspectionConfig) -> Any:
+    """The calibrate stage's `CalibrateStageParams`: the rig file, the simulated plate campaign
+    or (self mode, on a replay) the starting rig."""
+    from tasks import calibrate
+
+    assert cfg.rig is not None, "the config is resolved before a run starts"
+    return calibrate.stage_params(
+        cfg.calibrate,
+        cfg.rig,
+        cfg.acquire.render,
+        cfg.acquire.seed,
+        cfg.simulated,
+        replay=cfg.acquire.replay,
+    )
+
+
+def adjust_params(cfg: InspectionConfig) -> Any:
+    """The adjust stage's `AdjustStageParams`: `[adjust]` (in self mode with every intrinsic and
+    the relative pose refined: no calibration, the adjustment calibrates the rig), the bar
+    certificates and known distances (`scale_bars`), and `[flatness]`'s target selection."""
+    from tasks import adjust
+
+    params = cfg.adjust.params()
+    if cfg.calibrate.mode == "self":
+        params = params.model_copy(
+            update={
+                "refine_sensor_from_rig": True,
+                "refine_focal_length": True,
+                "refine_principal_point": True,
+                "refine_distortion": True,
+                "propagate_calibration": False,
+            }
+        )
+    return adjust.AdjustStageParams(
+        adjust=params, scale_bars=cfg.scale_bars(), surface=cfg.flatness.selection()
+    )
+
+
+def observation_acquire_params(cfg: InspectionConfig) -> Any:
+    """`--simulate observations`: extraction's noise at the camera profile's binning."""
+    from ivmp_core.geometry.camera_model import PROFILES
+    from tasks import observe
+
+    binning = PROFILES[cfg.camera_profile].binning
+    return observe.ObservationAcquireParams(
+        noise_px=observe.EXTRACTION_NOISE_PX * binning, seed=cfg.acquire.seed
+    )
+
+
+def observation_calibrate_params(cfg: InspectionConfig) -> Any:
+    """`--simulate observations`: the plate campaign's projected dots, seeded by the run."""
+    from tasks import observe
+
+    assert cfg.rig is not None, "the config is resolved before a run starts"
+    views = cfg.calibrate.views.model_copy(update={"seed": cfg.acquire.seed})
+    return observe.ObservationCalibrateParams(
+        cameras=cfg.rig,
+        plate=cfg.calibrate.plate,
+        views=views,
+        calibration=cfg.calibrate.calibration,
+        seed=cfg.acquire.seed,
+    )

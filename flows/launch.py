@@ -12,7 +12,7 @@ from flows.demo_config import demo_config
 
 def flow_with_runner(runner: str = "threads", address: str | None = None) -> Any:
     """`run_flow` on the task runner of `--runner/--address` (per-image work: extract, calibrate)."""
-    from flows.pipeline import run_flow
+    from flows.pipeline_flow import run_flow
     from flows.task_runners import make_task_runner
 
     return run_flow.with_options(task_runner=make_task_runner(runner, address))
@@ -27,14 +27,14 @@ def run_points_pipeline(
     from flows.server import use_server
 
     use_server(progress=not quiet)
-    from flows.pipeline import run_flow
+    from flows.pipeline_flow import run_flow
     from tasks.points import source_params
     from tasks.store import Store
 
     store = Store()
     run_id = store.new_run_id()
     source = {"points": source_params(path).model_dump(), "points_path": str(path.resolve())}
-    from flows.pipeline import stage_names
+    from flows.pipelines import stage_names
 
     redo = tuple(stage_names("points")) if refresh else ()
     return run_flow(str(store.root), run_id, "points", config, source, refresh=redo, quiet=quiet)
@@ -54,7 +54,7 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     # demo's ~10 s server start); a config error leaves it running for the next command.
     server = use_server_soon(progress=not args.json)
     config = demo_config(args)
-    from flows.pipeline import stage_names
+    from flows.pipelines import stage_names
     from tasks.store import Store
 
     store = Store()

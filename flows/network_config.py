@@ -1,5 +1,5 @@
 """The config of `ivmp network DIR --format aicon` (an imported target network, adjusted, its
-flatness, report), its pipeline, and the check of a project's files before a run starts.
+flatness, report), the orientation's parameters, and the check of a project's files before a run starts.
 
 Pipeline `network`: network_import (the project's files, keyed by their sha256) ->
 network_orient (reconstruct from scratch) -> network_adjust (free network, photogrammetric
@@ -28,46 +28,12 @@ class NetworkConfig(Params):
     report: ReportParams = ReportParams()
 
 
-def network_pipeline() -> tuple[Any, ...]:
-    # imported here: Prefect must not load before `use_server` has set its API URL
-    from flows.step import Step
-    from tasks import flatness as flatness_stage
-    from tasks import network_adjust, network_import
-    from tasks import report as report_stage
+def orient_params(cfg: NetworkConfig) -> Any:
+    """The network_orient stage's parameters: `[network]`'s excluded points and start."""
+    from tasks import network_adjust
 
-    return (
-        Step(
-            network_import.SPEC,
-            network_import.network_import_task,
-            lambda cfg, src: network_import.NetworkSource(**src["network"]),
-            runtime=lambda src: {"paths": src["network_paths"]},
-        ),
-        Step(
-            network_adjust.ORIENT_SPEC,
-            network_adjust.network_orient_task,
-            lambda cfg, src: network_adjust.NetworkOrientParams(
-                exclude_points=cfg.network.exclude_points, start=cfg.network.start
-            ),
-            inputs=("network_import",),
-        ),
-        Step(
-            network_adjust.ADJUST_SPEC,
-            network_adjust.network_adjust_task,
-            lambda cfg, src: cfg.network,
-            inputs=("network_import", "network_orient"),
-        ),
-        Step(
-            flatness_stage.SPEC,
-            flatness_stage.flatness_task,
-            lambda cfg, src: cfg.flatness,
-            inputs=("network_adjust",),
-        ),
-        Step(
-            report_stage.SPEC,
-            report_stage.report_task,
-            report_stage.stage_params,
-            inputs=("network_adjust", "flatness"),
-        ),
+    return network_adjust.NetworkOrientParams(
+        exclude_points=cfg.network.exclude_points, start=cfg.network.start
     )
 
 

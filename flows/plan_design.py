@@ -9,28 +9,15 @@ from pathlib import Path
 from typing import Any
 
 
-def stage_params(cfg: Any) -> Any:
-    """The plan stage's parameters of a resolved inspection config (as the pipeline builds them)."""
-    from tasks import plan
-
-    return plan.PlanStageParams(
-        scene=cfg.scene,
-        rig=cfg.rig,
-        plan=cfg.plan,
-        kinematics=plan.kinematics_from(cfg.acquire.devices),
-        plate=cfg.calibrate.plate,
-        views=cfg.calibrate.views,
-    )
-
-
 def apply_design(cfg: Any) -> Any:
     """``cfg`` designed to its ``plan.target_flatness_u_mm`` (unchanged without one): the plan's
     design moves and the calibration's plate views, so the whole run follows the design."""
     if cfg.plan.target_flatness_u_mm is None:
         return cfg
+    from flows.inspection_config import plan_params
     from tasks import plan
 
-    design = plan.design_config(stage_params(cfg))
+    design = plan.design_config(plan_params(cfg))
     calibrate = cfg.calibrate.model_copy(update={"views": design.views})
     return cfg.model_copy(update={"plan": design.params, "calibrate": calibrate})
 
@@ -42,7 +29,9 @@ def plan_stage_params(args: argparse.Namespace) -> Any:
     demo_args = argparse.Namespace(
         scene=args.scene, seed=0, quick=False, set=list(args.set), target_u_mm=args.target_u_mm
     )
-    return stage_params(demo_config(demo_args))
+    from flows.inspection_config import plan_params
+
+    return plan_params(demo_config(demo_args))
 
 
 def run_keys(record: dict[str, Any]) -> dict[str, Any]:

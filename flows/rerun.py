@@ -70,7 +70,7 @@ def rerun_run(
 
     store = Store()
     parent, config, source = rerun_config(parent_id, sets)
-    from flows.pipeline import check_outside, new_run_record, plan_rerun, run_flow
+    from flows.pipeline_flow import check_outside, new_run_record, plan_rerun, run_flow
 
     # Refused before anything is recorded: a damaged reused stage, or an outside input (a
     # point file, replayed images) whose content is no longer what the keys record.

@@ -1,7 +1,7 @@
 """One step of a pipeline: a stage, its Prefect task, and how its parameters and inputs are found.
 
-Its own module so that every pipeline declaration (`flows/pipeline.py`, `flows/inspection_pipeline.py`)
-imports it without importing the other.
+Its own module so that the pipeline declarations (`flows/pipelines.py`) and the flow that runs
+them (`flows/pipeline_flow.py`) import it without importing each other.
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ from typing import Any
 from prefect import flow
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from flows.pipeline import new_run_record, pipeline_steps
+from flows.pipeline_flow import new_run_record
+from flows.pipelines import pipeline_steps
 from flows.run_config import config_model
 from flows.server import flow_run_link
 from tasks import sweep as sweep_stage

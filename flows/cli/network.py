@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from flows.server import use_server
 
     use_server(progress=not args.json)
-    from flows.pipeline import run_flow
+    from flows.pipeline_flow import run_flow
     from flows.run_summary import stage_summary
     from tasks.store import Store
 

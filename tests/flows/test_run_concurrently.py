@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from flows.pipeline import run_concurrently
+from flows.pipeline_flow import run_concurrently
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ import socket
 import threading
 import time
 
-from flows.pipeline import new_run_record, pipeline_steps, record_server_lost
+from flows.pipeline_flow import new_run_record, record_server_lost
+from flows.pipelines import pipeline_steps
 from flows.run_config import config_model
 from flows.server_watch import EXIT_SERVER_LOST, ServerWatch, refused
 from tasks.store import Store

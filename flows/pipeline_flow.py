@@ -1,6 +1,6 @@
-"""Pipelines as lists of steps, and the Prefect flow that runs one into a run directory.
+"""The Prefect flow that runs a pipeline (`flows.pipelines`) into a run directory.
 
-A pipeline reads as one line per stage. `run_flow` runs the steps in order against the store
+`run_flow` runs the steps in order against the store
 (a step that needs nothing still to come starts early, `run_concurrently`); a step whose
 reference is handed in (`reuse`, from a parent run) is not executed but recorded as
 cached. run.json is rewritten after every stage, so an interrupted run shows how far it got.
@@ -23,75 +23,14 @@ from typing import Any
 
 from prefect import flow
 
+from flows.pipelines import pipeline_steps, stage_names
 from flows.run_config import config_model
 from flows.server import flow_run_link
 from flows.server_watch import ServerWatch
 from flows.step import Step
 from ivmp_core.params import Params
-from tasks import flatness as flatness_stage
-from tasks import points as points_stage
-from tasks import report as report_stage
-from tasks import sweep as sweep_stage
 from tasks.stage import StageResult, check_outside_inputs
 from tasks.store import StageRef, Store, StoreError, code_version
-
-POINTS_PIPELINE: tuple[Step, ...] = (
-    Step(
-        points_stage.SPEC,
-        points_stage.points_task,
-        lambda cfg, src: points_stage.PointsSource(**src["points"]),
-        runtime=lambda src: {"path": src["points_path"]},
-    ),
-    Step(
-        flatness_stage.SPEC,
-        flatness_stage.flatness_task,
-        lambda cfg, src: cfg.flatness,
-        inputs=("points",),
-    ),
-    Step(
-        report_stage.SPEC,
-        report_stage.report_task,
-        report_stage.stage_params,
-        inputs=("points", "flatness"),
-    ),
-)
-
-PIPELINES: dict[str, tuple[Step, ...]] = {"points": POINTS_PIPELINE}
-
-
-def pipeline_steps(pipeline: str) -> tuple[Step, ...]:
-    """Steps of a pipeline; `<base>:sweep` is the base's stages up to the points, then `sweep`."""
-    base, _, variant = pipeline.partition(":")
-    if base in ("inspection", "replay") and base not in PIPELINES:
-        from flows.inspection_pipeline import INSPECTION_PIPELINE, REPLAY_PIPELINE
-
-        PIPELINES.update(inspection=INSPECTION_PIPELINE, replay=REPLAY_PIPELINE)
-    if base == "network" and base not in PIPELINES:
-        from flows.network_config import network_pipeline
-
-        PIPELINES["network"] = network_pipeline()
-    if base == "observations" and base not in PIPELINES:
-        from flows.observation_pipeline import OBSERVATION_PIPELINE
-
-        PIPELINES["observations"] = OBSERVATION_PIPELINE
-    if base not in PIPELINES or variant not in ("", "sweep"):
-        raise StoreError(f"unknown pipeline {pipeline!r}")
-    steps = PIPELINES[base]
-    if not variant:
-        return steps
-    names = [s.name for s in steps]
-    flat = steps[names.index("flatness")]
-    sweep = Step(
-        sweep_stage.SPEC,
-        sweep_stage.sweep_task,
-        lambda cfg, src: sweep_stage.SweepParams(settings=tuple(src["sweep_settings"])),
-        inputs=flat.inputs,
-    )
-    return (*steps[: names.index("flatness")], sweep)
-
-
-def stage_names(pipeline: str) -> list[str]:
-    return [s.name for s in pipeline_steps(pipeline)]
 
 
 def new_run_record(
