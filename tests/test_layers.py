@@ -53,3 +53,76 @@ def test_the_checker_sees_a_violation(tmp_path: Path) -> None:
     module = tmp_path / "core_module.py"
     module.write_text("def f():\n    from flows.cli import main\n    import prefect\n")
     assert imported_roots(module) == {("flows", 2), ("prefect", 3)}
+
+
+# -- the CLI's verbs: imported by the parser only ------------------------------------------------
+# A verb module (flows/cli/<verb>.py) parses and prints; what it calls lives in library modules
+# named for what they do. Library code (flows outside flows/cli, tasks, devices, ivmp_core) never
+# imports the CLI, and a verb imports no other verb: only the shared arguments and output.
+CLI_SHARED = {"flows.cli.arguments", "flows.cli.output"}
+
+
+def imported_modules(path: Path) -> set[tuple[str, int]]:
+    """Full dotted names a module imports (anywhere in it), with the line of each; `from a
+    import b` counts as both `a` and `a.b` (b may be a module)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    found: set[tuple[str, int]] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {(alias.name, node.lineno) for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.add((node.module, node.lineno))
+            found |= {(f"{node.module}.{alias.name}", node.lineno) for alias in node.names}
+    return found
+
+
+def cli_import_violations(root: Path) -> list[str]:
+    cli = root / "flows" / "cli"
+    problems: list[tuple[str, int, str]] = []
+    for package in ("flows", "tasks", "devices", "ivmp_core"):
+        for path in sorted((root / package).rglob("*.py")):
+            in_cli = cli in path.parents
+            if path.parent == cli and path.stem in ("__init__", "__main__"):
+                continue  # the parser and dispatcher, and `python -m flows.cli`
+            for name, line in sorted(imported_modules(path)):
+                if name != "flows.cli" and not name.startswith("flows.cli."):
+                    continue
+                if in_cli and (name in CLI_SHARED or name.rpartition(".")[0] in CLI_SHARED):
+                    continue  # the shared output or arguments, or a name imported from them
+                who = "a verb module" if in_cli else "library code"
+                problems.append((str(path.relative_to(root)), line, f"{who} imports {name}"))
+    return [f"{file}:{line}: {what}" for file, line, what in sorted(problems)]
+
+
+def test_no_library_code_or_other_verb_imports_a_verb_module() -> None:
+    assert cli_import_violations(ROOT) == []
+    verbs = {p.stem for p in (ROOT / "flows" / "cli").glob("*.py")} - {
+        "__init__",
+        "__main__",
+        "arguments",
+        "output",
+    }
+    assert {"demo", "flatness", "rerun", "network", "server"} <= verbs  # the rule sees the verbs
+
+
+def test_the_verb_checker_sees_a_violation(tmp_path: Path) -> None:
+    """The rule can fail: library code that imports a verb (even inside a function), and a verb
+    that imports another verb or the parser, are caught; the shared output is allowed."""
+    (tmp_path / "flows" / "cli").mkdir(parents=True)
+    for package in ("tasks", "devices", "ivmp_core"):
+        (tmp_path / package).mkdir()
+    (tmp_path / "flows" / "rerun.py").write_text("def f():\n    from flows.cli.demo import run\n")
+    (tmp_path / "flows" / "cli" / "demo.py").write_text(
+        "from flows.cli.output import print_json\nfrom flows.cli import rerun\n"
+        "from flows import cli\n"
+    )
+    (tmp_path / "flows" / "cli" / "__init__.py").write_text("from flows.cli import demo\n")
+    (tmp_path / "tasks" / "stage.py").write_text("import flows.cli.output\n")
+    assert cli_import_violations(tmp_path) == [
+        "flows/cli/demo.py:2: a verb module imports flows.cli",
+        "flows/cli/demo.py:2: a verb module imports flows.cli.rerun",
+        "flows/cli/demo.py:3: a verb module imports flows.cli",
+        "flows/rerun.py:2: library code imports flows.cli.demo",
+        "flows/rerun.py:2: library code imports flows.cli.demo.run",
+        "tasks/stage.py:1: library code imports flows.cli.output",
+    ]
