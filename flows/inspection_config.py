@@ -154,6 +154,7 @@ def plan_params(cfg: InspectionConfig) -> Any:
     """The plan stage's `PlanStageParams` of a resolved config (`ivmp plan` predicts from it)."""
     from tasks import plan
 
+    assert cfg.rig is not None, "the config is resolved before a run starts"
     return plan.PlanStageParams(
         scene=cfg.scene,
         rig=cfg.rig,

@@ -12,15 +12,14 @@ parameters is the config's (`flows.inspection_config`, `flows.network_config`), 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 from flows.step import Step
 
 
 def points_pipeline() -> tuple[Step, ...]:
     """`ivmp flatness POINTS --store`: the point file, its flatness, the report."""
-    from tasks import flatness as flatness_stage
     from tasks import points as points_stage
-    from tasks import report as report_stage
 
     return (
         Step(
@@ -29,18 +28,8 @@ def points_pipeline() -> tuple[Step, ...]:
             lambda cfg, src: points_stage.PointsSource(**src["points"]),
             runtime=lambda src: {"path": src["points_path"]},
         ),
-        Step(
-            flatness_stage.SPEC,
-            flatness_stage.flatness_task,
-            lambda cfg, src: cfg.flatness,
-            inputs=("points",),
-        ),
-        Step(
-            report_stage.SPEC,
-            report_stage.report_task,
-            report_stage.stage_params,
-            inputs=("points", "flatness"),
-        ),
+        _flatness_step(("points",), lambda cfg, src: cfg.flatness),
+        _report_step(("points", "flatness")),
     )
 
 
@@ -107,9 +96,7 @@ def network_pipeline() -> tuple[Step, ...]:
     network_orient (reconstruct from scratch) -> network_adjust (free network, photogrammetric
     camera) -> flatness -> report."""
     from flows.network_config import orient_params
-    from tasks import flatness as flatness_stage
     from tasks import network_adjust, network_import
-    from tasks import report as report_stage
 
     return (
         Step(
@@ -130,18 +117,8 @@ def network_pipeline() -> tuple[Step, ...]:
             lambda cfg, src: cfg.network,
             inputs=("network_import", "network_orient"),
         ),
-        Step(
-            flatness_stage.SPEC,
-            flatness_stage.flatness_task,
-            lambda cfg, src: cfg.flatness,
-            inputs=("network_adjust",),
-        ),
-        Step(
-            report_stage.SPEC,
-            report_stage.report_task,
-            report_stage.stage_params,
-            inputs=("network_adjust", "flatness"),
-        ),
+        _flatness_step(("network_adjust",), lambda cfg, src: cfg.flatness),
+        _report_step(("network_adjust", "flatness")),
     )
 
 
@@ -213,7 +190,6 @@ def _points_steps(observed: tuple[str, ...]) -> tuple[Step, ...]:
     """reconstruct -> adjust -> flatness on the stages that hold the observations and the rig."""
     from flows.inspection_config import adjust_params
     from tasks import adjust, reconstruct
-    from tasks import flatness as flatness_stage
 
     return (
         Step(
@@ -228,13 +204,15 @@ def _points_steps(observed: tuple[str, ...]) -> tuple[Step, ...]:
             lambda cfg, src: adjust_params(cfg),
             inputs=(*observed, "reconstruct"),
         ),
-        Step(
-            flatness_stage.SPEC,
-            flatness_stage.flatness_task,
-            lambda cfg, src: cfg.flatness.params(),
-            inputs=("adjust",),
-        ),
+        # [flatness] less its target selection, which is the adjust stage's
+        _flatness_step(("adjust",), lambda cfg, src: cfg.flatness.params()),
     )
+
+
+def _flatness_step(inputs: tuple[str, ...], params: Callable[[Any, Any], Any]) -> Step:
+    from tasks import flatness as flatness_stage
+
+    return Step(flatness_stage.SPEC, flatness_stage.flatness_task, params, inputs=inputs)
 
 
 def _report_step(inputs: tuple[str, ...]) -> Step:

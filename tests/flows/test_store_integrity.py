@@ -23,19 +23,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.params import Params
 from tasks.stage import StageSpec, check_outside_inputs, run_stage
 from tasks.store import OutsideInput, Store, StoreError
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def ivmp(*args: str, env: dict[str, str] | None = None, timeout: float = 300):
-    return subprocess.run(
-        [sys.executable, "-m", "flows.cli", *args],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+from tests.flows.ivmp_process import ivmp
 
 
 def _points_csv(path: Path, scale: float = 1.0, seed: int = 1) -> Path:
