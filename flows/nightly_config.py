@@ -1,6 +1,6 @@
 """Nightly reprocessing config (configs/nightly.toml) and the rule that selects the runs to rerun.
 
-Shared by the CLI (`flows/nightly.py`) and the Prefect flow (`flows/nightly_flow.py`); imports
+Shared by the CLI verb (`flows/cli/nightly.py`) and the Prefect flow (`flows/nightly_flow.py`); imports
 nothing heavy, so a bad config fails before Prefect is imported.
 """
 
