@@ -36,7 +36,7 @@ DOWNSTREAM = ("calibrate", "extract", "reconstruct", "adjust", "flatness", "repo
 
 
 def _run(store: Any, config: Any, runner: str, reuse: dict, refresh: tuple[str, ...]) -> dict:
-    from flows.pipeline import run_flow
+    from flows.pipeline_flow import run_flow
     from flows.task_runners import make_task_runner
 
     run_id = store.new_run_id()
@@ -106,7 +106,7 @@ def main() -> int:
     store_dir = Path(args.store or tempfile.mkdtemp(prefix="ivmp-bench-"))
     os.environ["IVMP_STORE"] = str(store_dir)
 
-    from flows.commands import demo_config
+    from flows.demo_config import demo_config
 
     config = demo_config(
         argparse.Namespace(scene=args.scene, seed=args.seed, quick=args.quick, set=[])

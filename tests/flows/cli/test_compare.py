@@ -30,7 +30,7 @@ from tasks.stages import flatness as flatness_stage
 from tasks.stages import points as points_stage
 from tasks.storage.schemas import POINTS3D
 from tasks.storage.store import Store, sha256_file
-from tests.flows.test_cli import ivmp
+from tests.flows.ivmp_process import ivmp
 from tests.ivmp_core.flatness.flatness_cases import deformed_panel
 
 N, N_CODED, SIGMA = 80, 20, 0.01
