@@ -80,8 +80,9 @@ class Truth:
     flatness_mm: float
 
 
-def simulate(scene_p: SceneParams, seed: int, pose_errors: bool) -> Truth:
-    """The scene observed from its planned stations (perturbed by positioning errors)."""
+def simulate(scene_p: SceneParams, seed: int, pose_errors: bool, centres: str = "image") -> Truth:
+    """The scene observed from its planned stations (perturbed by positioning errors);
+    ``centres``: `ObservationNoise.centres` ("projected": no perspective eccentricity)."""
     scene = build_scene(scene_p)
     rig = default_rig()
     plan = plan_stations(scene, rig, PlanParams())
@@ -95,7 +96,8 @@ def simulate(scene_p: SceneParams, seed: int, pose_errors: bool) -> Truth:
             d[:3, 3] = rng.normal(0, POSE_ERR_MM, 3)
             w = w @ d
         poses[int(row["station_id"])] = w
-    sim = simulate_observations(scene, rig, poses, ObservationNoise(noise_px=NOISE_PX, seed=seed))
+    noise = ObservationNoise(noise_px=NOISE_PX, seed=seed, centres=centres)  # type: ignore[arg-type]
+    sim = simulate_observations(scene, rig, poses, noise)
     panel = scene.kind == "panel"
     bars = [
         ScaleBarSpec(

@@ -122,8 +122,10 @@ def one(size: int, path: str, draws: int) -> dict[str, Any]:
     true = np.stack([truth.xyz[int(i)] for i in ids])
     from bench.accuracy import _align
 
-    aligned, _ = _align(xyz, true, False)
-    err = aligned - true
+    # The truth moved onto the estimate: errors in the antenna frame of sx, sy, sz (moving the
+    # estimate onto the truth left them in the world frame, y and z swapped against the sigmas).
+    aligned, _ = _align(true, xyz, False)
+    err = xyz - aligned
     sig = r.points3d[["sx_mm", "sy_mm", "sz_mm"]].to_numpy()
     stored = r.covariance.n_stored if path == "ours" else 3 * len(xyz) * (3 * len(xyz) + 1) // 2  # type: ignore[union-attr]
     return {
