@@ -52,7 +52,7 @@ class SimulatorSet(Mapping[str, str]):
         self.directory = directory
         sim = config.simulator
         platform = config.platform
-        self.clock = SimClock(sim.time_scale)
+        self.clock = SimClock(sim.time_scale, physical=sim.clock == "physical")
         self._truth: list[dict[str, Any]] = []
         self._truth_lock = threading.Lock()
         self.truth_stream: TextIO | None = None

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -130,6 +130,10 @@ class SimulatorConfig(Params):
 
     seed: int = 0
     time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)
+    # "physical": the clock stops while every device is at rest (`SimClock`), so trigger
+    # timestamps count the platform's motion, settling and readout, not the host's wall time
+    # times time_scale; "scaled": wall time times time_scale throughout.
+    clock: Literal["physical", "scaled"] = "physical"
     response_latency_s: float = Field(default=0.001, ge=0.0)
     devices: dict[str, MotionSimParams] = Field(
         default_factory=lambda: {k: MotionSimParams(**v) for k, v in DEFAULT_SIM_DEVICES.items()}

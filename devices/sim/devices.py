@@ -8,6 +8,7 @@ wire protocol and the physics stay separate.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -27,14 +28,57 @@ class ModbusReject(Exception):
 
 
 class SimClock:
-    """Simulated seconds since start, running `time_scale` times faster than the wall clock."""
+    """Simulated seconds since start, running `time_scale` times faster than the wall clock.
 
-    def __init__(self, time_scale: float = 1.0) -> None:
+    ``physical`` (the default of `SimulatorConfig.clock`): the clock counts the platform's
+    physical time only, not the wall time our own drivers, the host and a rendering camera
+    spend, which a scaled clock counts `time_scale` times over as if the platform had spent it.
+    Each device states with `hold` the simulated instant until which it is busy (its motion and
+    settling, a readout). Once every device is at rest the clock stops; commands then take
+    effect at that instant, as if the host had sent them all at once, and the clock starts again
+    when a busy device is looked at (`release`: the host polling a moving axis, or reading the
+    trigger box it just fired), so the driver's one-by-one commanding of five axes costs no
+    platform time. A device whose future is scheduled in time (e-stops, obstacles) holds the
+    clock running (`math.inf`).
+    """
+
+    def __init__(self, time_scale: float = 1.0, physical: bool = False) -> None:
         self.time_scale = time_scale
-        self._t0 = time.monotonic()
+        self.physical = physical
+        self._t = 0.0
+        self._wall = time.monotonic()
+        self._holds: dict[str, float] = {}
+        self._running = not physical
+        self._lock = threading.Lock()
+
+    def _advance(self) -> float:
+        wall = time.monotonic()
+        t = self._t
+        if self._running:
+            t += (wall - self._wall) * self.time_scale
+            if self.physical:
+                horizon = max(self._holds.values(), default=-math.inf)
+                if t >= horizon:
+                    t, self._running = max(self._t, horizon), False
+        self._t, self._wall = t, wall
+        return t
 
     def now(self) -> float:
-        return (time.monotonic() - self._t0) * self.time_scale
+        with self._lock:
+            return self._advance()
+
+    def hold(self, name: str, until_s: float) -> None:
+        """Device ``name`` is physically busy until simulated ``until_s`` (inf: indefinitely)."""
+        with self._lock:
+            self._advance()  # the time up to here passes under the previous holds
+            self._holds[name] = until_s
+
+    def release(self, name: str) -> None:
+        """Device ``name`` is being looked at: run on if it is busy (a no-op when scaled)."""
+        with self._lock:
+            self._advance()
+            if self._holds.get(name, -math.inf) > self._t:
+                self._running = True
 
 
 def words_of(reg: Register) -> range:
@@ -63,6 +107,7 @@ class TriggerSim:
         self.counter = 0
         self._last_fire_s = 0.0
         self._busy_until = -1.0
+        self._guard_until_wall = -1.0
         self._fault = False
         self._busy_injections = 0
         self._lock = threading.RLock()
@@ -71,8 +116,9 @@ class TriggerSim:
         with self._lock:
             if table != "input":
                 raise ModbusReject(ILLEGAL_ADDRESS)
+            self.clock.release(self.name)
             now, m, bits = self.clock.now(), self.map, self.map.status_bits
-            busy = now < self._busy_until
+            busy = self._busy(now)
             status = (0 if busy or self._fault else 1 << bits.ready) | (
                 1 << bits.busy if busy else 0
             )
@@ -97,7 +143,7 @@ class TriggerSim:
         with self._lock:
             if address != self.map.fire_coil or count != 1:
                 raise ModbusReject(ILLEGAL_ADDRESS)
-            return [self.clock.now() < self._busy_until]
+            return [self._busy(self.clock.now())]
 
     def write_coil(self, address: int, value: bool) -> None:
         with self._lock:
@@ -111,15 +157,20 @@ class TriggerSim:
                 raise ModbusReject(DEVICE_BUSY)
             if self._fault:
                 raise ModbusReject(DEVICE_FAILURE)
-            if now < self._busy_until:
+            if self._busy(now):
                 raise ModbusReject(DEVICE_BUSY)
             self.counter += 1
             self._last_fire_s = now
-            # At least 20 ms of wall time, so a duplicated request frame finds the box still busy
-            # even when the simulated clock runs fast.
-            self._busy_until = now + max(self.params.readout_s, 0.02 * self.clock.time_scale)
+            self._busy_until = now + self.params.readout_s
+            self.clock.hold(self.name, self._busy_until)
+            # Also at least 20 ms of wall time, so a duplicated request frame finds the box
+            # still busy even when the simulated clock runs fast (not physical time: not held).
+            self._guard_until_wall = time.monotonic() + 0.02
             if self.on_fire is not None:
                 self.on_fire(self.counter, now)
+
+    def _busy(self, now: float) -> bool:
+        return now < self._busy_until or time.monotonic() < self._guard_until_wall
 
     def inject_busy(self, count: int = 1) -> None:
         with self._lock:

@@ -14,6 +14,7 @@ position plus fresh noise. `true_position()` is the physical pose (no encoder of
 
 from __future__ import annotations
 
+import math
 import threading
 import zlib
 from dataclasses import dataclass
@@ -114,7 +115,7 @@ class MotionSim:
                 coords,
                 np.array([home[c] for c in coords]),
                 np.zeros(len(coords)),
-                Profile(0.0, 0.0),
+                Profile(-params.settle_s, 0.0),  # at rest, settled, from the start
             )
             for g, coords in SPEED_GROUPS[rmap.kind].items()
         }
@@ -128,14 +129,18 @@ class MotionSim:
         self._obstacles = [_ObstacleState(o) for o in params.obstacles]
         self._estops = sorted(params.estop_at_s)
         self._t_last = 0.0
+        self._publish()
 
     # -- register access (called by the RTU responder) -----------------------------------
     def read(self, table: str, address: int, count: int) -> list[int]:
         with self._lock:
+            if table == "input":  # the host looks at the axis: a moving one makes time run
+                self.clock.release(self.name)
             # One instant for the events and the reply: reading the clock twice let a reply
             # show an obstacle as cleared before its clearing (and the auto-resume) was applied.
             now = self.clock.now()
             self._advance(now)
+            self._publish()
             if table == "holding":
                 try:
                     return [self._holding[a] for a in range(address, address + count)]
@@ -178,6 +183,8 @@ class MotionSim:
                 except ModbusReject:
                     self._holding = previous
                     raise
+                finally:
+                    self._publish()
 
     def read_coils(self, address: int, count: int) -> list[bool]:
         raise ModbusReject(ILLEGAL_FUNCTION)
@@ -198,6 +205,7 @@ class MotionSim:
             self._advance(now)
             self._halt(now, ESTOP_DECEL_FACTOR)
             self._fault_code = code
+            self._publish()
 
     def press_estop(self) -> None:
         """The hardware e-stop button on this device."""
@@ -206,14 +214,17 @@ class MotionSim:
             self._advance(now)
             self._halt(now, ESTOP_DECEL_FACTOR)
             self._estop = True
+            self._publish()
 
     def add_obstacle(self, obstacle: Obstacle) -> None:
         with self._lock:
             self._obstacles.append(_ObstacleState(obstacle))
+            self._publish()
 
     def true_position(self) -> dict[str, float]:
         """The physical pose now (sim truth, without encoder offset or noise)."""
         with self._lock:
+            self.clock.release(self.name)
             now = self.clock.now()
             self._advance(now)
             return self._true_at(now)
@@ -240,6 +251,19 @@ class MotionSim:
                 )
             out.update(zip(g.coords, (float(v) for v in pos), strict=True))
         return out
+
+    def _publish(self) -> None:
+        """Tell the clock until when this device is physically busy (`SimClock.hold`): the end
+        of its motion and settling; indefinitely while e-stops or obstacles are scheduled or a
+        resume is pending (their instants are simulated times the clock must reach)."""
+        if self._estops or self._resume_pending or any(not o.cleared for o in self._obstacles):
+            until = math.inf
+        else:
+            until = max(
+                g.profile.t_end + (self.params.settle_s if g.complete else 0.0)
+                for g in self._groups.values()
+            )
+        self.clock.hold(self.name, until)
 
     def _moving(self, t: float) -> bool:
         return any(g.profile.moving(t) for g in self._groups.values())

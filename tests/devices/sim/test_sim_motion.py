@@ -18,6 +18,12 @@ class ScriptedClock:
     def now(self) -> float:
         return self.queue.pop(0) if self.queue else self.t
 
+    def hold(self, name: str, until_s: float) -> None:
+        """The scripted time does not stop for idle devices (`SimClock.hold`)."""
+
+    def release(self, name: str) -> None:
+        """Nor wait to be looked at (`SimClock.release`)."""
+
 
 def _agv(clock: ScriptedClock) -> tuple[MotionSim, MotionMap]:
     cfg = quick_config(time_scale=1.0)
