@@ -7,13 +7,25 @@ kinematics from configs/devices/): acquisition, and separately the calibration's
 (the paper's time is the acquisition; its calibration is not in Table 5). Printed as hours and
 as ratios to each instrument of the paper.
 
-Usage: .venv/bin/python bench/campaign_time.py
+"Predicted vs simulated clock": the model against the simulators' physical clock
+(`devices.sim.devices.SimClock`) on the default plan and on the plan designed to
+``--target-u-mm`` (default 0.008, as `ivmp plan --target-u-mm 0.008`): the plan's stations are
+driven through the real drivers on the simulated devices (no cameras: a station is a move and a
+trigger; the host's time between them is not platform time), and the simulated time of the
+last trigger is set against the model's acquisition time (its plate campaign apart: the
+simulators have no plate).
+
+Usage: .venv/bin/python bench/campaign_time.py [--target-u-mm 0.008] [--no-clock]
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
+import time
 from pathlib import Path
+
+import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -32,7 +44,46 @@ PAPER_H = {  # Table 5: targets -> (IVMP, laser scanner, API tracker 3, theodoli
 }
 
 
+def simulated_clock_s(stations: pd.DataFrame) -> float:
+    """The simulators' physical clock at the last trigger after visiting ``stations`` from
+    home (the demo's devices: configs/devices/ at the demo's time scale)."""
+    from devices.platform import Platform, Station
+    from devices.sim.cli import quick_config, run_simulators
+
+    devices = quick_config(load_devices_config(DEFAULT_CONFIG_DIR), 50.0)
+    last_us = 0
+    with run_simulators(devices, seed=0) as sims, Platform(devices.platform, ports=sims) as pf:
+        for row in stations.to_dict(orient="records"):
+            pf.move_to(Station.from_mapping(row))
+            last_us = pf.trigger().device_time_us
+    return last_us / 1e6
+
+
+def clock_table(target_u_mm: float) -> None:
+    from flows.plan_command import plan_stage_params
+    from tasks.plan import plan_and_predict
+
+    print("\npredicted vs simulated clock (acquisition, s; ratio = predicted / simulated)\n")
+    print("| plan | stations | predicted s | simulated clock s | ratio | wall s |")
+    print("|---|---|---|---|---|---|")
+    for label, target in (("default", None), (f"designed to {target_u_mm:g} mm", target_u_mm)):
+        args = argparse.Namespace(scene=None, set=[], target_u_mm=target)
+        plan, _, _, ct = plan_and_predict(plan_stage_params(args))
+        predicted = ct.total_s - ct.breakdown["calibrating"]
+        t0 = time.perf_counter()
+        clock = simulated_clock_s(plan.stations)
+        print(
+            f"| {label} | {len(plan.stations)} | {predicted:.1f} | {clock:.1f} | "
+            f"{predicted / clock:.3f} | {time.perf_counter() - t0:.0f} |",
+            flush=True,
+        )
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--target-u-mm", type=float, default=0.008)
+    ap.add_argument("--no-clock", action="store_true", help="only the Table 5 comparison")
+    args = ap.parse_args()
     kin = kinematics_from(load_devices_config(DEFAULT_CONFIG_DIR))
     rig = default_rig()
     print(
@@ -49,6 +100,8 @@ def main() -> None:
             f"{n:7d}  {len(plan.stations):8d}  {acq:10.3f}  {cal:10.3f}  {ivmp:12.2f}  "
             f"{acq / ivmp:15.2f}  {acq / tracker:12.2f}  {acq / theo:15.2f}"
         )
+    if not args.no_clock:
+        clock_table(args.target_u_mm)
 
 
 if __name__ == "__main__":

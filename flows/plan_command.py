@@ -48,8 +48,10 @@ def plan_stage_params(args: argparse.Namespace) -> Any:
 
 def run_keys(record: dict[str, Any]) -> dict[str, Any]:
     """The demo JSON's prediction keys (contract 15): ``predicted_flatness_u_mm``,
-    ``predicted_campaign_s`` from the plan stage, ``campaign_s`` = the simulated clock at the
-    acquisition's last trigger (physical seconds since the simulators started)."""
+    ``predicted_campaign_s`` (stations and plate campaign) and ``predicted_acquisition_s`` (the
+    stations alone) from the plan stage, ``campaign_s`` = the simulated clock at the
+    acquisition's last trigger (physical seconds since the simulators started; compare it with
+    ``predicted_acquisition_s``)."""
     from tasks.schemas import IMAGES
     from tasks.store import Store
 
@@ -60,6 +62,7 @@ def run_keys(record: dict[str, Any]) -> dict[str, Any]:
         summary = json.loads((Path(ref.dir) / "plan.json").read_text())
         out["predicted_flatness_u_mm"] = summary.get("predicted_flatness_u_mm")
         out["predicted_campaign_s"] = summary.get("predicted_campaign_s")
+        out["predicted_acquisition_s"] = summary.get("predicted_acquisition_s")
         if "target_flatness_u_mm" in summary:
             out["target_flatness_u_mm"] = summary["target_flatness_u_mm"]
     if "acquire" in record["stages"]:

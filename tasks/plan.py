@@ -32,7 +32,7 @@ from tasks.schemas import COVERAGE, PLAN_IMAGES, PREDICTED_POINTS, STATIONS
 from tasks.stage import StageResult, StageSpec, run_stage, stage_task_options
 from tasks.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("plan", 2)
+SPEC = StageSpec("plan", 3)  # 3: campaign time without the driver's polling latency
 
 
 def kinematics_from(devices: DevicesConfig) -> CampaignKinematics:
@@ -46,13 +46,14 @@ def kinematics_from(devices: DevicesConfig) -> CampaignKinematics:
         agv_speed_mm_s=spd.get("agv", {}).get("linear_mm_s", 500.0),
         agv_accel_mm_s2=sim["agv"].accel.get("linear_mm_s", 300.0),
         agv_settle_s=sim["agv"].settle_s,
+        agv_turn_speed_deg_s=spd.get("agv", {}).get("angular_deg_s", 10.0),
+        agv_turn_accel_deg_s2=sim["agv"].accel.get("angular_deg_s", 20.0),
         lift_speed_mm_s=spd.get("lift", {}).get("speed_mm_s", 100.0),
         lift_accel_mm_s2=sim["lift"].accel.get("speed_mm_s", 200.0),
         lift_settle_s=sim["lift"].settle_s,
         axis_speed_deg_s=min(spd.get(a, {}).get("speed_deg_s", 30.0) for a in axes),
         axis_accel_deg_s2=min(sim[a].accel.get("speed_deg_s", 60.0) for a in axes),
         axis_settle_s=max(sim[a].settle_s for a in axes),
-        poll_s=devices.platform.motion.poll_interval_s,
         readout_s=devices.simulator.trigger.readout_s,
         home_agv_xy_mm=(sim["agv"].home.get("x_mm", 0.0), sim["agv"].home.get("y_mm", 0.0)),
         home_lift_mm=sim["lift"].home.get("height_mm", 450.0),
@@ -125,6 +126,8 @@ def summary(plan: Plan, pred: Prediction | str | None, ct: Any, params: PlanStag
         "min_images_per_target": int(plan.coverage["n_images"].min()),
         "min_best_angle_deg": float(plan.coverage["best_angle_deg"].min()),
         "predicted_campaign_s": ct.total_s,
+        # What the simulated clock measures (`campaign_s`): the stations, the plate campaign apart.
+        "predicted_acquisition_s": ct.total_s - ct.breakdown["calibrating"],
         "campaign_breakdown_s": ct.breakdown,
         "plate_views": int(params.views.n_views),
         "design_moves": list(params.plan.design_moves),

@@ -92,7 +92,12 @@ def section(
         figures["predicted_sigma_map"] = sigma_map(pred, dpi)
         data = base64.b64encode(figures["predicted_sigma_map"]).decode()
         fig_html = f'<img id="predicted_sigma_map" src="data:image/png;base64,{data}" alt="predicted sigma map">'
-    rows.append(_row("campaign (acquisition)", plan.get("predicted_campaign_s"), campaign_s, "s"))
+    acquisition_s = plan.get("predicted_acquisition_s")
+    if acquisition_s is None and "predicted_campaign_s" in plan:  # plan.json before version 3
+        acquisition_s = plan["predicted_campaign_s"] - plan.get("campaign_breakdown_s", {}).get(
+            "calibrating", 0.0
+        )
+    rows.append(_row("campaign (acquisition)", acquisition_s, campaign_s, "s"))
     breakdown = "".join(
         f"<tr><td>{html.escape(k)}</td><td>{v:.1f}</td></tr>"
         for k, v in plan.get("campaign_breakdown_s", {}).items()

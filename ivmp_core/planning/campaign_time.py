@@ -3,8 +3,11 @@
 The platform moves every device of a station at once (`devices.platform.Platform.move_to`
 commands them all, then waits until all are settled), so a station costs the slowest device's
 rest-to-rest trapezoid (speed and acceleration limits, `devices/sim/motion_profile.travel_time`
-is the same law) plus that device's settle time, plus the driver's polling latency, then the
-trigger (exposure and the trigger box's readout). Image transfer overlaps the drive to the next
+is the same law; the AGV's straight line and its heading turn at once) plus that device's
+settle time, then the trigger (exposure and the trigger box's readout). Physical platform time
+only, what the simulators' physical clock counts (`devices.sim.devices.SimClock`): the host's
+own latency (the driver polling for "in position", commanding the axes one by one) is not
+platform time and not counted. Image transfer overlaps the drive to the next
 station (the acquisition reads the frames while the platform moves on), so it only costs time
 when it is longer than that drive. The route starts at the AGV's and the axes' home position.
 
@@ -36,13 +39,14 @@ class CampaignKinematics(Params):
     agv_speed_mm_s: float = Field(default=500.0, gt=0.0)
     agv_accel_mm_s2: float = Field(default=300.0, gt=0.0)
     agv_settle_s: float = Field(default=1.0, ge=0.0)
+    agv_turn_speed_deg_s: float = Field(default=10.0, gt=0.0)
+    agv_turn_accel_deg_s2: float = Field(default=20.0, gt=0.0)
     lift_speed_mm_s: float = Field(default=100.0, gt=0.0)
     lift_accel_mm_s2: float = Field(default=200.0, gt=0.0)
     lift_settle_s: float = Field(default=0.3, ge=0.0)
     axis_speed_deg_s: float = Field(default=30.0, gt=0.0)
     axis_accel_deg_s2: float = Field(default=60.0, gt=0.0)
     axis_settle_s: float = Field(default=0.2, ge=0.0)
-    poll_s: float = Field(default=0.05, ge=0.0)
     exposure_s: float = Field(default=0.01, ge=0.0)
     readout_s: float = Field(default=0.05, ge=0.0)
     transfer_s: float = Field(default=0.0, ge=0.0)
@@ -75,19 +79,32 @@ def campaign_time(
     stations: pd.DataFrame, kin: CampaignKinematics, plate_views: int = 0
 ) -> CampaignTime:
     """Time of visiting ``stations`` (route order; the STATIONS columns ``agv_x_mm, agv_y_mm,
-    lift_mm, yaw_deg, pitch_deg, roll_deg``) from home, one shot each, plus the calibration's
-    ``plate_views``."""
+    lift_mm, yaw_deg, pitch_deg, roll_deg`` and, when present, ``agv_heading_deg``) from home,
+    one shot each, plus the calibration's ``plate_views``."""
     parts = dict.fromkeys(BREAKDOWN, 0.0)
-    here = np.array([*kin.home_agv_xy_mm, kin.home_lift_mm, 0.0, 0.0, 0.0])
+    here = np.array([*kin.home_agv_xy_mm, kin.home_lift_mm, 0.0, 0.0, 0.0, 0.0])
+    if "agv_heading_deg" not in stations:
+        stations = stations.assign(agv_heading_deg=0.0)
     per_station = []
     shot = kin.exposure_s + kin.readout_s
     prev_transfer = 0.0
     for row in stations.itertuples(index=False):
         there = np.array(
-            [row.agv_x_mm, row.agv_y_mm, row.lift_mm, row.yaw_deg, row.pitch_deg, row.roll_deg]
+            [
+                row.agv_x_mm,
+                row.agv_y_mm,
+                row.lift_mm,
+                row.yaw_deg,
+                row.pitch_deg,
+                row.roll_deg,
+                row.agv_heading_deg,
+            ]
         )
-        drive = travel_time_s(
-            float(np.hypot(*(there[:2] - here[:2]))), kin.agv_speed_mm_s, kin.agv_accel_mm_s2
+        drive = max(
+            travel_time_s(
+                float(np.hypot(*(there[:2] - here[:2]))), kin.agv_speed_mm_s, kin.agv_accel_mm_s2
+            ),
+            travel_time_s(there[6] - here[6], kin.agv_turn_speed_deg_s, kin.agv_turn_accel_deg_s2),
         )
         lift = travel_time_s(there[2] - here[2], kin.lift_speed_mm_s, kin.lift_accel_mm_s2)
         rot = max(
@@ -105,9 +122,9 @@ def campaign_time(
         travel = {"driving": drive, "lifting": lift, "rotating": rot}[slowest]
         move = max(ends[slowest], prev_transfer)
         parts[slowest] += travel
-        parts["settling"] += move - travel + kin.poll_s
+        parts["settling"] += move - travel
         parts["exposing"] += shot
-        per_station.append(move + kin.poll_s + shot)
+        per_station.append(move + shot)
         prev_transfer = kin.transfer_s
         here = there
     parts["exposing"] += prev_transfer  # the last station's frames

@@ -29,6 +29,9 @@ def test_block_predicted_beside_achieved(tmp_path: Path) -> None:
     assert f"{predicted['predicted_flatness_u_mm']:.4f}" in block and "0.0123" in block
     for part in ("driving", "lifting", "rotating", "exposing", "calibrating"):
         assert part in block
+    # The acquisition row predicts what the simulated clock measures: the plate campaign apart.
+    acq = predicted["predicted_campaign_s"] - predicted["campaign_breakdown_s"]["calibrating"]
+    assert predicted["predicted_acquisition_s"] == acq and f"{acq:.4f}" in block
     page = '<nav><a href="#x">x</a></nav><h2 id="provenance">P</h2>'
     out = report_design.insert(page, block)
     assert out.index("Network design: predicted") < out.index('id="provenance"')

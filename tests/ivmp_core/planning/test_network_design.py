@@ -35,7 +35,7 @@ def test_sigma_model_size_and_obliquity() -> None:
 def test_travel_time_and_campaign_breakdown() -> None:
     assert travel_time_s(1000.0, 500.0, 300.0) == pytest.approx(1000 / 500 + 500 / 300)
     assert travel_time_s(100.0, 500.0, 300.0) == pytest.approx(2 * np.sqrt(100 / 300))
-    kin = CampaignKinematics(poll_s=0.0, exposure_s=0.0, readout_s=0.0, plate_view_s=10.0)
+    kin = CampaignKinematics(exposure_s=0.0, readout_s=0.0, plate_view_s=10.0)
     st = pd.DataFrame(
         dict(agv_x_mm=[3000.0], agv_y_mm=[0.0], lift_mm=[450.0], yaw_deg=[0.0], pitch_deg=[0.0])
     ).assign(roll_deg=90.0)
@@ -47,6 +47,9 @@ def test_travel_time_and_campaign_breakdown() -> None:
     assert ct.breakdown["rotating"] == 0.0 and roll < drive
     assert ct.breakdown["calibrating"] == pytest.approx(30.0)
     assert ct.total_s == pytest.approx(drive + kin.agv_settle_s + 30.0)
+    # The AGV turns while it drives: a 90 deg turn in place costs the turn's trapezoid.
+    turn = campaign_time(st.assign(agv_x_mm=0.0, agv_heading_deg=90.0), kin)
+    assert turn.breakdown["driving"] == pytest.approx(90 / 10 + 10 / 20)
 
 
 @pytest.fixture(scope="module")
