@@ -7,9 +7,10 @@ observation-level campaign, `plate_observations`). Each calibration's error agai
 simulator's true rig is set against its own 24 x 24 covariance: chi2 / dof (1 = honest; above 1
 the covariance is understated) and the largest |z| of a parameter. The truth only scores.
 
-Measured 2026-12-24 (seeds 1, 2, 7): rendered chi2 / dof 1.44, 1.86, 1.61 (72 dof pooled: 1.64,
-p ~ 4e-4) with a dot residual of 0.005 px; projected 0.97 over 20 seeds. The rendered plate
-calibration's covariance is understated (about 1.28x in sd), mostly in the distortion terms.
+Measured 2026-12-24 (seeds 1, 2, 3, 7): rendered chi2 / dof 1.44, 1.86, 1.12, 1.61 (96 dof
+pooled: 1.51, p ~ 1e-3) with a dot residual of 0.005 px; projected 0.97 over 20 seeds. The
+rendered plate calibration's covariance is understated (about 1.23x in sd), mostly in the
+distortion terms.
 
 Usage: .venv/bin/python bench/calibration_honesty.py [--seeds 1-3] [--projected-only]
 """
