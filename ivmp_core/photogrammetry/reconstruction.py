@@ -207,6 +207,8 @@ def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> Ini
         summary={
             "first_station": reg.first_station,
             "rig_fit_rms_px": reg.rig_fit_rms_px,
+            "pairing_suspects": {str(s): r for s, r in sorted(reg.pairing_suspects.items())},
+            "pairing_hint": reg.pairing_hint,
             "epipolar_tolerance_px": match.epipolar_tolerance_px,
             "projection_tolerance_px": match.projection_tolerance_px,
             "n_registered": len(reg.poses),

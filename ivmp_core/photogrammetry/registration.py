@@ -49,7 +49,10 @@ class Registration:
     ``poses`` station -> rig_from_world 4x4; ``method`` / ``n_inliers`` per registered station;
     ``reasons`` per station that is not registered; ``coded_points`` code -> (3,) mm;
     ``coded_used`` (N,) bool coded rows that support their point; ``rejected`` row -> reason
-    for coded rows that do not; ``first_station``; ``rig_fit_rms_px`` of the first station.
+    for coded rows that do not; ``first_station``; ``rig_fit_rms_px`` of the first station;
+    ``pairing_suspects`` station -> its rig fit RMS (px) for the later stations whose coded
+    targets (most of them, not one misread) do not fit the rig while most stations do: their
+    images may be mispaired, registered or not; ``pairing_hint`` says so in one line.
     """
 
     poses: Poses
@@ -61,6 +64,8 @@ class Registration:
     rejected: dict[int, str] = field(default_factory=dict)
     first_station: int = -1
     rig_fit_rms_px: float = float("nan")
+    pairing_suspects: dict[int, float] = field(default_factory=dict)
+    pairing_hint: str | None = None  # one line naming them, their RMS and what may be wrong
 
 
 class PoseSolver:
@@ -132,6 +137,7 @@ class _StereoFit:
     rms_px: float
     sigma_px: float
     limit_px: float
+    median_px: float  # median residual length: a misread code or two leave it small
 
 
 def _stereo_fit(
@@ -146,7 +152,8 @@ def _stereo_fit(
     )
     sigma = float(np.median(views.sigma_px[rows]))
     limit = max(params.rig_fit_min_px, params.rig_fit_sigma_factor * sigma)
-    return _StereoFit(rows, points, _rms(res), sigma, limit)
+    median = float(np.nanmedian(np.linalg.norm(res, axis=1))) if len(res) else float("nan")
+    return _StereoFit(rows, points, _rms(res), sigma, limit, median)
 
 
 def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registration:
@@ -181,19 +188,13 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
         if len(both[s]) >= params.min_first_station_targets
     }
     fit0 = fits[first]
+    bad = [s for s, f in fits.items() if not f.rms_px <= f.limit_px]
+    good = [s for s in fits if s not in bad]
+    # The rig fits most stations: the calibration is right; the pairs of the others are not.
+    mispaired = bool(bad) and len(good) >= 2 and len(good) > len(bad)
     if not fit0.rms_px <= fit0.limit_px:
-        bad = [s for s, f in fits.items() if not f.rms_px <= f.limit_px]
-        good = [s for s in fits if s not in bad]
-        if len(good) >= 2 and len(good) > len(bad):
-            # The rig fits most stations: the calibration is right; these pairs are not.
-            worst = ", ".join(f"{s} ({fits[s].rms_px:.1f} px)" for s in bad[:5])
-            more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
-            raise InputError(
-                f"station(s) {worst}{more} do not fit the rig while {len(good)} other stations do"
-                f" (median RMS {np.median([fits[s].rms_px for s in good]):.2f} px, limit "
-                f"{fit0.limit_px:.2f} px): the pairing of main and assistant images may be wrong "
-                "there (images of different stations, or a camera's files sorted differently)"
-            )
+        if mispaired:
+            raise InputError(_pairing_hint(fits, bad, good))
         raise InputError(
             f"the rig does not fit the images: station {first}'s {len(both[first])} coded targets "
             f"reproject with RMS {fit0.rms_px:.2f} px (limit {fit0.limit_px:.2f} px, sigma "
@@ -210,6 +211,10 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
         coded_used=np.zeros(len(views.code), dtype=bool),
         first_station=first,
         rig_fit_rms_px=fit_rms,
+        # Later stations: only where most of their coded targets are off (not one misread).
+        pairing_suspects={s: fits[s].rms_px for s in bad if fits[s].median_px > fits[s].limit_px}
+        if mispaired
+        else {},
     )
     solver = PoseSolver(rig, params)
     excluded = np.zeros(len(views.code), dtype=bool)
@@ -284,7 +289,25 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
                 if n
                 else "shares no coded targets with the registered stations"
             )
+    for s in reg.pairing_suspects:
+        if s in reg.reasons:
+            reg.reasons[s] = f"{_pairing_hint(fits, [s], good)}; {reg.reasons[s]}"
+    if reg.pairing_suspects:
+        reg.pairing_hint = _pairing_hint(fits, sorted(reg.pairing_suspects), good)
     return reg
+
+
+def _pairing_hint(fits: dict[int, _StereoFit], bad: list[int], good: list[int]) -> str:
+    """'station(s) S (RMS px), ... do not fit the rig while N other stations do (...): the
+    pairing of main and assistant images may be wrong there (...)'."""
+    worst = ", ".join(f"{s} ({fits[s].rms_px:.1f} px)" for s in bad[:5])
+    more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+    return (
+        f"station(s) {worst}{more} do not fit the rig while {len(good)} other stations do"
+        f" (median RMS {np.median([fits[s].rms_px for s in good]):.2f} px, limit "
+        f"{max(fits[s].limit_px for s in bad):.2f} px): the pairing of main and assistant images "
+        "may be wrong there (images of different stations, or a camera's files sorted differently)"
+    )
 
 
 def refine_coded_points(

@@ -123,3 +123,40 @@ def test_mispaired_images_are_named_as_a_pairing_problem_not_the_calibration(sim
     wrong = RIG.model_copy(update={"R": tuple(tuple(float(v) for v in r) for r in tilt)})
     with pytest.raises(InputError, match="is the calibration from these cameras"):
         register_coded(prepare_views(sim.observations, sim.images, wrong, 0.05), wrong, PARAMS)
+
+
+def test_a_mispaired_later_station_is_named_with_its_rms(sim: Sim) -> None:
+    """Issue 21: the pairing hint fires for any station, not only the first one."""
+    first = register_coded(prepare_views(sim.observations, sim.images, RIG, 0.05), RIG, PARAMS)
+    assert not first.pairing_suspects and first.pairing_hint is None  # the correct pairing
+    a, b = 10, 20  # neither is the first station (checked below)
+    images = sim.images.copy()
+    assistant = images["camera"] == "assistant"
+    # One assistant image swapped between two later stations (a camera's files out of order).
+    for x, y in ((a, b), (b, a)):
+        images.loc[assistant & (sim.images["station_id"] == x), "station_id"] = y
+    reg = register_coded(prepare_views(sim.observations, images, RIG, 0.05), RIG, PARAMS)
+    assert reg.first_station not in (a, b)
+    assert set(reg.pairing_suspects) == {a, b}
+    # Their coded targets reproject thousands of pixels off where the others fit to < 0.1 px.
+    assert min(reg.pairing_suspects.values()) > 100 * max(first.rig_fit_rms_px, 0.01)
+    hint = reg.pairing_hint or ""
+    assert "pairing of main and assistant images may be wrong" in hint
+    for s in (a, b):
+        assert f"{s} ({reg.pairing_suspects[s]:.1f} px)" in hint
+    assert "calibration" not in hint
+
+
+def test_one_misread_code_is_not_called_a_pairing_problem(sim: Sim) -> None:
+    obs = sim.observations.copy()
+    st = sim.images.set_index("image_id")["station_id"]
+    cam = sim.images.set_index("image_id")["camera"]
+    coded = obs["code_id"].notna().to_numpy()
+    rows = np.flatnonzero(
+        coded
+        & (obs["image_id"].map(st) == 10).to_numpy()
+        & (obs["image_id"].map(cam) == "main").to_numpy()
+    )
+    obs.loc[rows[:2], "code_id"] = obs.loc[rows[:2], "code_id"].to_numpy()[::-1]  # two swapped
+    reg = register_coded(prepare_views(obs, sim.images, RIG, 0.05), RIG, PARAMS)
+    assert not reg.pairing_suspects and reg.pairing_hint is None
