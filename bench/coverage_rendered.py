@@ -16,6 +16,9 @@ the table gives the binomial probability of the observed count or fewer under 95
 
 Usage: .venv/bin/python bench/coverage_rendered.py [--seeds 31-50] [--full] [--store DIR]
        [--port 4291] [--set KEY=VALUE ...]
+       .venv/bin/python bench/coverage_rendered.py [--full] --summarise LOG [LOG ...]
+(the second form prints the table of the seed lines of earlier runs, e.g. one seed range split
+over several processes with their own --store and --port)
 Quick mode takes ~1 min per seed on an idle 2-core machine (longer when shared); --full is
 ~10x that.
 """
@@ -26,6 +29,7 @@ import argparse
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -76,6 +80,53 @@ def run_seed(seed: int, full: bool, env: dict[str, str], sets: list[str]) -> dic
     }
 
 
+def print_table(mode: str, ok: list[dict[str, object]]) -> None:
+    """The coverage table of scored runs (keys true_mm, raw_mm, estimate_mm, u_mm, covered,
+    baseline_covered)."""
+    n = len(ok)
+    k = sum(bool(r["covered"]) for r in ok)
+    kb = sum(bool(r["baseline_covered"]) for r in ok)
+    err = np.array([float(r["estimate_mm"]) - float(r["true_mm"]) for r in ok])  # type: ignore[arg-type]
+    raw = np.array([float(r["raw_mm"]) - float(r["true_mm"]) for r in ok])  # type: ignore[arg-type]
+    u = np.array([float(r["u_mm"]) for r in ok])  # type: ignore[arg-type]
+    sd = float(np.sqrt(np.mean(err**2)))
+    print()
+    print(f"| {mode} demos, {n} seeds | ours (bias-corrected) | GUM S1 plain interval |")
+    print("|---|---|---|")
+    print(f"| covered | {k}/{n} ({100 * k / n:.0f} %) | {kb}/{n} ({100 * kb / n:.0f} %) |")
+    print(f"| P(<= covered if 95 %) | {binomial_cdf(k, n):.3f} | {binomial_cdf(kb, n):.3f} |")
+    print(f"| mean estimate - true, mm | {err.mean():+.4f} | raw {raw.mean():+.4f} |")
+    print(f"| RMS (estimate - true), mm | {sd:.4f} | raw {float(np.sqrt(np.mean(raw**2))):.4f} |")
+    print(f"| mean reported u, mm | {u.mean():.4f} | |")
+    print(f"| u / RMS error (1: honest) | {u.mean() / sd:.2f} | |")
+
+
+SEED_LINE = re.compile(
+    r"^seed\s+(?P<seed>\d+)\s+true (?P<true>\S+)\s+raw (?P<raw>\S+)\s+estimate (?P<est>\S+)"
+    r"\s+u (?P<u>\S+)\s+95 % \[\S+, \S+\]\s+covered (?P<cov>\w+)\s+GUM-S1 (?P<base>\w+)"
+)
+
+
+def rows_from_logs(paths: list[str]) -> list[dict[str, object]]:
+    """The per-seed lines of earlier runs of this bench (one seed range split over several
+    processes), first line per seed."""
+    rows: dict[int, dict[str, object]] = {}
+    for path in paths:
+        for line in Path(path).read_text().splitlines():
+            m = SEED_LINE.match(line)
+            if m and int(m["seed"]) not in rows:
+                rows[int(m["seed"])] = {
+                    "seed": int(m["seed"]),
+                    "true_mm": float(m["true"]),
+                    "raw_mm": float(m["raw"]),
+                    "estimate_mm": float(m["est"]),
+                    "u_mm": float(m["u"]),
+                    "covered": m["cov"] == "True",
+                    "baseline_covered": m["base"] == "True",
+                }
+    return [rows[k] for k in sorted(rows)]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="31-50", help="first-last (inclusive)")
@@ -83,7 +134,20 @@ def main() -> int:
     ap.add_argument("--store", default=None, help="store root (default: a temporary folder)")
     ap.add_argument("--port", type=int, default=4291, help="port of this bench's Prefect server")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument(
+        "--summarise",
+        nargs="+",
+        metavar="LOG",
+        help="only print the table of the seed lines in these logs of earlier runs",
+    )
     args = ap.parse_args()
+    if args.summarise:
+        logged = rows_from_logs(args.summarise)
+        seeds = ", ".join(str(r["seed"]) for r in logged)
+        print(f"{len(logged)} seeds from {len(args.summarise)} log(s): {seeds}")
+        if logged:
+            print_table("full" if args.full else "quick", logged)
+        return 0 if logged else 1
     root = Path(args.store or tempfile.mkdtemp(prefix="ivmp-coverage-"))
     env = {
         **os.environ,
@@ -118,22 +182,7 @@ def main() -> int:
     if not ok:
         print("no scored run")
         return 1
-    n = len(ok)
-    k = sum(bool(r["covered"]) for r in ok)
-    kb = sum(bool(r["baseline_covered"]) for r in ok)
-    err = np.array([float(r["estimate_mm"]) - float(r["true_mm"]) for r in ok])  # type: ignore[arg-type]
-    raw = np.array([float(r["raw_mm"]) - float(r["true_mm"]) for r in ok])  # type: ignore[arg-type]
-    u = np.array([float(r["u_mm"]) for r in ok])  # type: ignore[arg-type]
-    sd = float(np.sqrt(np.mean(err**2)))
-    print()
-    print(f"| {mode} demos, {n} seeds | ours (bias-corrected) | GUM S1 plain interval |")
-    print("|---|---|---|")
-    print(f"| covered | {k}/{n} ({100 * k / n:.0f} %) | {kb}/{n} ({100 * kb / n:.0f} %) |")
-    print(f"| P(<= covered if 95 %) | {binomial_cdf(k, n):.3f} | {binomial_cdf(kb, n):.3f} |")
-    print(f"| mean estimate - true, mm | {err.mean():+.4f} | raw {raw.mean():+.4f} |")
-    print(f"| RMS (estimate - true), mm | {sd:.4f} | raw {float(np.sqrt(np.mean(raw**2))):.4f} |")
-    print(f"| mean reported u, mm | {u.mean():.4f} | |")
-    print(f"| u / RMS error (1: honest) | {u.mean() / sd:.2f} | |")
+    print_table(mode, ok)
     failed = len(rows) - len(ok)
     if failed:
         print(f"\n{failed} run(s) failed or could not be scored")
