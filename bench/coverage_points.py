@@ -9,7 +9,11 @@ simulation check):
 1. per run and pooled: the reported sigma / actual RMS error of the 3-D points per axis
    (antenna frame: x along the panel, y across it in its plane, z its normal), after the rigid
    alignment of bench/accuracy.py (as bench/sigma_check.py computes them);
-2. the flatness error (estimate - true) over the runs: its standard deviation against the
+2. per run, the raw minimum zone's error split by what caused it: the z errors' smooth part
+   (a quadratic over the panel: bending, which moves the figure one to one and only the
+   covariance can cover) and their rough remainder (per-point noise: the noise bias, which the
+   bias correction estimates: `flatness_bias_mm` beside it), each alone on the true points;
+3. the flatness error (estimate - true) over the runs: its standard deviation against the
    plan's ``predicted_flatness_u_mm`` (the prediction before any image, issue 20) and the
    mean reported u (``flatness_u_mm``), as ratios (1: honest; < 1: understated).
 
@@ -29,6 +33,8 @@ import pandas as pd
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.accuracy import rendered_errors  # noqa: E402
+from bench.sigma_check import _quadratic_projector  # noqa: E402
+from ivmp_core.flatness.minimum_zone import minimum_zone  # noqa: E402
 from tasks.stage_files import StoreError  # noqa: E402
 from tasks.store import Store  # noqa: E402
 
@@ -58,6 +64,13 @@ def run_row(store: Store, run_id: str) -> dict[str, object] | None:
         pass
     p3 = pd.read_parquet(adjust / "points3d.parquet")
     err, _, _ = rendered_errors(store, run, p3)
+    est = p3[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    true = est - err
+    smooth = _quadratic_projector(pd.DataFrame(true, columns=list(AXES))) @ err[:, 2]
+    f_true = minimum_zone(true).flatness_mm
+    split = {}
+    for name, dz in (("smooth", smooth), ("rough", err[:, 2] - smooth)):
+        split[name] = minimum_zone(true + np.c_[0 * dz, 0 * dz, dz]).flatness_mm - f_true
     estimate = flat.get("flatness_estimate_mm", flat.get("flatness_corrected_mm"))
     return {
         "run": run_id,
@@ -68,6 +81,10 @@ def run_row(store: Store, run_id: str) -> dict[str, object] | None:
         "u_mm": float(flat["flatness_u_mm"]),
         "predicted_u_mm": plan.get("predicted_flatness_u_mm"),
         "covered": sim.get("ci95_covers_truth"),
+        "raw_err_mm": float(flat["flatness_mm"]) - float(sim["true_flatness_mm"]),
+        "smooth_z_mm": split["smooth"],
+        "rough_z_mm": split["rough"],
+        "bias_mm": flat.get("flatness_bias_mm"),
     }
 
 
@@ -83,20 +100,24 @@ def main() -> int:
     print(f"{len(rows)} scored runs of {len(ids)} in {root}")
     if not rows:
         return 1
-    print("\n| run | seed | RMSE x / y / z mm | sigma / RMSE x / y / z | flatness err mm | u mm |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "\n| run | seed | RMSE x / y / z mm | sigma / RMSE x / y / z | flatness err mm | u mm |"
+        " raw err mm | from smooth z | from rough z | bias estimate |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         rmse, ratio = np.sqrt(r["err2"]), np.sqrt(r["sig2"] / r["err2"])  # type: ignore[operator]
         print(
             f"| {r['run']} | {r['seed']} | {' / '.join(f'{v:.4f}' for v in rmse)} |"
             f" {' / '.join(f'{v:.2f}' for v in ratio)} | {r['flat_err_mm']:+.4f} |"
-            f" {r['u_mm']:.4f} |"
+            f" {r['u_mm']:.4f} | {r['raw_err_mm']:+.4f} | {r['smooth_z_mm']:+.4f} |"
+            f" {r['rough_z_mm']:+.4f} | {float(r['bias_mm'] or 'nan'):.4f} |"
         )
     err2 = np.mean([r["err2"] for r in rows], axis=0)
     sig2 = np.mean([r["sig2"] for r in rows], axis=0)
     print(
         f"| pooled | {len(rows)} runs | {' / '.join(f'{v:.4f}' for v in np.sqrt(err2))} |"
-        f" {' / '.join(f'{v:.2f}' for v in np.sqrt(sig2 / err2))} | | |"
+        f" {' / '.join(f'{v:.2f}' for v in np.sqrt(sig2 / err2))} | | | | | | |"
     )
     fe = np.array([float(r["flat_err_mm"]) for r in rows])  # type: ignore[arg-type]
     u = np.array([float(r["u_mm"]) for r in rows])  # type: ignore[arg-type]
