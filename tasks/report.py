@@ -35,7 +35,7 @@ from tasks.store import StageRef, StageWriter, Store, code_version
 
 # 3: ISO 14253-1 decision rule on the bias-corrected estimate (report.decision_rule);
 # 4: the block of targets left out of the flatness (tasks.report_selection).
-SPEC = StageSpec("report", 4)
+SPEC = StageSpec("report", 5)
 
 
 class ReportStageParams(Params):

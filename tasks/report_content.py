@@ -32,7 +32,7 @@ from tasks.store import StageRef, Store
 NOT_VALIDATED = {
     "quick": (
         "interval not validated at this resolution: on rendered quick demos it covered the"
-        " true flatness in 9 of 12 runs (issue 21; u understated about 1.6x)"
+        " true flatness in 16 of 20 runs (seeds 71-90, issue 21; u understated about 1.2x)"
     ),
 }
 
