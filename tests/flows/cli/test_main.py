@@ -268,7 +268,10 @@ def test_sweep_on_a_dask_cluster(
             )
     assert [r["seed"] for r in out["rows"]] == [0, 1, 2]
     assert all(abs(r["error_mm"]) < 1e-6 for r in out["rows"])
-    assert "setting_task" in prefixes, prefixes  # the settings ran on the Dask workers
+    # The settings ran on the Dask workers: Dask names a task by its function's name.
+    from tasks.stages import sweep as sweep_stage
+
+    assert sweep_stage.SETTING.fn.__name__ in prefixes, prefixes
     # The sweep's flow run is in the managed server, not in a temporary ephemeral one.
     import urllib.request
 
