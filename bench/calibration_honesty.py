@@ -62,14 +62,13 @@ def honesty(cal: RigCalibration, truth: Rig) -> tuple[float, float, int]:
     return chi2 / k.sum(), float(np.max(np.abs(err[k] / sd[k]))), int(k.sum())
 
 
-def rendered_calibration(seed: int) -> tuple[RigCalibration, Rig]:
-    """The calibrate stage's simulated campaign of `ivmp demo --seed SEED`, run in-process."""
-    from flows.commands import demo_config
-
+def rendered_calibration(seed: int, quick: bool = False) -> tuple[RigCalibration, Rig]:
+    """The calibrate stage's simulated campaign of `ivmp demo [--quick] --seed SEED`, in-process."""
+    from flows.demo_config import demo_config
     from tasks.stages import calibrate
     from tasks.stages.calibrate import plate_view_boards
 
-    args = argparse.Namespace(scene=None, seed=seed, quick=False, set=[], target_u_mm=None)
+    args = argparse.Namespace(scene=None, seed=seed, quick=quick, set=[], target_u_mm=None)
     cfg = demo_config(args)
     sp = calibrate.stage_params(cfg.calibrate, cfg.rig, cfg.acquire.render, seed, True)
     campaign = sp.campaign

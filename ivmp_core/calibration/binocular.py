@@ -64,6 +64,10 @@ from ivmp_core.errors import InputError
 from ivmp_core.params import Params
 
 PIXEL_CONVENTION = "centre of the first (top-left) pixel = (0, 0); u right, v down"
+# A stated type-B term: rendered plates (sharp, bright 28 mm dots, s ~ 0.004 px) show a
+# calibration error 1.2x what s alone gives (chi2/dof 1.51, `bench/calibration_honesty.py`);
+# see `rig_quality`. It is negligible beside real images' residuals (0.05-0.5 px).
+CENTRING_FLOOR_PX = 0.0025
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 _TERM = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 
@@ -81,6 +85,9 @@ class CalibrationParams(Params):
     eccentricity_passes: int = Field(default=2, ge=0, le=10)
     """Circle boards: correct the dot centres for perspective eccentricity and calibrate again,
     this many times (`ivmp_core.calibration.plate_eccentricity`); 0 = use the ellipse centres."""
+    centring_floor_px: float = Field(default=CENTRING_FLOOR_PX, ge=0.0, le=1.0, allow_inf_nan=False)
+    """Systematic centring term (px) added in quadrature to the residual sigma in the
+    parameters' covariance (`rig_quality`); 0 = the residuals alone."""
     max_pair_rotation_deg: float = Field(default=10.0, gt=0)
     max_pair_offset_fraction: float = Field(default=0.25, gt=0)
     """A pair's own relative pose may differ from the pairs' medoid by at most this rotation
@@ -167,6 +174,8 @@ class RigCalibration:
     rejected: tuple[tuple[str, str], ...] = field(default=())
     eccentricity: dict[str, Any] = field(default_factory=dict)
     covariance: np.ndarray | None = None  # (24, 24), `rig_quality.COVARIANCE_PARAMETERS`
+    residual_sigma_px: float = float("nan")  # a posteriori, per coordinate
+    centring_floor_px: float = 0.0  # added to it in quadrature in `covariance`
 
     @property
     def baseline_mm(self) -> float:
@@ -207,6 +216,8 @@ class RigCalibration:
             else {
                 "parameters": list(COVARIANCE_PARAMETERS),
                 "matrix": self.covariance.tolist(),
+                "residual_sigma_px": self.residual_sigma_px,
+                "centring_floor_px": self.centring_floor_px,
             },
             "pixel_convention": PIXEL_CONVENTION,
             "distortion_model": "OpenCV k1, k2, p1, p2, k3",
@@ -404,7 +415,17 @@ def _calibrate_once(
         else:
             refinement = "fix_intrinsic (joint refinement diverged)"
     std = rig_std(
-        obj, img_m, img_a, cams[0], cams[1], cv2.Rodrigues(rot)[0], t, rvecs, tvecs, params.fix_k3
+        obj,
+        img_m,
+        img_a,
+        cams[0],
+        cams[1],
+        cv2.Rodrigues(rot)[0],
+        t,
+        rvecs,
+        tvecs,
+        params.fix_k3,
+        params.centring_floor_px,
     )
     single = [
         _single_pair_pose(o, pm, pa, cams) for o, pm, pa in zip(obj, img_m, img_a, strict=True)
@@ -429,6 +450,8 @@ def _calibrate_once(
         refinement=refinement,
         rejected=tuple((names[k], rejected[k]) for k in sorted(rejected)),
         covariance=std.covariance,
+        residual_sigma_px=std.sigma_px,
+        centring_floor_px=std.centring_floor_px,
     )
 
 

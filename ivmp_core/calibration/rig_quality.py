@@ -9,6 +9,12 @@ Jacobian comes from `cv2.projectPoints` and the chain rule through `cv2.composeR
 covariance is the usual s^2 (J^T J)^-1 with s^2 = SSR / (m - p). That is the linearised
 covariance of the joint solution; at a CALIB_FIX_INTRINSIC solution it still gives R, t
 sigmas that account for the intrinsics' own uncertainty (as estimated from the pairs).
+
+A systematic centring error that is the same wherever a dot falls in the image (illumination
+and blur pull every centre slightly, the same way in every view) leaves no residual: the
+distortion terms absorb it. s^2 alone then understates the covariance when the random part is
+tiny (sharp, bright plate dots: s ~ 0.004 px). `centring_floor_px` carries it as a stated
+type-B term, s_eff^2 = s^2 + floor^2, which matters only where s is of the floor's size.
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ class RigStd:
     main, assistant: (9,) fx, fy, cx, cy (px), k1, k2, p1, p2, k3 (0 where held fixed).
     rotation_vector_rad: (3,) of assistant_from_main's rotation vector; t_mm: (3,).
     sigma_px: a-posteriori residual standard deviation (per coordinate), px.
+    centring_floor_px: the stated systematic centring term added to it in quadrature, px.
     covariance: (24, 24) joint covariance of `COVARIANCE_PARAMETERS` (zero row and column
         for a parameter held fixed): what the adjustment needs to propagate the calibration.
     """
@@ -51,6 +58,7 @@ class RigStd:
     rotation_vector_rad: np.ndarray
     t_mm: np.ndarray
     sigma_px: float
+    centring_floor_px: float
     covariance: np.ndarray
 
 
@@ -65,6 +73,7 @@ def rig_std(
     board_rvecs: Sequence[np.ndarray],
     board_tvecs_mm: Sequence[np.ndarray],
     fix_k3: bool = False,
+    centring_floor_px: float = 0.0,
 ) -> RigStd:
     """Linearised standard deviations of every stereo calibration parameter.
 
@@ -75,6 +84,8 @@ def rig_std(
         rig_rvec, rig_t_mm: (3,) assistant_from_main at the solution.
         board_rvecs, board_tvecs_mm: per pair (3,) main_from_board at the solution.
         fix_k3: k3 was held fixed (its column is left out).
+        centring_floor_px: systematic centring term (px) added in quadrature to the residual
+            sigma (module docstring); 0 = the residuals alone.
     """
     keep = np.ones(_N_INTRINSICS, bool)
     if fix_k3:
@@ -117,6 +128,7 @@ def rig_std(
     res = np.concatenate(residuals)
     dof = max(len(res) - p, 1)
     s2 = float(res @ res) / dof
+    s2_eff = s2 + centring_floor_px**2
     # Columns span ~10 orders of magnitude (pose in mm vs k3): equilibrate before inverting,
     # or a truncated pseudo-inverse silently drops the weak directions -- the uncertain ones.
     scale = np.linalg.norm(jac_all, axis=0)
@@ -126,7 +138,7 @@ def rig_std(
         normal_inv = np.linalg.inv(js.T @ js)
     except np.linalg.LinAlgError:  # a degenerate set of views: report what is determined
         normal_inv = np.linalg.pinv(js.T @ js)
-    cov = s2 * normal_inv / np.outer(scale, scale)
+    cov = s2_eff * normal_inv / np.outer(scale, scale)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
 
     def intrinsics(cam: int) -> np.ndarray:
@@ -144,6 +156,7 @@ def rig_std(
         rotation_vector_rad=std[2 * ni : 2 * ni + 3],
         t_mm=std[2 * ni + 3 : 2 * ni + 6],
         sigma_px=float(np.sqrt(s2)),
+        centring_floor_px=float(centring_floor_px),
         covariance=0.5 * (joint + joint.T),
     )
 

@@ -118,6 +118,18 @@ def calibration_quality_rows(cal: dict[str, Any]) -> list[dict[str, Any]]:
                     "unit": unit,
                 }
             )
+    cov = cal.get("covariance") or {}
+    for name in ("residual_sigma_px", "centring_floor_px"):  # what the covariance is scaled by
+        if name in cov:
+            rows.append(
+                {
+                    "camera": "rig",
+                    "parameter": name.removesuffix("_px"),
+                    "value": float(cov[name]),
+                    "sigma": float("nan"),
+                    "unit": "px",
+                }
+            )
     return rows
 
 

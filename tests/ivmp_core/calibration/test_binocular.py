@@ -193,3 +193,30 @@ def test_image_level_input_errors() -> None:
         calibrate_rig([grey, grey, np.zeros((50, 64), np.uint8)], [grey] * 3, BOARD)
     with pytest.raises(InputError, match="board found in only 0"):
         calibrate_rig([grey] * 3, [grey] * 3, BOARD)
+
+
+def test_centring_floor_adds_in_quadrature_to_the_residual_sigma() -> None:
+    """The stated systematic centring term scales the covariance by (s^2 + f^2) / s^2 and
+    nothing else: same solution, same residual sigma, both recorded in the JSON."""
+    main, assi = rig_views(seed=7, n_views=8, noise_px=0.004)
+    bare = calibrate_rig_from_views(
+        main, assi, BOARD, SIZE, SIZE, params=CalibrationParams(centring_floor_px=0.0)
+    )
+    floored = calibrate_rig_from_views(
+        main, assi, BOARD, SIZE, SIZE, params=CalibrationParams(centring_floor_px=0.003)
+    )
+    s = bare.residual_sigma_px
+    assert 0.003 < s < 0.005  # the noise drawn, per coordinate
+    assert floored.residual_sigma_px == pytest.approx(s)
+    assert np.allclose(floored.main.camera_matrix, bare.main.camera_matrix)
+    assert bare.covariance is not None and floored.covariance is not None
+    factor = (s**2 + 0.003**2) / s**2
+    assert np.allclose(floored.covariance, factor * bare.covariance, rtol=1e-9, atol=0)
+    assert np.allclose(floored.main.std, np.sqrt(factor) * bare.main.std, rtol=1e-9)
+    cov = floored.to_dict()["covariance"]
+    assert cov["centring_floor_px"] == 0.003
+    assert cov["residual_sigma_px"] == pytest.approx(s)
+    # The default is the stated floor; it is negligible beside ordinary residuals (0.1 px).
+    assert CalibrationParams().centring_floor_px == 0.0025
+    loud = calibrate_rig_from_views(*rig_views(seed=7, n_views=8), BOARD, SIZE, SIZE)
+    assert loud.residual_sigma_px > 0.08
