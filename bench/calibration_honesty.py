@@ -1,18 +1,22 @@
 """Does the plate calibration's covariance cover its actual error? Rendered plates against projected.
 
 For each seed, the demo's plate campaign (16 views of the 13 x 9 dot plate, `ivmp demo`'s
-cameras) is calibrated twice: from rendered, extracted views (what `ivmp demo` does, as the
-calibrate stage runs it) and from the dots' projected centres plus 0.02 px of noise (the
-observation-level campaign, `plate_observations`). Each calibration's error against the
-simulator's true rig is set against its own 24 x 24 covariance: chi2 / dof (1 = honest; above 1
-the covariance is understated) and the largest |z| of a parameter. The truth only scores.
+cameras; `--quick`: the quick demo's) is calibrated twice: from rendered, extracted views (what
+`ivmp demo` does, as the calibrate stage runs it) and from the dots' projected centres plus
+0.02 px of noise (the observation-level campaign, `plate_observations`). Each calibration's
+error against the simulator's true rig is set against its own 24 x 24 covariance: chi2 / dof
+(1 = honest; above 1 the covariance is understated) and the largest |z| of a parameter. The
+truth only scores. Rendered rows give chi2 / dof twice: with the stated centring floor
+(`CalibrationParams.centring_floor_px`, the product's covariance) and with the residuals alone
+(the baseline, floor 0), and their ratio.
 
-Measured 2026-12-24 (seeds 1, 2, 3, 7): rendered chi2 / dof 1.44, 1.86, 1.12, 1.61 (96 dof
-pooled: 1.51, p ~ 1e-3) with a dot residual of 0.005 px; projected 0.97 over 20 seeds. The
-rendered plate calibration's covariance is understated (about 1.23x in sd), mostly in the
-distortion terms.
+Measured 2026-12-24, residuals alone: rendered full-resolution chi2 / dof 1.44, 1.86, 1.12,
+1.61 on seeds 1, 2, 3, 7 (dot residual s = 0.0035-0.0037 px); projected 0.97 over 20 seeds;
+quick 1.01, 1.26, 0.84, 0.71, 0.85, 1.43 on seeds 1-6 (s = 0.0072-0.0074 px). The floor was
+sized on full seeds 1-3 (pooled 1.47 -> 0.98 with 0.0025 px) and checked on seeds not used to
+size it: full 4, 5 pooled 1.29 -> 0.86 (seed 7: 1.61 -> 1.07); quick 1-6 1.02 -> 0.96.
 
-Usage: .venv/bin/python bench/calibration_honesty.py [--seeds 1-3] [--projected-only]
+Usage: .venv/bin/python bench/calibration_honesty.py [--seeds 1-3] [--quick] [--projected-only]
 """
 
 from __future__ import annotations
@@ -102,16 +106,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1-3", help="inclusive range")
     ap.add_argument("--projected-only", action="store_true", help="skip the rendered plates")
+    ap.add_argument("--quick", action="store_true", help="the quick demo's cameras and images")
     args = ap.parse_args()
-    print("| seed | plates | chi2 / dof | max abs z | dof | dot residual px | seconds |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| seed | plates | chi2 / dof (ours, floor) | chi2 / dof (residuals alone) | ratio | "
+        "max abs z | dof | dot residual px | seconds |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     pooled: dict[str, list[tuple[float, int]]] = {"projected": [], "rendered": []}
     for seed in seeds_from(args.seeds):
         cases = ["projected"] if args.projected_only else ["projected", "rendered"]
         for case in cases:
             t0 = time.perf_counter()
             if case == "rendered":
-                cal, truth = rendered_calibration(seed)
+                cal, truth = rendered_calibration(seed, args.quick)
             else:
                 from ivmp_core.geometry.camera_model import default_rig
                 from ivmp_core.simulation.calibration_views import PlateParams, ViewParams
@@ -121,10 +129,12 @@ def main() -> None:
                     truth, PlateParams(), ViewParams(seed=seed), seed
                 )
             ratio, zmax, dof = honesty(cal, truth)
+            s2 = cal.residual_sigma_px**2
+            bare = ratio * (s2 + cal.centring_floor_px**2) / s2  # the covariance scales exactly
             pooled[case].append((ratio, dof))
             print(
-                f"| {seed} | {case} | {ratio:.2f} | {zmax:.2f} | {dof} | {cal.rms_px:.4f} | "
-                f"{time.perf_counter() - t0:.0f} |",
+                f"| {seed} | {case} | {ratio:.2f} | {bare:.2f} | {ratio / bare:.2f} | {zmax:.2f} | "
+                f"{dof} | {cal.residual_sigma_px:.4f} | {time.perf_counter() - t0:.0f} |",
                 flush=True,
             )
     for case, rows in pooled.items():
