@@ -2,7 +2,8 @@
 
 `reconstruct` registers the stations from the coded targets (`registration`), matches the
 uncoded targets (`matching`), registers the stations with too few coded targets against
-everything known so far and matches again, then triangulates every target from all its
+everything known so far (`guided_registration`, then `resection` for those with fewer than two
+known codes in both cameras; rounds until none is added) and matches again, then triangulates every target from all its
 rays. The result is the bundle adjustment's starting point; its world frame is the rig
 frame of the first station (metric through the calibrated baseline), its points carry
 ~0.1-0.3 mm of triangulation error until the adjustment.
@@ -50,6 +51,9 @@ from ivmp_core.photogrammetry.registration import (
     refine_coded_points,
     register_coded,
 )
+from ivmp_core.photogrammetry.resection import register_by_resection
+
+_MAX_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -92,12 +96,21 @@ def reconstruct(
     views = prepare_views(observations, images, rig, params.default_sigma_px)
     reg = register_coded(views, rig, params)
     match = match_uncoded(views, rig, reg, params)
-    if reg.reasons:
+    # Weakly coded stations, against everything known so far; each round's new stations add
+    # points the next round can use.
+    base = dict(reg.reasons)
+    for _ in range(_MAX_ROUNDS):
+        if not reg.reasons:
+            break
+        reg.reasons = {s: base[s] for s in reg.reasons}  # one round's explanation, not three
         known = np.vstack([np.array(list(reg.coded_points.values())).reshape(-1, 3), match.points])
         tols = (match.epipolar_tolerance_px, match.projection_tolerance_px)
-        if register_guided(views, rig, reg, known, params, *tols):
-            refine_coded_points(views, rig, reg, params, _excluded(reg, len(views.code)))
-            match = match_uncoded(views, rig, reg, params)
+        added = register_guided(views, rig, reg, known, params, *tols)
+        added += register_by_resection(views, rig, reg, known, params, *tols)
+        if not added:
+            break
+        refine_coded_points(views, rig, reg, params, _excluded(reg, len(views.code)))
+        match = match_uncoded(views, rig, reg, params)
     if len(reg.poses) < 2:
         why = "; ".join(f"station {s}: {r}" for s, r in sorted(reg.reasons.items()))
         raise InputError(f"only {len(reg.poses)} station could be registered (need 2): {why}"[:600])
@@ -167,6 +180,7 @@ def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> Ini
         model=build_model(views, rig, reg.poses, rows, rank[target[rows]], pts[order]),
         summary={
             "first_station": reg.first_station,
+            "first_skipped": {str(k): v for k, v in reg.first_skipped.items()},
             "rig_fit_rms_px": reg.rig_fit_rms_px,
             "pairing_suspects": {str(s): r for s, r in sorted(reg.pairing_suspects.items())},
             "pairing_hint": reg.pairing_hint,

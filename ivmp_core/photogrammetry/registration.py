@@ -3,7 +3,9 @@
 A coded target's ID is its correspondence across images, and the rig is calibrated, so no
 essential/fundamental/homography model is needed (those degenerate on a planar field): the
 station that sees the most coded targets in both cameras is triangulated from its calibrated
-pair and defines the world frame (its rig frame; metric, because the baseline is); the station
+pair and defines the world frame (its rig frame; metric, because the baseline is; when its
+coded targets do not fit the rig while at least as many stations' do, the best of those starts
+instead and it is registered like any other); the station
 with the most already-triangulated coded targets is registered next with pycolmap's
 generalized absolute pose (both cameras at once, LO-RANSAC + refinement); its new coded
 targets are triangulated; repeat. A station seeing too few coded targets for RANSAC but at
@@ -46,7 +48,9 @@ class Registration:
     ``poses`` station -> rig_from_world 4x4; ``method`` / ``n_inliers`` per registered station;
     ``reasons`` per station that is not registered; ``coded_points`` code -> (3,) mm;
     ``coded_used`` (N,) bool coded rows that support their point; ``rejected`` row -> reason
-    for coded rows that do not; ``first_station``; ``rig_fit_rms_px`` of the first station;
+    for coded rows that do not; ``first_station``; ``first_skipped``: the station that would
+    have started (most coded targets in both cameras) when its rig fit failed and another
+    started instead, with its fit RMS (px); ``rig_fit_rms_px`` of the first station;
     ``pairing_suspects`` station -> its rig fit RMS (px) for the later stations whose coded
     targets (most of them, not one misread) do not fit the rig while most stations do: their
     images may be mispaired, registered or not; ``pairing_hint`` says so in one line.
@@ -60,6 +64,7 @@ class Registration:
     coded_used: np.ndarray
     rejected: dict[int, str] = field(default_factory=dict)
     first_station: int = -1
+    first_skipped: dict[int, float] = field(default_factory=dict)  # station -> its rig fit px
     rig_fit_rms_px: float = float("nan")
     pairing_suspects: dict[int, float] = field(default_factory=dict)
     pairing_hint: str | None = None  # one line naming them, their RMS and what may be wrong
@@ -189,9 +194,14 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
     good = [s for s in fits if s not in bad]
     # The rig fits most stations: the calibration is right; the pairs of the others are not.
     mispaired = bool(bad) and len(good) >= 2 and len(good) > len(bad)
+    skipped: dict[int, float] = {}
+    if not fit0.rms_px <= fit0.limit_px and good and len(good) >= len(bad):
+        # Its fit fails (a misread code, a hand, a mispaired image) where as many stations
+        # fit the rig: another station starts the network, this one is registered later.
+        skipped = {first: fit0.rms_px}
+        first = max(good, key=lambda s: (len(both[s]), -s))
+        fit0 = fits[first]
     if not fit0.rms_px <= fit0.limit_px:
-        if mispaired:
-            raise InputError(_pairing_hint(fits, bad, good))
         raise InputError(
             f"the rig does not fit the images: station {first}'s {len(both[first])} coded targets "
             f"reproject with RMS {fit0.rms_px:.2f} px (limit {fit0.limit_px:.2f} px, sigma "
@@ -207,6 +217,7 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
         coded_points=points,
         coded_used=np.zeros(len(views.code), dtype=bool),
         first_station=first,
+        first_skipped=skipped,
         rig_fit_rms_px=fit_rms,
         # Later stations: only where most of their coded targets are off (not one misread).
         pairing_suspects={s: fits[s].rms_px for s in bad if fits[s].median_px > fits[s].limit_px}

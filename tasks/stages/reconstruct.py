@@ -46,6 +46,7 @@ def _summary(result: Any) -> dict[str, Any]:
         "n_tracks_rows": int(len(tracks)),
         "tracks_by_how": {str(k): int(v) for k, v in tracks["how"].value_counts().items()},
         "n_unmatched_logged": int(len(result.match_log)),
+        "first_skipped": result.summary.get("first_skipped", {}),
         "pairing_suspects": result.summary.get("pairing_suspects", {}),
         "pairing_hint": result.summary.get("pairing_hint"),
     }
@@ -76,6 +77,12 @@ def _compute(
     # Excluded stations are a result, not an error: say so where the user looks.
     for station, reason in summary["unregistered"].items():
         print(f"reconstruct: station {station} not registered: {reason}", file=sys.stderr)
+    for station, rms in summary["first_skipped"].items():
+        print(
+            f"reconstruct: station {station} (most coded targets) does not fit the rig "
+            f"(RMS {rms:.2f} px): the network starts from station {result.summary['first_station']}",
+            file=sys.stderr,
+        )
     if summary["pairing_hint"]:
         print(f"reconstruct: warning: {summary['pairing_hint']}", file=sys.stderr)
 

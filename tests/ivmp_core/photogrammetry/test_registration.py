@@ -114,16 +114,46 @@ def test_mispaired_images_are_named_as_a_pairing_problem_not_the_calibration(sim
     for a, b in ((first, other), (other, first)):
         images.loc[assistant & (sim.images["station_id"] == a), "station_id"] = b
     views = prepare_views(sim.observations, images, RIG, 0.05)
-    with pytest.raises(InputError, match=r"^station\(s\) .* do not fit the rig while") as e:
-        register_coded(views, RIG, PARAMS)
-    assert "pairing of main and assistant images may be wrong" in str(e.value)
-    assert f"{first} (" in str(e.value) and f"{other} (" in str(e.value)
-    assert "calibration" not in str(e.value)
+    # Issue 18: the run does not abort; another station starts it, the two are named.
+    reg = register_coded(views, RIG, PARAMS)
+    assert reg.first_station not in (first, other) and set(reg.first_skipped) == {first}
+    assert {first, other} <= set(reg.pairing_suspects)
+    hint = reg.pairing_hint or ""
+    assert "pairing of main and assistant images may be wrong" in hint
+    assert f"{first} (" in hint and f"{other} (" in hint and "calibration" not in hint
     # A rig from other cameras fits no station: that is still the calibration's message.
     tilt = rotation_from_rotvec(np.radians([1.0, 0.0, 0.0])) @ np.asarray(RIG.R)
     wrong = RIG.model_copy(update={"R": tuple(tuple(float(v) for v in r) for r in tilt)})
     with pytest.raises(InputError, match="is the calibration from these cameras"):
         register_coded(prepare_views(sim.observations, sim.images, wrong, 0.05), wrong, PARAMS)
+
+
+def test_a_first_station_with_a_broken_fit_does_not_abort_the_run(sim: Sim) -> None:
+    """Issue 18: two codes swapped in the best station's main image break its rig fit; the
+    network starts from the next best station and places the broken one later, right."""
+    both = _coded_in_both(sim)
+    first = max(both, key=lambda s: (both[s], -s))
+    obs = sim.observations.copy()
+    st = sim.images.set_index("image_id")["station_id"]
+    cam = sim.images.set_index("image_id")["camera"]
+    rows = np.flatnonzero(
+        obs["code_id"].notna().to_numpy()
+        & (obs["image_id"].map(st) == first).to_numpy()
+        & (obs["image_id"].map(cam) == "main").to_numpy()
+    )
+    obs.loc[rows[:2], "code_id"] = obs.loc[rows[:2], "code_id"].to_numpy()[::-1]
+    views = prepare_views(obs, sim.images, RIG, 0.05)
+    reg = register_coded(views, RIG, PARAMS)
+    rest = {s: n for s, n in both.items() if s != first}
+    assert reg.first_station == max(rest, key=lambda s: (rest[s], -s))
+    assert list(reg.first_skipped) == [first] and reg.first_skipped[first] > 1.0
+    assert reg.rig_fit_rms_px < 0.1
+    assert first in reg.poses and reg.method[first] == "coded"
+    # The two misread rows are rejected, not used; the station's pose is right.
+    assert set(rows[:2].tolist()) <= set(reg.rejected) and not reg.coded_used[rows[:2]].any()
+    assert set(reg.reasons) == {4, 5}
+    centre_mm, rot_deg, _ = pose_errors(_poses_table(views, reg), sim)
+    assert centre_mm.max() < 3.0 and rot_deg.max() < 0.06
 
 
 def test_a_mispaired_later_station_is_named_with_its_rms(sim: Sim) -> None:
