@@ -39,6 +39,7 @@ _MIN_SIDE_MM = 20.0  # shorter triangle sides fix no rotation
 _MAX_FITS = 4000  # triangle matches scored per station (drawn at random beyond that)
 _SAMPLE = 48  # stereo points of the coarse score
 _RESCORED = 200  # best coarse fits scored on all stereo points
+_MIN_SUPPORT = 6  # known points a fit must put stereo points on
 _MAX_FIRST_POSES = 6  # best distinct fits handed to the verification
 _RIVAL_RATIO = 0.8  # a distinct pose with this share of the best support: ambiguous
 _DISTINCT_MM = 10.0  # camera centres further apart: another pose
@@ -97,6 +98,18 @@ def _support(fits: np.ndarray, local: np.ndarray, tree: cKDTree, tol_mm: float) 
     return ((idx < n) & first).sum(axis=1)
 
 
+def _refit(world_from_rig: np.ndarray, local: np.ndarray, tree: cKDTree, tol: float) -> np.ndarray:
+    """A triangle's fit refitted (twice) on every stereo point it puts on a known point."""
+    for _ in range(2):
+        moved = local @ world_from_rig[:3, :3].T + world_from_rig[:3, 3]
+        d, idx = tree.query(moved, distance_upper_bound=tol)
+        ok = np.isfinite(d)
+        if ok.sum() < 3:
+            break
+        world_from_rig = _kabsch_batch(local[ok][None], tree.data[idx[ok]][None])[0]
+    return world_from_rig
+
+
 def _distinct(a: np.ndarray, b: np.ndarray) -> bool:
     """Two rig_from_world poses further apart than _DISTINCT_MM / _DISTINCT_DEG."""
     dc = np.linalg.norm(invert(a)[:3, 3] - invert(b)[:3, 3])
@@ -128,8 +141,10 @@ def cloud_poses(local: np.ndarray, known: np.ndarray, tol_mm: float, seed: int) 
     scores = _support(fits, local, tree, tol_mm)
     out: list[np.ndarray] = []
     for j in np.argsort(scores, kind="stable")[::-1].tolist():
-        pose = invert(fits[j])
-        if scores[j] >= 3 and all(_distinct(pose, o) for o in out):
+        if scores[j] < _MIN_SUPPORT:
+            break
+        pose = invert(_refit(fits[j], local, tree, tol_mm))
+        if all(_distinct(pose, o) for o in out):
             out.append(pose)
         if len(out) == _MAX_FIRST_POSES:
             break
