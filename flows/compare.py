@@ -5,7 +5,9 @@
 
 Any run with a points3d stage (`adjust` of an inspection, `points` of `ivmp flatness --store`)
 can be compared. Targets are matched by ID, uncoded ('u...') ones by position after a rigid fit
-on the coded ones (`ivmp_core.flatness.comparison`). Runs must be of one panel, judged by what
+on the coded ones (`ivmp_core.flatness.comparison`). Runs are aligned rigidly; when any run's
+scale is unknown (`scale: unknown`: no bar, no known distance) by a 7-parameter similarity,
+said in the output (`alignment: similarity`), with lengths in the first run's units. Runs must be of one panel, judged by what
 they measured: >= 4 coded targets in common whose shapes agree within 2 mm after the best
 similarity (IDs alone are shared by every panel with the same coded targets), in one unit (mm),
 and of one points3d schema version; a reference file must have unique IDs, none unknown to the
@@ -133,14 +135,30 @@ def _ids(df: pd.DataFrame) -> list[str]:
     return df["target_id"].astype(str).tolist()
 
 
+def scale_free(run: RunPoints) -> bool:
+    """The run's scale is unknown (no scale bar or known distance): its size is nominal."""
+    return str(run.flatness.get("scale")) == "unknown"
+
+
 def compare_runs(store: Store, run_ids: list[str]) -> dict[str, Any]:
     """Contract 11, repeatability form, plus the per-run rows of Table 2 and per-target spread."""
     if len(set(run_ids)) != len(run_ids):
         raise InputError("compare: a run is given twice")
-    runs = [load_run(store, r) for r in run_ids]
+    return compare_loaded([load_run(store, r) for r in run_ids])
+
+
+def compare_loaded(runs: list[RunPoints]) -> dict[str, Any]:
+    """`compare_runs` on loaded runs. Aligned rigidly; by a 7-parameter similarity when the
+    scale of any run is unknown (then lengths are in the first run's nominal units and each
+    run's flatness is also given in them, scaled by its similarity scale)."""
     _check_same_panel(runs)
-    rep = repeatability([(_ids(r.points), r.points[_XYZ].to_numpy()) for r in runs])
+    similar = any(scale_free(r) for r in runs)
+    rep = repeatability(
+        [(_ids(r.points), r.points[_XYZ].to_numpy()) for r in runs], similarity=similar
+    )
     flat = np.array([r.flatness["flatness_mm"] for r in runs])
+    if similar:  # in the first run's units: only then are the values comparable
+        flat = flat * rep.scales
     rows = [
         {
             "run_id": r.run_id,
@@ -150,8 +168,10 @@ def compare_runs(store: Store, run_ids: list[str]) -> dict[str, Any]:
             "lsq_flatness_mm": r.flatness.get("lsq_flatness_mm"),
             "flatness_u_mm": r.flatness.get("flatness_u_mm"),
             "n_points": len(r.points),
+            "scale": r.flatness.get("scale"),
+            **({"flatness_in_first_run_units": float(f)} if similar else {}),
         }
-        for r in runs
+        for r, f in zip(runs, flat, strict=True)
     ]
     per_target = [
         {"target_id": t, "sx_mm": float(s[0]), "sy_mm": float(s[1]), "sz_mm": float(s[2])}
@@ -164,7 +184,17 @@ def compare_runs(store: Store, run_ids: list[str]) -> dict[str, Any]:
         "n_common_targets": len(rep.target_ids),
         "coord_std_mm": [float(v) for v in rep.coord_std_mm],
         "coord_std_max_mm": [float(v) for v in rep.per_target_std_mm.max(axis=0)],
-        "matching": "coded targets by ID; uncoded ('u...') by position after a rigid fit",
+        "alignment": "similarity" if similar else "rigid",
+        "units": (
+            f"scale-free: run {runs[0].run_id}'s nominal units (scale unknown in "
+            f"{', '.join(r.run_id for r in runs if scale_free(r))})"
+            if similar
+            else "mm"
+        ),
+        "scales": [float(v) for v in rep.scales],
+        "rms_to_first_mm": [[float(v) for v in row] for row in rep.rms_to_first_mm],
+        "matching": "coded targets by ID; uncoded ('u...') by position after a "
+        + ("similarity" if similar else "rigid fit"),
         "per_target_std": per_target,
     }
 

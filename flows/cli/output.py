@@ -80,6 +80,12 @@ def print_repeatability(out: dict[str, Any]) -> None:
         f" {out['n_common_targets']} common targets, coordinate std (RMS over targets)"
         f" x {sx:.4f} y {sy:.4f} z {sz:.4f}"
     )
+    if out.get("alignment") == "similarity":
+        rms = "; ".join(" / ".join(f"{v:.4f}" for v in row) for row in out["rms_to_first_mm"])
+        print(
+            f"alignment: similarity (7 parameters; {out['units']}); scales onto the first run "
+            f"{', '.join(f'{v:.6f}' for v in out['scales'])}; RMS x/y/z to the first run {rms}"
+        )
 
 
 def print_reference(out: dict[str, Any]) -> None:

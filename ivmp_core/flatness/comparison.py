@@ -4,7 +4,8 @@ The paper's experiments (section 4-5, Tables 2-4): the same panel inspected seve
 inspected by another instrument (laser tracker, theodolite, CMM). Coordinates of different
 inspections live in slightly different datums, so every comparison first aligns by a best-fit
 rigid transform (no scale: a scale error is a measurement error that must show) on common
-targets; flatness itself is compared as computed, since it is datum-invariant.
+targets, or by a similarity where a run's scale is unknown (no scale bar, no known distance:
+its size is a nominal baseline's, and only its shape can be compared); flatness itself is compared as computed, since it is datum-invariant.
 
 Target correspondence: IDs that do not start with 'u' (coded targets, a reference's own IDs,
 point-file IDs) are stable and matched by ID. Uncoded labels ('u0001', ...) are assigned per
@@ -31,36 +32,53 @@ UNCODED_PREFIX = "u"
 
 @dataclass(frozen=True)
 class RigidFit:
-    """target ~= R @ source + t_mm, least squares over the pairs (Kabsch, no reflection).
+    """target ~= scale * R @ source + t_mm, least squares over the pairs (Kabsch, no
+    reflection; Umeyama when the scale is fitted too).
 
     Attributes:
-        R: (3, 3) rotation; t_mm: (3,) translation, mm.
-        residuals_mm: (n, 3) target - (R source + t), mm, the target's frame.
-        rmse_mm: (3,) per-axis RMS of the residuals, mm.
+        R: (3, 3) rotation; t_mm: (3,) translation, mm (the target's unit).
+        residuals_mm: (n, 3) target - (scale R source + t), in the target's unit and frame.
+        rmse_mm: (3,) per-axis RMS of the residuals, the target's unit.
+        scale: target / source; 1 for a rigid fit.
     """
 
     R: FloatArray
     t_mm: FloatArray
     residuals_mm: FloatArray
     rmse_mm: FloatArray
+    scale: float = 1.0
 
     def apply(self, points_mm: FloatArray) -> FloatArray:
-        return np.asarray(points_mm, dtype=np.float64) @ self.R.T + self.t_mm
+        return self.scale * np.asarray(points_mm, dtype=np.float64) @ self.R.T + self.t_mm
 
 
 def fit_rigid(source_mm: FloatArray, target_mm: FloatArray) -> RigidFit:
     """Best-fit rigid transform mapping (n, 3) `source_mm` onto (n, 3) `target_mm`, n >= 3."""
+    return _fit(source_mm, target_mm, with_scale=False)
+
+
+def fit_similarity(source: FloatArray, target: FloatArray) -> RigidFit:
+    """Best-fit similarity (7 parameters) mapping (n, 3) `source` onto (n, 3) `target`, n >= 3:
+    for runs whose scale is unknown (no bar, no known distance), where only shape compares."""
+    return _fit(source, target, with_scale=True)
+
+
+def _fit(source_mm: FloatArray, target_mm: FloatArray, with_scale: bool) -> RigidFit:
     src = np.asarray(source_mm, dtype=np.float64)
     dst = np.asarray(target_mm, dtype=np.float64)
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
         raise InputError(f"rigid fit needs two (n, 3) sets, n >= 3; got {src.shape}, {dst.shape}")
     cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    u, sv, vt = np.linalg.svd((src - cs).T @ (dst - cd))
     d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
     rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    t = cd - rot @ cs
-    res = dst - (src @ rot.T + t)
-    return RigidFit(R=rot, t_mm=t, residuals_mm=res, rmse_mm=np.sqrt(np.mean(res**2, axis=0)))
+    var = float(np.sum((src - cs) ** 2))
+    scale = float((sv[0] + sv[1] + d * sv[2]) / var) if with_scale and var > 0 else 1.0
+    t = cd - scale * rot @ cs
+    res = dst - (scale * src @ rot.T + t)
+    return RigidFit(
+        R=rot, t_mm=t, residuals_mm=res, rmse_mm=np.sqrt(np.mean(res**2, axis=0)), scale=scale
+    )
 
 
 @dataclass(frozen=True)
@@ -121,8 +139,10 @@ def match_targets(
     points_mm: FloatArray,
     tolerance_mm: float = 5.0,
     what: str = "comparison",
+    similarity: bool = False,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """Index pairs (into ref, into points) of the same physical targets (rule in module doc).
+    """Index pairs (into ref, into points) of the same physical targets (rule in module doc;
+    with ``similarity`` the fit on the ID-matched targets scales too).
 
     Raises InputError when fewer than MIN_COMMON targets match by ID.
     """
@@ -138,7 +158,7 @@ def match_targets(
     pi = np.array([b for _, b in by_id], dtype=np.intp)
     ref_mm = np.asarray(ref_mm, dtype=np.float64)
     points_mm = np.asarray(points_mm, dtype=np.float64)
-    fit = fit_rigid(points_mm[pi], ref_mm[ri])
+    fit = (fit_similarity if similarity else fit_rigid)(points_mm[pi], ref_mm[ri])
     free_ref = np.setdiff1d(np.arange(len(ref_ids)), ri)
     free_pts = np.flatnonzero(_is_uncoded(ids))
     if free_ref.size and free_pts.size:
@@ -157,31 +177,44 @@ class Repeatability:
 
     Attributes:
         target_ids: (m,) labels (the first run's) of the targets common to every run.
-        aligned_mm: (runs, m, 3) coordinates of each run, rigidly aligned to their mean, mm.
-        per_target_std_mm: (m, 3) standard deviation over runs per target and axis, mm.
-        coord_std_mm: (3,) RMS over targets of per_target_std_mm, per axis, mm.
+        aligned_mm: (runs, m, 3) coordinates of each run, aligned to their mean (rigidly, or
+            by a similarity), in the first run's unit.
+        per_target_std_mm: (m, 3) standard deviation over runs per target and axis, likewise.
+        coord_std_mm: (3,) RMS over targets of per_target_std_mm, per axis, likewise.
+        scales: (runs,) each run's scale onto the first run (1 for rigid alignment).
+        rms_to_first_mm: (runs - 1, 3) per-axis RMS of each later run's aligned coordinates
+            minus the first run's, the first run's unit.
     """
 
     target_ids: tuple[str, ...]
     aligned_mm: FloatArray
     per_target_std_mm: FloatArray
     coord_std_mm: FloatArray
+    scales: FloatArray
+    rms_to_first_mm: FloatArray
 
 
 def repeatability(
-    runs: Sequence[tuple[Sequence[str], FloatArray]], tolerance_mm: float = 5.0
+    runs: Sequence[tuple[Sequence[str], FloatArray]],
+    tolerance_mm: float = 5.0,
+    similarity: bool = False,
 ) -> Repeatability:
     """Per-target coordinate spread of >= 2 runs, each (ids, (n, 3) points mm).
 
     Targets are matched to the first run (module doc), kept when every run has them; each run is
-    aligned to the first, then all to their mean (one generalised-Procrustes refinement).
+    aligned to the first, then all to their mean (one generalised-Procrustes refinement), by a
+    rigid transform or, with ``similarity`` (runs of unknown scale), by a 7-parameter similarity
+    whose scale is fixed on the first run's.
     """
+    fit = fit_similarity if similarity else fit_rigid
     if len(runs) < 2:
         raise InputError("repeatability needs at least 2 runs")
     ids0, pts0 = [str(i) for i in runs[0][0]], np.asarray(runs[0][1], dtype=np.float64)
     maps = []
     for k, (ids, pts) in enumerate(runs[1:], start=1):
-        ri, pi = match_targets(ids0, pts0, ids, pts, tolerance_mm, what=f"run {k + 1} vs run 1")
+        ri, pi = match_targets(
+            ids0, pts0, ids, pts, tolerance_mm, what=f"run {k + 1} vs run 1", similarity=similarity
+        )
         maps.append(dict(zip(ri.tolist(), pi.tolist(), strict=True)))
     common = [i for i in range(len(ids0)) if all(i in m for m in maps)]
     if len(common) < MIN_COMMON:
@@ -189,13 +222,18 @@ def repeatability(
     stack = [pts0[common]]
     for (_, pts), m in zip(runs[1:], maps, strict=True):
         stack.append(np.asarray(pts, dtype=np.float64)[[m[i] for i in common]])
-    aligned = np.array([stack[0]] + [fit_rigid(s, stack[0]).apply(s) for s in stack[1:]])
+    to_first = [fit(s, stack[0]) for s in stack[1:]]
+    aligned = np.array([stack[0]] + [f.apply(s) for f, s in zip(to_first, stack[1:], strict=True)])
     mean = aligned.mean(axis=0)
+    # The mean's scale is the first run's: align the mean's shape, not its size, once more.
     aligned = np.array([fit_rigid(s, mean).apply(s) for s in aligned])
     std = aligned.std(axis=0, ddof=1)
+    diff = aligned[1:] - aligned[0]
     return Repeatability(
         target_ids=tuple(ids0[i] for i in common),
         aligned_mm=aligned,
         per_target_std_mm=std,
         coord_std_mm=np.sqrt(np.mean(std**2, axis=0)),
+        scales=np.array([1.0] + [f.scale for f in to_first]),
+        rms_to_first_mm=np.sqrt(np.mean(diff**2, axis=1)),
     )

@@ -267,3 +267,39 @@ def test_nightly_artifact_names_what_changed() -> None:
     assert "| p1 | r1 | complete | 0.500000 | nothing |" in md
     assert "| p2 | r2 | changed | 0.250000 | flatness_mm 0.250000 -> 0.251000 mm<br>QA gate" in md
     assert "Tolerances: flatness 0.0005 mm" in md
+
+
+def test_scale_free_runs_are_aligned_by_a_similarity_and_say_so() -> None:
+    """Issue 18: two self-calibrated runs without a bar differ by their nominal baselines'
+    scale; a rigid fit would show that as an error (and miss the uncoded targets)."""
+    from flows.compare import compare_loaded
+
+    truth = deformed_panel("waves", n=N, amplitude_mm=0.3, seed=7, noise_mm=0.02)
+    rng = np.random.default_rng(5)
+
+    def run(run_id: str, scale: float, label: str | None) -> RunPoints:
+        rot = Rotation.from_euler("xyz", rng.normal(0, 5, 3), degrees=True).as_matrix()
+        pts = scale * (truth + rng.normal(0, SIGMA, truth.shape)) @ rot.T + rng.normal(0, 100, 3)
+        perm = np.concatenate([np.arange(N_CODED), N_CODED + rng.permutation(N - N_CODED)])
+        frame = pd.DataFrame(pts[perm], columns=["x_mm", "y_mm", "z_mm"]).assign(target_id=_ids())
+        flat = {"flatness_mm": 0.6 * scale, "scale": label}
+        return RunPoints(run_id, None, frame, 1, None, flat)  # type: ignore[arg-type]
+
+    out = compare_loaded([run("a", 1.0, "unknown"), run("b", 1.013, "unknown")])
+    assert out["alignment"] == "similarity" and "scale-free" in out["units"]
+    assert out["scales"][1] == pytest.approx(1 / 1.013, abs=2e-5)
+    assert out["n_common_targets"] == N  # uncoded ones matched by position despite 1.3 %
+    assert np.allclose(out["coord_std_mm"], SIGMA, rtol=0.25), out["coord_std_mm"]
+    # Two runs: their difference has sqrt(2) sigma per axis.
+    assert np.allclose(out["rms_to_first_mm"][0], np.sqrt(2) * SIGMA, rtol=0.25)
+    # Flatness in the first run's units: the nominal scale difference is gone.
+    assert out["flatness_range_mm"] == pytest.approx(0.0, abs=1e-4)
+    assert out["runs"][1]["flatness_in_first_run_units"] == pytest.approx(0.6, abs=1e-4)
+    # One metric run and one scale-free: still a similarity. Two metric runs: rigid, and a
+    # scale error shows (here 0.2 %: ~10 mm over the 10 m panel, many times the noise).
+    assert compare_loaded([run("m", 1.0, "bars"), run("f", 1.01, "unknown")])["alignment"] == (
+        "similarity"
+    )
+    rigid = compare_loaded([run("m", 1.0, "bars"), run("n", 1.0002, "bars")])
+    assert rigid["alignment"] == "rigid" and rigid["units"] == "mm"
+    assert rigid["scales"] == [1.0, 1.0] and max(rigid["coord_std_mm"]) > 5 * SIGMA

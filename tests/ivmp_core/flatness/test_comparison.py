@@ -58,3 +58,18 @@ def test_repeatability_spread_matches_the_simulated_noise() -> None:
     np.testing.assert_allclose(rep.coord_std_mm, sigma, rtol=0.08)
     with pytest.raises(InputError, match="at least 2 runs"):
         repeatability(runs[:1])
+
+
+def test_fit_similarity_recovers_the_scale_and_a_rigid_fit_does_not() -> None:
+    from ivmp_core.flatness.comparison import fit_rigid, fit_similarity
+
+    rng = np.random.default_rng(3)
+    src = rng.uniform(0, 700, (40, 3))
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    rot *= np.sign(np.linalg.det(rot))
+    dst = 0.97 * src @ rot.T + [10.0, -5.0, 300.0]
+    sim = fit_similarity(src, dst)
+    assert sim.scale == pytest.approx(0.97, abs=1e-12) and sim.rmse_mm.max() < 1e-9
+    np.testing.assert_allclose(sim.apply(src), dst, atol=1e-9)
+    rigid = fit_rigid(src, dst)
+    assert rigid.scale == 1.0 and rigid.rmse_mm.max() > 1.0
