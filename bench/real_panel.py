@@ -1,6 +1,7 @@
 """Internal checks of a real campaign without its reference (the paper's Table 2 on real data).
 
     .venv/bin/python bench/real_panel.py [--images DIR] [--config FILE] [--run RUN_ID]
+        [--halves ODD EVEN | --no-halves] [--weaken S,S]     (IVMP_STORE: the store)
 
 Runs (or reuses, `--run`) the whole campaign through `ivmp reprocess`, then the two halves of its
 frames (odd-numbered stations vs even-numbered ones, each as an independent run from its own
@@ -13,7 +14,12 @@ images, its own self-calibration) and prints:
    the two flatness figures, their difference against their reported u;
 2. sigma0 and the image residuals against the extraction's sigma_px, per camera;
 3. the relative pose: the stations' spread about the robust mean (reconstruct) and how far the
-   adjustment moved it.
+   adjustment moved it;
+4. registration for real code density (`--weaken S,S`): two stations' coded observations deleted
+   except two codes, reconstructed again in-process: registered, how, pose and targets against
+   the untouched reconstruction (`bench/real_network.py`);
+5. rig-constrained vs independent poses: the same used observations adjusted again both ways
+   by pycolmap (intrinsics held at the run's), points after a similarity, sigma0, RMS.
 Everything is scale-free (relative units, nominal baseline) when the config gives no bar or
 distance. Needs ../shared/data (the MMVII panel).
 """
@@ -32,6 +38,16 @@ import numpy as np
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+from real_network import (  # noqa: E402
+    print_rig_vs_independent,
+    print_weakened,
+    rig_vs_independent,
+    stage_dirs,
+    weakened_registration,
+)
+
 IMAGES = ROOT.parent / "shared" / "data" / "circ_coded_panel_mmvii" / "images"
 CONFIG = ROOT / "configs" / "datasets" / "circ_coded_panel.toml"
 PAIR = r"(?P<camera>\d{3})_(?P<frame>\d{4})"
@@ -184,6 +200,14 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=CONFIG)
     ap.add_argument("--run", default=None, help="reuse this run of the whole campaign")
     ap.add_argument("--halves", nargs=2, default=None, metavar="RUN", help="reuse odd/even runs")
+    ap.add_argument("--no-halves", action="store_true", help="skip the split-half runs")
+    ap.add_argument(
+        "--weaken",
+        default="auto",
+        metavar="S,S",
+        help="stations whose coded observations are deleted except 2 codes for check 4 "
+        "(default: the two with most codes, the first station aside)",
+    )
     args = ap.parse_args()
     if not args.images.is_dir():
         raise SystemExit(f"{args.images}: not present (see ../shared/data/README.md)")
@@ -191,6 +215,13 @@ def main() -> None:
     print(f"whole campaign: run {full}")
     residuals(full)
     relative_pose(full)
+    store = Path(os.environ.get("IVMP_STORE", ROOT / "artifacts"))
+    dirs = stage_dirs(store, full)
+    stations = None if args.weaken == "auto" else [int(s) for s in args.weaken.split(",")]
+    print_weakened(weakened_registration(dirs, stations))
+    print_rig_vs_independent(rig_vs_independent(dirs))
+    if args.no_halves:
+        return
     if args.halves:
         odd, even = args.halves
     else:
