@@ -22,6 +22,8 @@ class ReconstructParams(Params):
     max_station_rms_px: float = Field(default=2.0, gt=0.0, le=100.0)
     rig_fit_sigma_factor: float = Field(default=20.0, gt=0.0, le=10000.0)
     rig_fit_min_px: float = Field(default=0.5, gt=0.0, le=100.0)
+    # A first-estimate rig (self-calibration): limit >= this x the stations' median fit RMS.
+    rough_rig_fit_factor: float = Field(default=3.0, ge=1.0, le=100.0)
     min_triangulation_angle_deg: float = Field(default=2.0, ge=0.0, le=90.0)
     tolerance_sigma_factor: float = Field(default=6.0, gt=0.0, le=100.0)
     epipolar_min_tolerance_px: float = Field(default=1.0, gt=0.0, le=100.0)

@@ -79,7 +79,11 @@ class InitialReconstruction:
 
 
 def reconstruct(
-    observations: pd.DataFrame, images: pd.DataFrame, rig: Rig, params: ReconstructParams
+    observations: pd.DataFrame,
+    images: pd.DataFrame,
+    rig: Rig,
+    params: ReconstructParams,
+    rough_rig: bool = False,
 ) -> InitialReconstruction:
     """Initial reconstruction from extracted observations (see the module doc).
 
@@ -89,12 +93,13 @@ def reconstruct(
         images: image_id, station_id, camera ('main' | 'assistant'), and width_px, height_px
             when known (checked against the rig).
         rig: the calibrated rig (never the simulator's truth).
+        rough_rig: the rig is a self-calibration's first estimate (`register_coded`).
     Raises:
         InputError (one line) for empty or inconsistent input, no coded targets, a rig that
         does not fit the images, fewer than two registrable stations.
     """
     views = prepare_views(observations, images, rig, params.default_sigma_px)
-    reg = register_coded(views, rig, params)
+    reg = register_coded(views, rig, params, rough_rig)
     match = match_uncoded(views, rig, reg, params)
     # Weakly coded stations, against everything known so far; each round's new stations add
     # points the next round can use.

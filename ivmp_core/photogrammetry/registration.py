@@ -16,7 +16,7 @@ Each station that stays unregistered keeps its reason.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pycolmap
@@ -158,8 +158,16 @@ def _stereo_fit(
     return _StereoFit(rows, points, _rms(res), sigma, limit, median)
 
 
-def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registration:
+def register_coded(
+    views: Views, rig: Rig, params: ReconstructParams, rough_rig: bool = False
+) -> Registration:
     """Register every station that its coded targets alone can place (see the module doc).
+
+    ``rough_rig``: the rig is a first estimate (a self-calibration's nominal intrinsics without
+    distortion and the stations' mean relative pose), whose fits are all off by tenths of a
+    pixel: a station's fit limit is then at least ``rough_rig_fit_factor`` times the stations'
+    median fit RMS, and no pairing is suspected from the fits (the relative pose's own
+    per-station test has judged the pairs).
 
     Raises InputError when there are no coded targets, when no station sees enough of them in
     both cameras, or when the rig does not fit the first station's observations.
@@ -189,11 +197,14 @@ def register_coded(views: Views, rig: Rig, params: ReconstructParams) -> Registr
         for s in views.stations.tolist()
         if len(both[s]) >= params.min_first_station_targets
     }
+    if rough_rig:
+        floor = params.rough_rig_fit_factor * float(np.median([f.rms_px for f in fits.values()]))
+        fits = {s: replace(f, limit_px=max(f.limit_px, floor)) for s, f in fits.items()}
     fit0 = fits[first]
     bad = [s for s, f in fits.items() if not f.rms_px <= f.limit_px]
     good = [s for s in fits if s not in bad]
     # The rig fits most stations: the calibration is right; the pairs of the others are not.
-    mispaired = bool(bad) and len(good) >= 2 and len(good) > len(bad)
+    mispaired = bool(bad) and len(good) >= 2 and len(good) > len(bad) and not rough_rig
     skipped: dict[int, float] = {}
     if not fit0.rms_px <= fit0.limit_px and good and len(good) >= len(bad):
         # Its fit fails (a misread code, a hand, a mispaired image) where as many stations

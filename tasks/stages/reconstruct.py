@@ -29,7 +29,7 @@ from tasks.storage.schemas import MATCH_LOG, RECON_POINTS, RECON_POSES, TRACKS
 from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("reconstruct", 2)  # 2: resection of weakly coded stations
+SPEC = StageSpec("reconstruct", 2)  # 2: resection of weakly coded stations, rough rigs
 
 
 def _summary(result: Any) -> dict[str, Any]:
@@ -62,7 +62,7 @@ def _compute(
         rig, record = with_station_relative_pose(rig, observations, images, self_params)
         writer.write_json(INITIAL_RIG_FILE, rig_json(rig, "self-calibration: stations' mean"))
         writer.write_json("relative_pose_stations.json", record)
-    result = reconstruct(observations, images, rig, params)
+    result = reconstruct(observations, images, rig, params, rough_rig=self_params is not None)
     writer.write_table(RECON_POSES, result.poses)
     writer.write_table(TRACKS, result.tracks)
     writer.write_table(RECON_POINTS, result.points)

@@ -191,3 +191,29 @@ def test_one_misread_code_is_not_called_a_pairing_problem(sim: Sim) -> None:
     obs.loc[rows[:2], "code_id"] = obs.loc[rows[:2], "code_id"].to_numpy()[::-1]  # two swapped
     reg = register_coded(prepare_views(obs, sim.images, RIG, 0.05), RIG, PARAMS)
     assert not reg.pairing_suspects and reg.pairing_hint is None
+
+
+def test_a_self_calibrations_rough_rig_is_judged_against_the_stations_median(sim: Sim) -> None:
+    """Issue 18: a self-calibration's first rig (nominal focal length, no distortion) fits every
+    station to tenths of a pixel; real extraction's sigma_px (0.01 px) puts the limit at its
+    0.5 px floor, so that all but a lucky few stations "do not fit". As a first estimate it is
+    judged against the stations' own median fit; a calibration still meets the fixed limit."""
+    from ivmp_core.errors import InputError
+
+    cams = {}
+    for name, f in (("main", 1.001), ("assistant", 0.9993)):
+        c = RIG.intrinsics(name)
+        dist = list(c.dist)
+        dist[0] += 0.003
+        cams[name] = c.model_copy(
+            update={"fx_px": c.fx_px * f, "fy_px": c.fy_px * f, "dist": tuple(dist)}
+        )
+    rough = RIG.model_copy(update=cams)
+    views = prepare_views(sim.observations.assign(sigma_px=0.01), sim.images, rough, 0.05)
+    with pytest.raises(InputError, match="is the calibration from these cameras"):
+        register_coded(views, rough, PARAMS)
+    reg = register_coded(views, rough, PARAMS, rough_rig=True)
+    assert 0.5 < reg.rig_fit_rms_px < 2.0
+    assert set(reg.reasons) == {4, 5} and not reg.pairing_suspects and reg.pairing_hint is None
+    centre_mm, rot_deg, _ = pose_errors(_poses_table(views, reg), sim)
+    assert centre_mm.max() < 50.0 and rot_deg.max() < 0.6  # rough: the adjustment refines them
