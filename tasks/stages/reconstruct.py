@@ -29,7 +29,7 @@ from tasks.storage.schemas import MATCH_LOG, RECON_POINTS, RECON_POSES, TRACKS
 from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("reconstruct", 2)  # 2: resection of weakly coded stations, rough rigs
+SPEC = StageSpec("reconstruct", 3)  # 2: resection of weakly coded stations; 3: rough rigs
 
 
 def _summary(result: Any) -> dict[str, Any]:
