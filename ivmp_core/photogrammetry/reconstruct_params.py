@@ -31,6 +31,7 @@ class ReconstructParams(Params):
     max_tolerance_px: float = Field(default=5.0, gt=0.0, le=100.0)
     min_support_images: int = Field(default=2, ge=1, le=1000)
     merge_distance_mm: float = Field(default=5.0, gt=0.0, le=1000.0)  # one target, two tracks
+    split_merge_mm: float = Field(default=40.0, ge=0.0, le=1000.0)  # ... if they reproject as one
     min_track_images: int = Field(default=3, ge=2, le=1000)
     guided_search_px: float = Field(default=15.0, gt=0.0, le=1000.0)
     guided_match_mm: float = Field(default=5.0, gt=0.0, le=1000.0)  # angle votes, 3D

@@ -3,7 +3,8 @@
 `reconstruct` registers the stations from the coded targets (`registration`), matches the
 uncoded targets (`matching`), registers the stations with too few coded targets against
 everything known so far (`guided_registration`, then `resection` for those with fewer than two
-known codes in both cameras; rounds until none is added) and matches again, then triangulates every target from all its
+known codes in both cameras; rounds until none is added) and matches again, joins the two
+tracks of one target that matching left apart (`track_merge`), then triangulates every target from all its
 rays. The result is the bundle adjustment's starting point; its world frame is the rig
 frame of the first station (metric through the calibrated baseline), its points carry
 ~0.1-0.3 mm of triangulation error until the adjustment.
@@ -52,6 +53,7 @@ from ivmp_core.photogrammetry.registration import (
     register_coded,
 )
 from ivmp_core.photogrammetry.resection import register_by_resection
+from ivmp_core.photogrammetry.track_merge import merge_split_tracks
 
 _MAX_ROUNDS = 3
 
@@ -119,7 +121,7 @@ def reconstruct(
     if len(reg.poses) < 2:
         why = "; ".join(f"station {s}: {r}" for s, r in sorted(reg.reasons.items()))
         raise InputError(f"only {len(reg.poses)} station could be registered (need 2): {why}"[:600])
-    return _assemble(views, rig, reg, match)
+    return _assemble(views, rig, reg, match, params.split_merge_mm)
 
 
 def _excluded(reg: Registration, n: int) -> np.ndarray:
@@ -128,7 +130,9 @@ def _excluded(reg: Registration, n: int) -> np.ndarray:
     return mask
 
 
-def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> InitialReconstruction:
+def _assemble(
+    views: Views, rig: Rig, reg: Registration, match: Matching, split_mm: float
+) -> InitialReconstruction:
     n = len(views.code)
     cfw = cams_from_world(views, rig, reg.poses)
     # Target index per row: coded targets first (by code), then uncoded tracks.
@@ -146,6 +150,12 @@ def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> Ini
     how[unc] = match.how[unc]
     rows = np.flatnonzero(target >= 0)
     n_t = len(codes) + len(match.points)
+    tol = match.projection_tolerance_px
+    joined, new_index, n_joins = merge_split_tracks(
+        views, rig, cfw, rows, target[rows], len(codes), n_t, tol, split_mm
+    )
+    target[rows] = joined
+    n_t = int(new_index.max()) + 1 if n_t else 0
     centres, dirs = world_rays(views, rows, cfw)
     pts, _ = triangulate(centres, dirs, target[rows], n_t)
     res = np.linalg.norm(reprojection_px(views, rows, pts[target[rows]], rig, cfw), axis=1)
@@ -181,7 +191,7 @@ def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> Ini
         poses=_poses_table(views, reg),
         tracks=tracks,
         points=points,
-        match_log=_log_table(views, reg, match, labels, len(codes), target),
+        match_log=_log_table(views, reg, match, [labels[k] for k in new_index], len(codes), target),
         model=build_model(views, rig, reg.poses, rows, rank[target[rows]], pts[order]),
         summary={
             "first_station": reg.first_station,
@@ -194,6 +204,7 @@ def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> Ini
             "n_registered": len(reg.poses),
             "n_stations": len(views.stations),
             "n_points": n_t,
+            "n_split_tracks_joined": n_joins,
             "n_coded_points": len(codes),
             "n_track_observations": len(rows),
             "n_observations": n,

@@ -29,7 +29,7 @@ from tasks.storage.schemas import MATCH_LOG, RECON_POINTS, RECON_POSES, TRACKS
 from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("reconstruct", 3)  # 2: resection of weakly coded stations; 3: rough rigs
+SPEC = StageSpec("reconstruct", 4)  # 2: resection; 3: rough rigs; 4: split tracks joined
 
 
 def _summary(result: Any) -> dict[str, Any]:
@@ -43,6 +43,7 @@ def _summary(result: Any) -> dict[str, Any]:
         },
         "n_points": int(len(points)),
         "n_coded_points": int(points["coded"].sum()),
+        "n_split_tracks_joined": int(result.summary.get("n_split_tracks_joined", 0)),
         "n_tracks_rows": int(len(tracks)),
         "tracks_by_how": {str(k): int(v) for k, v in tracks["how"].value_counts().items()},
         "n_unmatched_logged": int(len(result.match_log)),
