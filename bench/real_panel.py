@@ -1,7 +1,7 @@
 """Internal checks of a real campaign without its reference (the paper's Table 2 on real data).
 
     .venv/bin/python bench/real_panel.py [--images DIR] [--config FILE] [--run RUN_ID]
-        [--halves ODD EVEN | --no-halves] [--weaken S,S]     (IVMP_STORE: the store)
+        [--halves ODD EVEN | --no-halves] [--weaken S,S] [--draws 30]   (IVMP_STORE: the store)
 
 Runs (or reuses, `--run`) the whole campaign through `ivmp reprocess`, then the two halves of its
 frames (odd-numbered stations vs even-numbered ones, each as an independent run from its own
@@ -19,7 +19,9 @@ images, its own self-calibration) and prints:
    except two codes, reconstructed again in-process: registered, how, pose and targets against
    the untouched reconstruction (`bench/real_network.py`);
 5. rig-constrained vs independent poses: the same used observations adjusted again both ways
-   by pycolmap (intrinsics held at the run's), points after a similarity, sigma0, RMS.
+   by pycolmap (intrinsics held at the run's), points after a similarity, sigma0, RMS;
+6. a Monte Carlo of the run's flatness u (`--draws`, `bench/real_monte_carlo.py`): the run's
+   solution as truth, noise as its covariance assumes, IVMP's own adjust per draw.
 Everything is scale-free (relative units, nominal baseline) when the config gives no bar or
 distance. Needs ../shared/data (the MMVII panel).
 """
@@ -40,6 +42,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
+from real_monte_carlo import monte_carlo, print_monte_carlo  # noqa: E402
 from real_network import (  # noqa: E402
     print_rig_vs_independent,
     print_weakened,
@@ -208,6 +211,9 @@ def main() -> None:
         help="stations whose coded observations are deleted except 2 codes for check 4 "
         "(default: the two with most codes, the first station aside)",
     )
+    ap.add_argument(
+        "--draws", type=int, default=30, help="Monte Carlo draws of check 6 (0: skip it)"
+    )
     args = ap.parse_args()
     if not args.images.is_dir():
         raise SystemExit(f"{args.images}: not present (see ../shared/data/README.md)")
@@ -220,6 +226,9 @@ def main() -> None:
     stations = None if args.weaken == "auto" else [int(s) for s in args.weaken.split(",")]
     print_weakened(weakened_registration(dirs, stations))
     print_rig_vs_independent(rig_vs_independent(dirs))
+    if args.draws:
+        reported = json.loads((dirs["flatness"] / "summary.json").read_text())
+        print_monte_carlo(monte_carlo(dirs, args.draws, seed=0), reported)
     if args.no_halves:
         return
     if args.halves:
