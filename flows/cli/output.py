@@ -67,7 +67,9 @@ def _fmt(v: Any, spec: str = ".4f") -> str:
 
 
 def print_repeatability(out: dict[str, Any]) -> None:
-    print("Flatness detection repetition (paper Table 2 layout), mm")
+    free = out.get("alignment") == "similarity"
+    unit = "relative units (scale unknown: lengths in the first run's)" if free else "mm"
+    print(f"Flatness detection repetition (paper Table 2 layout), {unit}")
     print(f"{'run':<28} {'flatness':>9} {'largest dev':>12} {'smallest dev':>13} {'u':>8}")
     for r in out["runs"]:
         print(
