@@ -9,9 +9,9 @@ images, its own self-calibration) and prints:
 
 1. split-half repeatability: per-axis RMS of the coordinate differences of the targets both
    halves measured, after a 7-parameter similarity (the scale of a self-calibrated run without a
-   bar is arbitrary) and after a rigid fit as `ivmp compare` does, against the sigmas the two
-   runs report (ratio reported / actual: 1 is honest, < 1 overstated precision);
-   the two flatness figures, their difference against their reported u;
+   bar is arbitrary; `ivmp compare` aligns such runs so) and after a rigid fit, against the
+   sigmas the two runs report (ratio reported / actual: 1 is honest, < 1 overstated precision);
+   the two flatness figures, their difference (in one half's units) against their reported u;
 2. sigma0 and the image residuals against the extraction's sigma_px, per camera;
 3. the relative pose: the stations' spread about the robust mean (reconstruct) and how far the
    adjustment moved it;
@@ -50,6 +50,8 @@ from real_network import (  # noqa: E402
     stage_dirs,
     weakened_registration,
 )
+
+from ivmp_core.flatness.comparison import fit_similarity  # noqa: E402
 
 IMAGES = ROOT.parent / "shared" / "data" / "circ_coded_panel_mmvii" / "images"
 CONFIG = ROOT / "configs" / "datasets" / "circ_coded_panel.toml"
@@ -118,19 +120,19 @@ def split_half(run_a: str, run_b: str) -> None:
     ]
     xa = a.loc[common, ["x_mm", "y_mm", "z_mm"]].to_numpy()
     xb = b.loc[common, ["x_mm", "y_mm", "z_mm"]].to_numpy()
-    sig = np.sqrt(
-        a.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy() ** 2
-        + b.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy() ** 2
-    )
+    # Each half has its own nominal scale: odd's lengths in even's units multiply by s_ab.
+    s_ab = fit_similarity(xa, xb).scale
+    sa = a.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy()
+    sb = b.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy()
     print(f"\n1. split-half repeatability: {len(common)} coded surface targets in both halves")
     print(
         "| alignment | RMS dx | RMS dy | RMS dz | reported sqrt(sA^2+sB^2) x/y/z | reported/actual x/y/z |"
     )
     print("|---|---|---|---|---|---|")
-    rep = np.sqrt(np.mean(sig**2, axis=0))
-    for label, scale in (("similarity (7 par.)", True), ("rigid (ivmp compare)", False)):
+    for label, scale in (("similarity (7 par.)", True), ("rigid (no scale)", False)):
         d = _similarity(xa, xb, scale) - xb
         rms = np.sqrt(np.mean(d**2, axis=0))
+        rep = np.sqrt(np.mean((s_ab if scale else 1.0) ** 2 * sa**2 + sb**2, axis=0))
         ratio = rep / rms
         print(
             f"| {label} | {rms[0]:.4f} | {rms[1]:.4f} | {rms[2]:.4f} | "
@@ -139,11 +141,13 @@ def split_half(run_a: str, run_b: str) -> None:
         )
     fa = json.loads((_stage_dir(run_a, "flatness") / "summary.json").read_text())
     fb = json.loads((_stage_dir(run_b, "flatness") / "summary.json").read_text())
-    u = np.hypot(fa.get("flatness_u_mm") or np.nan, fb.get("flatness_u_mm") or np.nan)
-    diff = fa["flatness_mm"] - fb["flatness_mm"]
+    ua, ub = fa.get("flatness_u_mm") or np.nan, fb.get("flatness_u_mm") or np.nan
+    # In even's units: the two scale-free halves differ in size by their nominal baselines.
+    u = np.hypot(s_ab * ua, ub)
+    diff = s_ab * fa["flatness_mm"] - fb["flatness_mm"]
     print(
-        f"\nflatness odd {fa['flatness_mm']:.4f} (u {fa.get('flatness_u_mm') or float('nan'):.4f}),"
-        f" even {fb['flatness_mm']:.4f} (u {fb.get('flatness_u_mm') or float('nan'):.4f}); "
+        f"\nflatness odd {fa['flatness_mm']:.4f} (u {ua:.4f}), even {fb['flatness_mm']:.4f} "
+        f"(u {ub:.4f}), each in its own units; odd in even's units x {s_ab:.5f}: "
         f"difference {diff:+.4f}, sqrt(uA^2+uB^2) {u:.4f}, ratio |diff|/u {abs(diff) / u:.2f}; "
         f"excluded odd {fa.get('excluded_target_ids')}, even {fb.get('excluded_target_ids')}; "
         f"scale {fa.get('scale')}"
