@@ -28,6 +28,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.flatness.comparison import (
     MIN_COMMON,
     fit_rigid,
+    fit_similarity,
     match_targets,
     repeatability,
     shape_agreement,
@@ -92,17 +93,25 @@ def _coded_pairs(ids_a: list[str], ids_b: list[str]) -> tuple[list[int], list[in
 
 
 def check_same_panel(
-    a_xyz: np.ndarray, b_xyz: np.ndarray, a_ids: list[str], b_ids: list[str], a: str, b: str
+    a_xyz: np.ndarray,
+    b_xyz: np.ndarray,
+    a_ids: list[str],
+    b_ids: list[str],
+    a: str,
+    b: str,
+    any_scale: bool = False,
 ) -> None:
     """Refuse, by what was measured, two point sets (named ``a``, ``b``) that are not of one
-    panel in one unit. Fewer than MIN_COMMON coded targets in common are left to
-    `match_targets`' own message."""
+    panel in one unit (``any_scale``: a scale-free set has no unit to check). Fewer than
+    MIN_COMMON coded targets in common are left to `match_targets`' own message."""
     ia, ib = _coded_pairs(a_ids, b_ids)
     if len(ia) < MIN_COMMON:
         return
     agree = shape_agreement(a_xyz[ia], b_xyz[ib])
-    if agree.relative_residual <= SAME_SHAPE_RELATIVE and not (
-        1 / MAX_SCALE_RATIO <= agree.scale <= MAX_SCALE_RATIO
+    if (
+        not any_scale
+        and agree.relative_residual <= SAME_SHAPE_RELATIVE
+        and not (1 / MAX_SCALE_RATIO <= agree.scale <= MAX_SCALE_RATIO)
     ):
         raise InputError(
             f"{b}: its coordinates are {agree.scale:.4g} x those of {a} over the {len(ia)} "
@@ -248,8 +257,11 @@ def _run_uncertainty(
 def compare_reference(
     store: Store, run_id: str, path: Path, params: UncertaintyParams
 ) -> dict[str, Any]:
-    """Contract 11, reference form: rigid fit by ID, per-target differences, flatness of both."""
+    """Contract 11, reference form: rigid fit by ID (a similarity when the run's scale is
+    unknown: its lengths, flatness and u are then brought to the reference's mm by the fitted
+    scale), per-target differences, flatness of both."""
     run = load_run(store, run_id)
+    similar = scale_free(run)
     ref = read_reference(path)
     run_ids = set(_ids(run.points))
     unknown = sorted(t for t in ref["target_id"] if not t.startswith("u") and t not in run_ids)
@@ -264,6 +276,7 @@ def compare_reference(
         ref["target_id"].tolist(),
         f"run {run_id}",
         f"reference {path}",
+        any_scale=similar,
     )
     ri, pi = match_targets(
         ref["target_id"].tolist(),
@@ -271,13 +284,17 @@ def compare_reference(
         _ids(run.points),
         run.points[_XYZ].to_numpy(),
         what=f"run {run_id} vs {path.name}",
+        similarity=similar,
     )
     ours = run.points.iloc[pi]
     theirs = ref.iloc[ri]
-    fit = fit_rigid(ours[_XYZ].to_numpy(), theirs[_XYZ].to_numpy())
-    mine = evaluate_flatness(ours[_XYZ].to_numpy(), FlatnessParams(method="lsq"))
+    fit = (fit_similarity if similar else fit_rigid)(ours[_XYZ].to_numpy(), theirs[_XYZ].to_numpy())
+    # Flatness is datum-invariant but not scale-invariant: a scale-free run's in the
+    # reference's mm is that of its points brought there by the fitted scale.
+    mine = evaluate_flatness(fit.scale * ours[_XYZ].to_numpy(), FlatnessParams(method="lsq"))
     other = evaluate_flatness(theirs[_XYZ].to_numpy(), FlatnessParams(method="lsq"))
     u_run = _run_uncertainty(store, run, pi, params)
+    u_run = None if u_run is None else fit.scale * u_run
     u_ref = None
     if all(c in ref.columns for c in _SIG):
         u_ref = (
@@ -294,6 +311,8 @@ def compare_reference(
         "n_common": len(pi),
         "n_reference": len(ref),
         "n_run": len(run.points),
+        "alignment": "similarity" if similar else "rigid",
+        "scale": float(fit.scale),
         "rmse_mm": [float(v) for v in fit.rmse_mm],
         "rmse_3d_mm": float(np.sqrt(np.mean(np.sum(d**2, axis=1)))),
         "flatness_mm": mine.flatness_mm,

@@ -100,6 +100,11 @@ def print_reference(out: dict[str, Any]) -> None:
         )
     print(
         f"difference {out['difference_mm']:+.4f} mm, combined u {_fmt(out['difference_u_mm'])}"
-        f" mm (En {_fmt(out['en'], '.2f')}); {out['n_common']} common targets; RMSE after rigid"
-        f" fit x {out['rmse_mm'][0]:.4f} y {out['rmse_mm'][1]:.4f} z {out['rmse_mm'][2]:.4f}"
+        f" mm (En {_fmt(out['en'], '.2f')}); {out['n_common']} common targets; RMSE after "
+        + (
+            "rigid fit"
+            if out.get("alignment", "rigid") == "rigid"
+            else f"similarity fit (scale {out['scale']:.6f}: the run's scale is unknown)"
+        )
+        + f" x {out['rmse_mm'][0]:.4f} y {out['rmse_mm'][1]:.4f} z {out['rmse_mm'][2]:.4f}"
     )

@@ -303,3 +303,49 @@ def test_scale_free_runs_are_aligned_by_a_similarity_and_say_so() -> None:
     rigid = compare_loaded([run("m", 1.0, "bars"), run("n", 1.0002, "bars")])
     assert rigid["alignment"] == "rigid" and rigid["units"] == "mm"
     assert rigid["scales"] == [1.0, 1.0] and max(rigid["coord_std_mm"]) > 5 * SIGMA
+
+
+def test_a_scale_free_run_meets_a_reference_by_a_similarity(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 18: a self-calibrated run without a bar is in nominal units (here 0.8 x mm); the
+    reference comparison fits a similarity and brings lengths, flatness and u to mm."""
+    import dataclasses
+
+    import flows.compare as compare
+
+    store = Store(tmp_path / "store")
+    truth = deformed_panel("waves", n=N, amplitude_mm=0.3, seed=7, noise_mm=0.02)
+    nominal = tmp_path / "nominal.csv"
+    _inspection(truth, 0, nominal)
+    df = pd.read_csv(nominal, dtype={"target_id": str})
+    df[["x", "y", "z", "sx_mm", "sy_mm", "sz_mm"]] *= 0.8
+    df.to_csv(nominal, index=False)
+    run_id = _stored_points_run(store, nominal)
+    rng = np.random.default_rng(11)
+    ref_path = tmp_path / "tracker.csv"
+    pd.DataFrame(truth + rng.normal(0, 0.005, truth.shape), columns=_XYZ_COLS).assign(
+        target_id=_ids(), sx_mm=0.005, sy_mm=0.005, sz_mm=0.005
+    ).to_csv(ref_path, index=False)
+    params = UncertaintyParams(draws=60, adaptive=False)
+    rigid = compare_reference(store, run_id, ref_path, params)
+    assert rigid["alignment"] == "rigid" and max(rigid["rmse_mm"]) > 100 * SIGMA
+
+    real_load = compare.load_run
+
+    def scale_free(store: Store, rid: str) -> RunPoints:
+        r = real_load(store, rid)
+        return dataclasses.replace(r, flatness={**r.flatness, "scale": "unknown"})
+
+    monkeypatch.setattr(compare, "load_run", scale_free)
+    out = compare_reference(store, run_id, ref_path, params)
+    assert out["alignment"] == "similarity"
+    assert out["scale"] == pytest.approx(1.25, rel=1e-3)
+    assert np.allclose(out["rmse_mm"], np.hypot(SIGMA, 0.005), rtol=0.3), out["rmse_mm"]
+    # The run's flatness and u in mm: the same as the reference's within the noise.
+    assert abs(out["difference_mm"]) < 3 * out["difference_u_mm"]
+    # Every uncoded target matched by position after the similarity; not after a rigid fit.
+    assert out["n_common"] == N and rigid["n_common"] < N
+
+
+_XYZ_COLS = ["x_mm", "y_mm", "z_mm"]
