@@ -49,6 +49,7 @@ from ivmp_core.photogrammetry.rays import (
 from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.registration import (
     Registration,
+    images_off_rig,
     refine_coded_points,
     register_coded,
 )
@@ -196,6 +197,7 @@ def _assemble(
         summary={
             "first_station": reg.first_station,
             "first_skipped": {str(k): v for k, v in reg.first_skipped.items()},
+            "images_off_rig": images_off_rig(views, reg),
             "rig_fit_rms_px": reg.rig_fit_rms_px,
             "pairing_suspects": {str(s): r for s, r in sorted(reg.pairing_suspects.items())},
             "pairing_hint": reg.pairing_hint,

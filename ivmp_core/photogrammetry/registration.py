@@ -316,6 +316,29 @@ def register_coded(
     return reg
 
 
+_OFF_RIG_SHARE = 0.8  # of an image's coded observations off its station's pose
+
+
+def images_off_rig(views: Views, reg: Registration) -> dict[str, str]:
+    """image_id -> why, for the images of registered stations whose coded observations of
+    known targets are nearly all rejected while the station stands: the image was not exposed
+    with its partner, or the rig moved (on the MMVII panel three assistant frames, paired by
+    name within a second, hand-held)."""
+    out = {}
+    coded = (views.code != UNCODED) & np.isin(views.code, list(reg.coded_points))
+    for s in sorted(reg.poses):
+        for k in views.images_of(s).tolist():
+            mine = coded & (views.image == k)
+            n, off = int(mine.sum()), int((mine & ~reg.coded_used).sum())
+            if n >= 5 and off >= _OFF_RIG_SHARE * n:
+                out[views.image_ids[k]] = (
+                    f"{off} of its {n} coded observations do not fit station {s}'s pose, which "
+                    "the other camera's fit: not exposed with it, or the rig moved; they are "
+                    "left out"
+                )
+    return out
+
+
 def _pairing_hint(fits: dict[int, _StereoFit], bad: list[int], good: list[int]) -> str:
     """'station(s) S (RMS px), ... do not fit the rig while N other stations do (...): the
     pairing of main and assistant images may be wrong there (...)'."""

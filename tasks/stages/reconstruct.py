@@ -29,7 +29,7 @@ from tasks.storage.schemas import MATCH_LOG, RECON_POINTS, RECON_POSES, TRACKS
 from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("reconstruct", 4)  # 2: resection; 3: rough rigs; 4: split tracks joined
+SPEC = StageSpec("reconstruct", 5)  # 2 resection, 3 rough rigs, 4 split tracks, 5 off-rig images
 
 
 def _summary(result: Any) -> dict[str, Any]:
@@ -48,6 +48,7 @@ def _summary(result: Any) -> dict[str, Any]:
         "tracks_by_how": {str(k): int(v) for k, v in tracks["how"].value_counts().items()},
         "n_unmatched_logged": int(len(result.match_log)),
         "first_skipped": result.summary.get("first_skipped", {}),
+        "images_off_rig": result.summary.get("images_off_rig", {}),
         "pairing_suspects": result.summary.get("pairing_suspects", {}),
         "pairing_hint": result.summary.get("pairing_hint"),
     }
@@ -84,6 +85,8 @@ def _compute(
             f"(RMS {rms:.2f} px): the network starts from station {result.summary['first_station']}",
             file=sys.stderr,
         )
+    for image, why in summary["images_off_rig"].items():
+        print(f"reconstruct: warning: image {image}: {why}", file=sys.stderr)
     if summary["pairing_hint"]:
         print(f"reconstruct: warning: {summary['pairing_hint']}", file=sys.stderr)
 

@@ -13,7 +13,7 @@ from ivmp_core.photogrammetry.matching import match_uncoded
 from ivmp_core.photogrammetry.rays import prepare_views
 from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.reconstruction import _poses_table
-from ivmp_core.photogrammetry.registration import register_coded
+from ivmp_core.photogrammetry.registration import images_off_rig, register_coded
 
 RIG = default_rig("full")
 PARAMS = ReconstructParams()
@@ -217,3 +217,25 @@ def test_a_self_calibrations_rough_rig_is_judged_against_the_stations_median(sim
     assert set(reg.reasons) == {4, 5} and not reg.pairing_suspects and reg.pairing_hint is None
     centre_mm, rot_deg, _ = pose_errors(_poses_table(views, reg), sim)
     assert centre_mm.max() < 50.0 and rot_deg.max() < 0.6  # rough: the adjustment refines them
+
+
+def test_an_image_that_does_not_fit_its_station_is_named(sim: Sim) -> None:
+    """Issue 18 (the real panel: three hand-held assistant frames): one camera of a station
+    exposed a moment later, its targets 15 px off; the station stands on the other camera's,
+    and the image is named instead of its observations vanishing silently."""
+    by = sim.images.set_index("image_id")
+    obs = sim.observations.copy()
+    station = obs["image_id"].map(by["station_id"]).to_numpy()
+    camera = obs["image_id"].map(by["camera"]).to_numpy()
+    late = (station == 10) & (camera == "assistant")
+    obs.loc[late, "u_px"] += 15.0
+    coded_late = np.flatnonzero(late & obs["code_id"].notna().to_numpy())
+    obs = obs.drop(index=coded_late[::2]).reset_index(drop=True)  # the main camera dominates
+    views = prepare_views(obs, sim.images, RIG, 0.05)
+    reg = register_coded(views, RIG, PARAMS)
+    assert 10 in reg.poses
+    off = images_off_rig(views, reg)
+    name = by.index[(by["station_id"] == 10) & (by["camera"] == "assistant")][0]
+    assert list(off) == [name] and "do not fit station 10's pose" in off[name]
+    clean = prepare_views(sim.observations, sim.images, RIG, 0.05)
+    assert not images_off_rig(clean, register_coded(clean, RIG, PARAMS))
