@@ -220,7 +220,7 @@ def test_a_self_calibrations_rough_rig_is_judged_against_the_stations_median(sim
 
 
 def test_an_image_that_does_not_fit_its_station_is_named(sim: Sim) -> None:
-    """Issue 18 (the real panel: three hand-held assistant frames): one camera of a station
+    """Issue 18 (the real panel: four assistant frames): one camera of a station
     exposed a moment later, its targets 15 px off; the station stands on the other camera's,
     and the image is named instead of its observations vanishing silently."""
     by = sim.images.set_index("image_id")
