@@ -322,8 +322,8 @@ _OFF_RIG_SHARE = 0.8  # of an image's coded observations off its station's pose
 def images_off_rig(views: Views, reg: Registration) -> dict[str, str]:
     """image_id -> why, for the images of registered stations whose coded observations of
     known targets are nearly all rejected while the station stands: the image was not exposed
-    with its partner, or the rig moved (on the MMVII panel four assistant frames, 671_0009, 0011, 0019, 0035, paired by
-    name within a second, hand-held)."""
+    with its partner, or the rig moved (on the MMVII panel the assistant frames 671_0009, 0011,
+    0019 and 0035, paired by name within a second, hand-held)."""
     out = {}
     coded = (views.code != UNCODED) & np.isin(views.code, list(reg.coded_points))
     for s in sorted(reg.poses):
