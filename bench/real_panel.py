@@ -1,6 +1,7 @@
 """Internal checks of a real campaign without its reference (the paper's Table 2 on real data).
 
     .venv/bin/python bench/real_panel.py [--images DIR] [--config FILE] [--run RUN_ID]
+        [--halves ODD EVEN | --no-halves] [--weaken S,S] [--draws 30]   (IVMP_STORE: the store)
 
 Runs (or reuses, `--run`) the whole campaign through `ivmp reprocess`, then the two halves of its
 frames (odd-numbered stations vs even-numbered ones, each as an independent run from its own
@@ -8,12 +9,19 @@ images, its own self-calibration) and prints:
 
 1. split-half repeatability: per-axis RMS of the coordinate differences of the targets both
    halves measured, after a 7-parameter similarity (the scale of a self-calibrated run without a
-   bar is arbitrary) and after a rigid fit as `ivmp compare` does, against the sigmas the two
-   runs report (ratio reported / actual: 1 is honest, < 1 overstated precision);
-   the two flatness figures, their difference against their reported u;
+   bar is arbitrary; `ivmp compare` aligns such runs so) and after a rigid fit, against the
+   sigmas the two runs report (ratio reported / actual: 1 is honest, < 1 overstated precision);
+   the two flatness figures, their difference (in one half's units) against their reported u;
 2. sigma0 and the image residuals against the extraction's sigma_px, per camera;
 3. the relative pose: the stations' spread about the robust mean (reconstruct) and how far the
-   adjustment moved it.
+   adjustment moved it;
+4. registration for real code density (`--weaken S,S`): two stations' coded observations deleted
+   except two codes, reconstructed again in-process: registered, how, pose and targets against
+   the untouched reconstruction (`bench/real_network.py`);
+5. rig-constrained vs independent poses: the same used observations adjusted again both ways
+   by pycolmap (intrinsics held at the run's), points after a similarity, sigma0, RMS;
+6. a Monte Carlo of the run's flatness u (`--draws`, `bench/real_monte_carlo.py`): the run's
+   solution as truth, noise as its covariance assumes, IVMP's own adjust per draw.
 Everything is scale-free (relative units, nominal baseline) when the config gives no bar or
 distance. Needs ../shared/data (the MMVII panel).
 """
@@ -32,6 +40,19 @@ import numpy as np
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+from real_monte_carlo import monte_carlo, print_monte_carlo  # noqa: E402
+from real_network import (  # noqa: E402
+    print_rig_vs_independent,
+    print_weakened,
+    rig_vs_independent,
+    stage_dirs,
+    weakened_registration,
+)
+
+from ivmp_core.flatness.comparison import fit_similarity  # noqa: E402
+
 IMAGES = ROOT.parent / "shared" / "data" / "circ_coded_panel_mmvii" / "images"
 CONFIG = ROOT / "configs" / "datasets" / "circ_coded_panel.toml"
 PAIR = r"(?P<camera>\d{3})_(?P<frame>\d{4})"
@@ -99,19 +120,19 @@ def split_half(run_a: str, run_b: str) -> None:
     ]
     xa = a.loc[common, ["x_mm", "y_mm", "z_mm"]].to_numpy()
     xb = b.loc[common, ["x_mm", "y_mm", "z_mm"]].to_numpy()
-    sig = np.sqrt(
-        a.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy() ** 2
-        + b.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy() ** 2
-    )
+    # Each half has its own nominal scale: odd's lengths in even's units multiply by s_ab.
+    s_ab = fit_similarity(xa, xb).scale
+    sa = a.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy()
+    sb = b.loc[common, ["sx_mm", "sy_mm", "sz_mm"]].to_numpy()
     print(f"\n1. split-half repeatability: {len(common)} coded surface targets in both halves")
     print(
         "| alignment | RMS dx | RMS dy | RMS dz | reported sqrt(sA^2+sB^2) x/y/z | reported/actual x/y/z |"
     )
     print("|---|---|---|---|---|---|")
-    rep = np.sqrt(np.mean(sig**2, axis=0))
-    for label, scale in (("similarity (7 par.)", True), ("rigid (ivmp compare)", False)):
+    for label, scale in (("similarity (7 par.)", True), ("rigid (no scale)", False)):
         d = _similarity(xa, xb, scale) - xb
         rms = np.sqrt(np.mean(d**2, axis=0))
+        rep = np.sqrt(np.mean((s_ab if scale else 1.0) ** 2 * sa**2 + sb**2, axis=0))
         ratio = rep / rms
         print(
             f"| {label} | {rms[0]:.4f} | {rms[1]:.4f} | {rms[2]:.4f} | "
@@ -120,11 +141,13 @@ def split_half(run_a: str, run_b: str) -> None:
         )
     fa = json.loads((_stage_dir(run_a, "flatness") / "summary.json").read_text())
     fb = json.loads((_stage_dir(run_b, "flatness") / "summary.json").read_text())
-    u = np.hypot(fa.get("flatness_u_mm") or np.nan, fb.get("flatness_u_mm") or np.nan)
-    diff = fa["flatness_mm"] - fb["flatness_mm"]
+    ua, ub = fa.get("flatness_u_mm") or np.nan, fb.get("flatness_u_mm") or np.nan
+    # In even's units: the two scale-free halves differ in size by their nominal baselines.
+    u = np.hypot(s_ab * ua, ub)
+    diff = s_ab * fa["flatness_mm"] - fb["flatness_mm"]
     print(
-        f"\nflatness odd {fa['flatness_mm']:.4f} (u {fa.get('flatness_u_mm') or float('nan'):.4f}),"
-        f" even {fb['flatness_mm']:.4f} (u {fb.get('flatness_u_mm') or float('nan'):.4f}); "
+        f"\nflatness odd {fa['flatness_mm']:.4f} (u {ua:.4f}), even {fb['flatness_mm']:.4f} "
+        f"(u {ub:.4f}), each in its own units; odd in even's units x {s_ab:.5f}: "
         f"difference {diff:+.4f}, sqrt(uA^2+uB^2) {u:.4f}, ratio |diff|/u {abs(diff) / u:.2f}; "
         f"excluded odd {fa.get('excluded_target_ids')}, even {fb.get('excluded_target_ids')}; "
         f"scale {fa.get('scale')}"
@@ -184,6 +207,17 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=CONFIG)
     ap.add_argument("--run", default=None, help="reuse this run of the whole campaign")
     ap.add_argument("--halves", nargs=2, default=None, metavar="RUN", help="reuse odd/even runs")
+    ap.add_argument("--no-halves", action="store_true", help="skip the split-half runs")
+    ap.add_argument(
+        "--weaken",
+        default="auto",
+        metavar="S,S",
+        help="stations whose coded observations are deleted except 2 codes for check 4 "
+        "(default: the two with most codes, the first station aside)",
+    )
+    ap.add_argument(
+        "--draws", type=int, default=30, help="Monte Carlo draws of check 6 (0: skip it)"
+    )
     args = ap.parse_args()
     if not args.images.is_dir():
         raise SystemExit(f"{args.images}: not present (see ../shared/data/README.md)")
@@ -191,6 +225,16 @@ def main() -> None:
     print(f"whole campaign: run {full}")
     residuals(full)
     relative_pose(full)
+    store = Path(os.environ.get("IVMP_STORE", ROOT / "artifacts"))
+    dirs = stage_dirs(store, full)
+    stations = None if args.weaken == "auto" else [int(s) for s in args.weaken.split(",")]
+    print_weakened(weakened_registration(dirs, stations))
+    print_rig_vs_independent(rig_vs_independent(dirs))
+    if args.draws:
+        reported = json.loads((dirs["flatness"] / "summary.json").read_text())
+        print_monte_carlo(monte_carlo(dirs, args.draws, seed=0), reported)
+    if args.no_halves:
+        return
     if args.halves:
         odd, even = args.halves
     else:

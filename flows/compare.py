@@ -5,7 +5,9 @@
 
 Any run with a points3d stage (`adjust` of an inspection, `points` of `ivmp flatness --store`)
 can be compared. Targets are matched by ID, uncoded ('u...') ones by position after a rigid fit
-on the coded ones (`ivmp_core.flatness.comparison`). Runs must be of one panel, judged by what
+on the coded ones (`ivmp_core.flatness.comparison`). Runs are aligned rigidly; when any run's
+scale is unknown (`scale: unknown`: no bar, no known distance) by a 7-parameter similarity,
+said in the output (`alignment: similarity`), with lengths in the first run's units. Runs must be of one panel, judged by what
 they measured: >= 4 coded targets in common whose shapes agree within 2 mm after the best
 similarity (IDs alone are shared by every panel with the same coded targets), in one unit (mm),
 and of one points3d schema version; a reference file must have unique IDs, none unknown to the
@@ -26,6 +28,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.flatness.comparison import (
     MIN_COMMON,
     fit_rigid,
+    fit_similarity,
     match_targets,
     repeatability,
     shape_agreement,
@@ -90,17 +93,25 @@ def _coded_pairs(ids_a: list[str], ids_b: list[str]) -> tuple[list[int], list[in
 
 
 def check_same_panel(
-    a_xyz: np.ndarray, b_xyz: np.ndarray, a_ids: list[str], b_ids: list[str], a: str, b: str
+    a_xyz: np.ndarray,
+    b_xyz: np.ndarray,
+    a_ids: list[str],
+    b_ids: list[str],
+    a: str,
+    b: str,
+    any_scale: bool = False,
 ) -> None:
     """Refuse, by what was measured, two point sets (named ``a``, ``b``) that are not of one
-    panel in one unit. Fewer than MIN_COMMON coded targets in common are left to
-    `match_targets`' own message."""
+    panel in one unit (``any_scale``: a scale-free set has no unit to check). Fewer than
+    MIN_COMMON coded targets in common are left to `match_targets`' own message."""
     ia, ib = _coded_pairs(a_ids, b_ids)
     if len(ia) < MIN_COMMON:
         return
     agree = shape_agreement(a_xyz[ia], b_xyz[ib])
-    if agree.relative_residual <= SAME_SHAPE_RELATIVE and not (
-        1 / MAX_SCALE_RATIO <= agree.scale <= MAX_SCALE_RATIO
+    if (
+        not any_scale
+        and agree.relative_residual <= SAME_SHAPE_RELATIVE
+        and not (1 / MAX_SCALE_RATIO <= agree.scale <= MAX_SCALE_RATIO)
     ):
         raise InputError(
             f"{b}: its coordinates are {agree.scale:.4g} x those of {a} over the {len(ia)} "
@@ -133,14 +144,30 @@ def _ids(df: pd.DataFrame) -> list[str]:
     return df["target_id"].astype(str).tolist()
 
 
+def scale_free(run: RunPoints) -> bool:
+    """The run's scale is unknown (no scale bar or known distance): its size is nominal."""
+    return str(run.flatness.get("scale")) == "unknown"
+
+
 def compare_runs(store: Store, run_ids: list[str]) -> dict[str, Any]:
     """Contract 11, repeatability form, plus the per-run rows of Table 2 and per-target spread."""
     if len(set(run_ids)) != len(run_ids):
         raise InputError("compare: a run is given twice")
-    runs = [load_run(store, r) for r in run_ids]
+    return compare_loaded([load_run(store, r) for r in run_ids])
+
+
+def compare_loaded(runs: list[RunPoints]) -> dict[str, Any]:
+    """`compare_runs` on loaded runs. Aligned rigidly; by a 7-parameter similarity when the
+    scale of any run is unknown (then lengths are in the first run's nominal units and each
+    run's flatness is also given in them, scaled by its similarity scale)."""
     _check_same_panel(runs)
-    rep = repeatability([(_ids(r.points), r.points[_XYZ].to_numpy()) for r in runs])
+    similar = any(scale_free(r) for r in runs)
+    rep = repeatability(
+        [(_ids(r.points), r.points[_XYZ].to_numpy()) for r in runs], similarity=similar
+    )
     flat = np.array([r.flatness["flatness_mm"] for r in runs])
+    if similar:  # in the first run's units: only then are the values comparable
+        flat = flat * rep.scales
     rows = [
         {
             "run_id": r.run_id,
@@ -150,8 +177,10 @@ def compare_runs(store: Store, run_ids: list[str]) -> dict[str, Any]:
             "lsq_flatness_mm": r.flatness.get("lsq_flatness_mm"),
             "flatness_u_mm": r.flatness.get("flatness_u_mm"),
             "n_points": len(r.points),
+            "scale": r.flatness.get("scale"),
+            **({"flatness_in_first_run_units": float(f)} if similar else {}),
         }
-        for r in runs
+        for r, f in zip(runs, flat, strict=True)
     ]
     per_target = [
         {"target_id": t, "sx_mm": float(s[0]), "sy_mm": float(s[1]), "sz_mm": float(s[2])}
@@ -164,7 +193,17 @@ def compare_runs(store: Store, run_ids: list[str]) -> dict[str, Any]:
         "n_common_targets": len(rep.target_ids),
         "coord_std_mm": [float(v) for v in rep.coord_std_mm],
         "coord_std_max_mm": [float(v) for v in rep.per_target_std_mm.max(axis=0)],
-        "matching": "coded targets by ID; uncoded ('u...') by position after a rigid fit",
+        "alignment": "similarity" if similar else "rigid",
+        "units": (
+            f"scale-free: run {runs[0].run_id}'s nominal units (scale unknown in "
+            f"{', '.join(r.run_id for r in runs if scale_free(r))})"
+            if similar
+            else "mm"
+        ),
+        "scales": [float(v) for v in rep.scales],
+        "rms_to_first_mm": [[float(v) for v in row] for row in rep.rms_to_first_mm],
+        "matching": "coded targets by ID; uncoded ('u...') by position after a "
+        + ("similarity" if similar else "rigid fit"),
         "per_target_std": per_target,
     }
 
@@ -218,8 +257,11 @@ def _run_uncertainty(
 def compare_reference(
     store: Store, run_id: str, path: Path, params: UncertaintyParams
 ) -> dict[str, Any]:
-    """Contract 11, reference form: rigid fit by ID, per-target differences, flatness of both."""
+    """Contract 11, reference form: rigid fit by ID (a similarity when the run's scale is
+    unknown: its lengths, flatness and u are then brought to the reference's mm by the fitted
+    scale), per-target differences, flatness of both."""
     run = load_run(store, run_id)
+    similar = scale_free(run)
     ref = read_reference(path)
     run_ids = set(_ids(run.points))
     unknown = sorted(t for t in ref["target_id"] if not t.startswith("u") and t not in run_ids)
@@ -234,6 +276,7 @@ def compare_reference(
         ref["target_id"].tolist(),
         f"run {run_id}",
         f"reference {path}",
+        any_scale=similar,
     )
     ri, pi = match_targets(
         ref["target_id"].tolist(),
@@ -241,13 +284,17 @@ def compare_reference(
         _ids(run.points),
         run.points[_XYZ].to_numpy(),
         what=f"run {run_id} vs {path.name}",
+        similarity=similar,
     )
     ours = run.points.iloc[pi]
     theirs = ref.iloc[ri]
-    fit = fit_rigid(ours[_XYZ].to_numpy(), theirs[_XYZ].to_numpy())
-    mine = evaluate_flatness(ours[_XYZ].to_numpy(), FlatnessParams(method="lsq"))
+    fit = (fit_similarity if similar else fit_rigid)(ours[_XYZ].to_numpy(), theirs[_XYZ].to_numpy())
+    # Flatness is datum-invariant but not scale-invariant: a scale-free run's in the
+    # reference's mm is that of its points brought there by the fitted scale.
+    mine = evaluate_flatness(fit.scale * ours[_XYZ].to_numpy(), FlatnessParams(method="lsq"))
     other = evaluate_flatness(theirs[_XYZ].to_numpy(), FlatnessParams(method="lsq"))
     u_run = _run_uncertainty(store, run, pi, params)
+    u_run = None if u_run is None else fit.scale * u_run
     u_ref = None
     if all(c in ref.columns for c in _SIG):
         u_ref = (
@@ -264,6 +311,8 @@ def compare_reference(
         "n_common": len(pi),
         "n_reference": len(ref),
         "n_run": len(run.points),
+        "alignment": "similarity" if similar else "rigid",
+        "scale": float(fit.scale),
         "rmse_mm": [float(v) for v in fit.rmse_mm],
         "rmse_3d_mm": float(np.sqrt(np.mean(np.sum(d**2, axis=1)))),
         "flatness_mm": mine.flatness_mm,

@@ -67,7 +67,9 @@ def _fmt(v: Any, spec: str = ".4f") -> str:
 
 
 def print_repeatability(out: dict[str, Any]) -> None:
-    print("Flatness detection repetition (paper Table 2 layout), mm")
+    free = out.get("alignment") == "similarity"
+    unit = "relative units (scale unknown: lengths in the first run's)" if free else "mm"
+    print(f"Flatness detection repetition (paper Table 2 layout), {unit}")
     print(f"{'run':<28} {'flatness':>9} {'largest dev':>12} {'smallest dev':>13} {'u':>8}")
     for r in out["runs"]:
         print(
@@ -80,6 +82,12 @@ def print_repeatability(out: dict[str, Any]) -> None:
         f" {out['n_common_targets']} common targets, coordinate std (RMS over targets)"
         f" x {sx:.4f} y {sy:.4f} z {sz:.4f}"
     )
+    if out.get("alignment") == "similarity":
+        rms = "; ".join(" / ".join(f"{v:.4f}" for v in row) for row in out["rms_to_first_mm"])
+        print(
+            f"alignment: similarity (7 parameters; {out['units']}); scales onto the first run "
+            f"{', '.join(f'{v:.6f}' for v in out['scales'])}; RMS x/y/z to the first run {rms}"
+        )
 
 
 def print_reference(out: dict[str, Any]) -> None:
@@ -92,6 +100,11 @@ def print_reference(out: dict[str, Any]) -> None:
         )
     print(
         f"difference {out['difference_mm']:+.4f} mm, combined u {_fmt(out['difference_u_mm'])}"
-        f" mm (En {_fmt(out['en'], '.2f')}); {out['n_common']} common targets; RMSE after rigid"
-        f" fit x {out['rmse_mm'][0]:.4f} y {out['rmse_mm'][1]:.4f} z {out['rmse_mm'][2]:.4f}"
+        f" mm (En {_fmt(out['en'], '.2f')}); {out['n_common']} common targets; RMSE after "
+        + (
+            "rigid fit"
+            if out.get("alignment", "rigid") == "rigid"
+            else f"similarity fit (scale {out['scale']:.6f}: the run's scale is unknown)"
+        )
+        + f" x {out['rmse_mm'][0]:.4f} y {out['rmse_mm'][1]:.4f} z {out['rmse_mm'][2]:.4f}"
     )

@@ -2,7 +2,9 @@
 
 `reconstruct` registers the stations from the coded targets (`registration`), matches the
 uncoded targets (`matching`), registers the stations with too few coded targets against
-everything known so far and matches again, then triangulates every target from all its
+everything known so far (`guided_registration`, then `resection` for those with fewer than two
+known codes in both cameras; rounds until none is added) and matches again, joins the two
+tracks of one target that matching left apart (`track_merge`), then triangulates every target from all its
 rays. The result is the bundle adjustment's starting point; its world frame is the rig
 frame of the first station (metric through the calibrated baseline), its points carry
 ~0.1-0.3 mm of triangulation error until the adjustment.
@@ -47,9 +49,14 @@ from ivmp_core.photogrammetry.rays import (
 from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.registration import (
     Registration,
+    images_off_rig,
     refine_coded_points,
     register_coded,
 )
+from ivmp_core.photogrammetry.resection import register_by_resection
+from ivmp_core.photogrammetry.track_merge import merge_split_tracks
+
+_MAX_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -75,7 +82,11 @@ class InitialReconstruction:
 
 
 def reconstruct(
-    observations: pd.DataFrame, images: pd.DataFrame, rig: Rig, params: ReconstructParams
+    observations: pd.DataFrame,
+    images: pd.DataFrame,
+    rig: Rig,
+    params: ReconstructParams,
+    rough_rig: bool = False,
 ) -> InitialReconstruction:
     """Initial reconstruction from extracted observations (see the module doc).
 
@@ -85,23 +96,33 @@ def reconstruct(
         images: image_id, station_id, camera ('main' | 'assistant'), and width_px, height_px
             when known (checked against the rig).
         rig: the calibrated rig (never the simulator's truth).
+        rough_rig: the rig is a self-calibration's first estimate (`register_coded`).
     Raises:
         InputError (one line) for empty or inconsistent input, no coded targets, a rig that
         does not fit the images, fewer than two registrable stations.
     """
     views = prepare_views(observations, images, rig, params.default_sigma_px)
-    reg = register_coded(views, rig, params)
+    reg = register_coded(views, rig, params, rough_rig)
     match = match_uncoded(views, rig, reg, params)
-    if reg.reasons:
+    # Weakly coded stations, against everything known so far; each round's new stations add
+    # points the next round can use.
+    base = dict(reg.reasons)
+    for _ in range(_MAX_ROUNDS):
+        if not reg.reasons:
+            break
+        reg.reasons = {s: base[s] for s in reg.reasons}  # one round's explanation, not three
         known = np.vstack([np.array(list(reg.coded_points.values())).reshape(-1, 3), match.points])
         tols = (match.epipolar_tolerance_px, match.projection_tolerance_px)
-        if register_guided(views, rig, reg, known, params, *tols):
-            refine_coded_points(views, rig, reg, params, _excluded(reg, len(views.code)))
-            match = match_uncoded(views, rig, reg, params)
+        added = register_guided(views, rig, reg, known, params, *tols)
+        added += register_by_resection(views, rig, reg, known, params, *tols)
+        if not added:
+            break
+        refine_coded_points(views, rig, reg, params, _excluded(reg, len(views.code)))
+        match = match_uncoded(views, rig, reg, params)
     if len(reg.poses) < 2:
         why = "; ".join(f"station {s}: {r}" for s, r in sorted(reg.reasons.items()))
         raise InputError(f"only {len(reg.poses)} station could be registered (need 2): {why}"[:600])
-    return _assemble(views, rig, reg, match)
+    return _assemble(views, rig, reg, match, params.split_merge_mm)
 
 
 def _excluded(reg: Registration, n: int) -> np.ndarray:
@@ -110,7 +131,9 @@ def _excluded(reg: Registration, n: int) -> np.ndarray:
     return mask
 
 
-def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> InitialReconstruction:
+def _assemble(
+    views: Views, rig: Rig, reg: Registration, match: Matching, split_mm: float
+) -> InitialReconstruction:
     n = len(views.code)
     cfw = cams_from_world(views, rig, reg.poses)
     # Target index per row: coded targets first (by code), then uncoded tracks.
@@ -128,6 +151,12 @@ def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> Ini
     how[unc] = match.how[unc]
     rows = np.flatnonzero(target >= 0)
     n_t = len(codes) + len(match.points)
+    tol = match.projection_tolerance_px
+    joined, new_index, n_joins = merge_split_tracks(
+        views, rig, cfw, rows, target[rows], len(codes), n_t, tol, split_mm
+    )
+    target[rows] = joined
+    n_t = int(new_index.max()) + 1 if n_t else 0
     centres, dirs = world_rays(views, rows, cfw)
     pts, _ = triangulate(centres, dirs, target[rows], n_t)
     res = np.linalg.norm(reprojection_px(views, rows, pts[target[rows]], rig, cfw), axis=1)
@@ -163,10 +192,12 @@ def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> Ini
         poses=_poses_table(views, reg),
         tracks=tracks,
         points=points,
-        match_log=_log_table(views, reg, match, labels, len(codes), target),
+        match_log=_log_table(views, reg, match, [labels[k] for k in new_index], len(codes), target),
         model=build_model(views, rig, reg.poses, rows, rank[target[rows]], pts[order]),
         summary={
             "first_station": reg.first_station,
+            "first_skipped": {str(k): v for k, v in reg.first_skipped.items()},
+            "images_off_rig": images_off_rig(views, reg),
             "rig_fit_rms_px": reg.rig_fit_rms_px,
             "pairing_suspects": {str(s): r for s, r in sorted(reg.pairing_suspects.items())},
             "pairing_hint": reg.pairing_hint,
@@ -175,6 +206,7 @@ def _assemble(views: Views, rig: Rig, reg: Registration, match: Matching) -> Ini
             "n_registered": len(reg.poses),
             "n_stations": len(views.stations),
             "n_points": n_t,
+            "n_split_tracks_joined": n_joins,
             "n_coded_points": len(codes),
             "n_track_observations": len(rows),
             "n_observations": n,

@@ -29,7 +29,7 @@ from tasks.storage.schemas import MATCH_LOG, RECON_POINTS, RECON_POSES, TRACKS
 from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("reconstruct", 1)
+SPEC = StageSpec("reconstruct", 5)  # 2 resection, 3 rough rigs, 4 split tracks, 5 off-rig images
 
 
 def _summary(result: Any) -> dict[str, Any]:
@@ -43,9 +43,12 @@ def _summary(result: Any) -> dict[str, Any]:
         },
         "n_points": int(len(points)),
         "n_coded_points": int(points["coded"].sum()),
+        "n_split_tracks_joined": int(result.summary.get("n_split_tracks_joined", 0)),
         "n_tracks_rows": int(len(tracks)),
         "tracks_by_how": {str(k): int(v) for k, v in tracks["how"].value_counts().items()},
         "n_unmatched_logged": int(len(result.match_log)),
+        "first_skipped": result.summary.get("first_skipped", {}),
+        "images_off_rig": result.summary.get("images_off_rig", {}),
         "pairing_suspects": result.summary.get("pairing_suspects", {}),
         "pairing_hint": result.summary.get("pairing_hint"),
     }
@@ -61,7 +64,7 @@ def _compute(
         rig, record = with_station_relative_pose(rig, observations, images, self_params)
         writer.write_json(INITIAL_RIG_FILE, rig_json(rig, "self-calibration: stations' mean"))
         writer.write_json("relative_pose_stations.json", record)
-    result = reconstruct(observations, images, rig, params)
+    result = reconstruct(observations, images, rig, params, rough_rig=self_params is not None)
     writer.write_table(RECON_POSES, result.poses)
     writer.write_table(TRACKS, result.tracks)
     writer.write_table(RECON_POINTS, result.points)
@@ -76,6 +79,14 @@ def _compute(
     # Excluded stations are a result, not an error: say so where the user looks.
     for station, reason in summary["unregistered"].items():
         print(f"reconstruct: station {station} not registered: {reason}", file=sys.stderr)
+    for station, rms in summary["first_skipped"].items():
+        print(
+            f"reconstruct: station {station} (most coded targets) does not fit the rig "
+            f"(RMS {rms:.2f} px): the network starts from station {result.summary['first_station']}",
+            file=sys.stderr,
+        )
+    for image, why in summary["images_off_rig"].items():
+        print(f"reconstruct: warning: image {image}: {why}", file=sys.stderr)
     if summary["pairing_hint"]:
         print(f"reconstruct: warning: {summary['pairing_hint']}", file=sys.stderr)
 

@@ -13,7 +13,7 @@ from ivmp_core.photogrammetry.matching import match_uncoded
 from ivmp_core.photogrammetry.rays import prepare_views
 from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.reconstruction import _poses_table
-from ivmp_core.photogrammetry.registration import register_coded
+from ivmp_core.photogrammetry.registration import images_off_rig, register_coded
 
 RIG = default_rig("full")
 PARAMS = ReconstructParams()
@@ -114,16 +114,46 @@ def test_mispaired_images_are_named_as_a_pairing_problem_not_the_calibration(sim
     for a, b in ((first, other), (other, first)):
         images.loc[assistant & (sim.images["station_id"] == a), "station_id"] = b
     views = prepare_views(sim.observations, images, RIG, 0.05)
-    with pytest.raises(InputError, match=r"^station\(s\) .* do not fit the rig while") as e:
-        register_coded(views, RIG, PARAMS)
-    assert "pairing of main and assistant images may be wrong" in str(e.value)
-    assert f"{first} (" in str(e.value) and f"{other} (" in str(e.value)
-    assert "calibration" not in str(e.value)
+    # Issue 18: the run does not abort; another station starts it, the two are named.
+    reg = register_coded(views, RIG, PARAMS)
+    assert reg.first_station not in (first, other) and set(reg.first_skipped) == {first}
+    assert {first, other} <= set(reg.pairing_suspects)
+    hint = reg.pairing_hint or ""
+    assert "pairing of main and assistant images may be wrong" in hint
+    assert f"{first} (" in hint and f"{other} (" in hint and "calibration" not in hint
     # A rig from other cameras fits no station: that is still the calibration's message.
     tilt = rotation_from_rotvec(np.radians([1.0, 0.0, 0.0])) @ np.asarray(RIG.R)
     wrong = RIG.model_copy(update={"R": tuple(tuple(float(v) for v in r) for r in tilt)})
     with pytest.raises(InputError, match="is the calibration from these cameras"):
         register_coded(prepare_views(sim.observations, sim.images, wrong, 0.05), wrong, PARAMS)
+
+
+def test_a_first_station_with_a_broken_fit_does_not_abort_the_run(sim: Sim) -> None:
+    """Issue 18: two codes swapped in the best station's main image break its rig fit; the
+    network starts from the next best station and places the broken one later, right."""
+    both = _coded_in_both(sim)
+    first = max(both, key=lambda s: (both[s], -s))
+    obs = sim.observations.copy()
+    st = sim.images.set_index("image_id")["station_id"]
+    cam = sim.images.set_index("image_id")["camera"]
+    rows = np.flatnonzero(
+        obs["code_id"].notna().to_numpy()
+        & (obs["image_id"].map(st) == first).to_numpy()
+        & (obs["image_id"].map(cam) == "main").to_numpy()
+    )
+    obs.loc[rows[:2], "code_id"] = obs.loc[rows[:2], "code_id"].to_numpy()[::-1]
+    views = prepare_views(obs, sim.images, RIG, 0.05)
+    reg = register_coded(views, RIG, PARAMS)
+    rest = {s: n for s, n in both.items() if s != first}
+    assert reg.first_station == max(rest, key=lambda s: (rest[s], -s))
+    assert list(reg.first_skipped) == [first] and reg.first_skipped[first] > 1.0
+    assert reg.rig_fit_rms_px < 0.1
+    assert first in reg.poses and reg.method[first] == "coded"
+    # The two misread rows are rejected, not used; the station's pose is right.
+    assert set(rows[:2].tolist()) <= set(reg.rejected) and not reg.coded_used[rows[:2]].any()
+    assert set(reg.reasons) == {4, 5}
+    centre_mm, rot_deg, _ = pose_errors(_poses_table(views, reg), sim)
+    assert centre_mm.max() < 3.0 and rot_deg.max() < 0.06
 
 
 def test_a_mispaired_later_station_is_named_with_its_rms(sim: Sim) -> None:
@@ -161,3 +191,51 @@ def test_one_misread_code_is_not_called_a_pairing_problem(sim: Sim) -> None:
     obs.loc[rows[:2], "code_id"] = obs.loc[rows[:2], "code_id"].to_numpy()[::-1]  # two swapped
     reg = register_coded(prepare_views(obs, sim.images, RIG, 0.05), RIG, PARAMS)
     assert not reg.pairing_suspects and reg.pairing_hint is None
+
+
+def test_a_self_calibrations_rough_rig_is_judged_against_the_stations_median(sim: Sim) -> None:
+    """Issue 18: a self-calibration's first rig (nominal focal length, no distortion) fits every
+    station to tenths of a pixel; real extraction's sigma_px (0.01 px) puts the limit at its
+    0.5 px floor, so that all but a lucky few stations "do not fit". As a first estimate it is
+    judged against the stations' own median fit; a calibration still meets the fixed limit."""
+    from ivmp_core.errors import InputError
+
+    cams = {}
+    for name, f in (("main", 1.001), ("assistant", 0.9993)):
+        c = RIG.intrinsics(name)
+        dist = list(c.dist)
+        dist[0] += 0.003
+        cams[name] = c.model_copy(
+            update={"fx_px": c.fx_px * f, "fy_px": c.fy_px * f, "dist": tuple(dist)}
+        )
+    rough = RIG.model_copy(update=cams)
+    views = prepare_views(sim.observations.assign(sigma_px=0.01), sim.images, rough, 0.05)
+    with pytest.raises(InputError, match="is the calibration from these cameras"):
+        register_coded(views, rough, PARAMS)
+    reg = register_coded(views, rough, PARAMS, rough_rig=True)
+    assert 0.5 < reg.rig_fit_rms_px < 2.0
+    assert set(reg.reasons) == {4, 5} and not reg.pairing_suspects and reg.pairing_hint is None
+    centre_mm, rot_deg, _ = pose_errors(_poses_table(views, reg), sim)
+    assert centre_mm.max() < 50.0 and rot_deg.max() < 0.6  # rough: the adjustment refines them
+
+
+def test_an_image_that_does_not_fit_its_station_is_named(sim: Sim) -> None:
+    """Issue 18 (the real panel: four assistant frames): one camera of a station
+    exposed a moment later, its targets 15 px off; the station stands on the other camera's,
+    and the image is named instead of its observations vanishing silently."""
+    by = sim.images.set_index("image_id")
+    obs = sim.observations.copy()
+    station = obs["image_id"].map(by["station_id"]).to_numpy()
+    camera = obs["image_id"].map(by["camera"]).to_numpy()
+    late = (station == 10) & (camera == "assistant")
+    obs.loc[late, "u_px"] += 15.0
+    coded_late = np.flatnonzero(late & obs["code_id"].notna().to_numpy())
+    obs = obs.drop(index=coded_late[::2]).reset_index(drop=True)  # the main camera dominates
+    views = prepare_views(obs, sim.images, RIG, 0.05)
+    reg = register_coded(views, RIG, PARAMS)
+    assert 10 in reg.poses
+    off = images_off_rig(views, reg)
+    name = by.index[(by["station_id"] == 10) & (by["camera"] == "assistant")][0]
+    assert list(off) == [name] and "do not fit station 10's pose" in off[name]
+    clean = prepare_views(sim.observations, sim.images, RIG, 0.05)
+    assert not images_off_rig(clean, register_coded(clean, RIG, PARAMS))
