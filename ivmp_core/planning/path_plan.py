@@ -16,25 +16,20 @@ a view that sees fewer than ``min_targets_per_image`` targets (or ``min_coded_pe
 coded ones) in either camera is dropped.
 Lift heights: enough to cover the panel's width at the axis point, centred on it.
 
-Route. Stations sharing an AGV stop are taken together; the stops are ordered by nearest
-neighbour + 2-opt (open path from the AGV's start position), and the shots at a stop so
-that the platform and lift move least. ``naive_route_length_mm`` is the AGV travel of the
+Route (`route`): stations sharing an AGV stop are taken together; the stops are ordered by
+nearest neighbour + 2-opt (open path from the AGV's start position), and the shots at a stop
+so that the platform and lift move least. ``naive_route_length_mm`` is the AGV travel of the
 order in which stations are generated (attitude, look, height, then x): the baseline.
 
-Coverage. A target counts as seen in an image when it projects inside the image (minus
-``border_px``), faces the camera within ``max_incidence_deg`` and lies within
-``max_range_mm``. A plan is rejected (`InputError`) unless every target is seen in at least
-``min_images`` images from ``min_stations`` stations with a best intersection angle (largest
-angle between two of its rays) of at least ``min_angle_deg``.
-
-Stations, detection attitudes, route and coverage are the paper's one planning model (section
-3.1): each step reads the previous one's geometry, so the ~510 lines stay together.
+Coverage (`plan_coverage`): which targets each image sees, and the rejection of a plan that
+does not see every target in ``min_images`` images from ``min_stations`` stations with a
+``min_angle_deg`` intersection angle.
 """
 
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -43,9 +38,17 @@ import pandas as pd
 from pydantic import Field, model_validator
 
 from ivmp_core.errors import InputError
-from ivmp_core.geometry.camera_model import CAMERAS, Rig, project
-from ivmp_core.geometry.kinematics import PlatformMount, invert, world_from_rig
+from ivmp_core.geometry.camera_model import CAMERAS, Rig
+from ivmp_core.geometry.kinematics import PlatformMount, world_from_rig
 from ivmp_core.params import Params
+from ivmp_core.planning.plan_coverage import coverage_table, reject_if_uncovered, view_visibility
+from ivmp_core.planning.route import (  # noqa: F401 (route_length_mm re-exported)
+    order_shots,
+    path_order,
+    route_length_mm,
+    shot_cost,
+    travel_mm,
+)
 from ivmp_core.simulation.scene import Scene
 
 Attitude = Literal["horizontal", "vertical", "rolled"]
@@ -150,36 +153,6 @@ def lift_heights(scene: Scene, rig: Rig, params: PlanParams) -> list[float]:
     return [float(np.clip(h, lo, hi)) for h in heights]
 
 
-def view_visibility(
-    scene: Scene, rig: Rig, rig_pose: np.ndarray, params: PlanParams
-) -> dict[str, np.ndarray]:
-    """Which targets each camera of the rig sees well from ``rig_pose`` (``world_from_rig``).
-
-    Returns:
-        {'main': bool (N,), 'assistant': bool (N,)} over the scene's targets.
-    """
-    out = {}
-    cos_max = np.cos(np.radians(params.max_incidence_deg))
-    for cam in CAMERAS:
-        intr = rig.intrinsics(cam)
-        cam_from_world = rig.cam_from_rig(cam) @ invert(rig_pose)
-        uv, depth = project(scene.centre_mm, cam_from_world, intr)
-        centre_w = invert(cam_from_world)[:3, 3]
-        ray = centre_w - scene.centre_mm
-        rng = np.linalg.norm(ray, axis=1)
-        cos_inc = np.einsum("ij,ij->i", ray, scene.normal) / rng
-        b = params.border_px
-        with np.errstate(invalid="ignore"):
-            inside = (
-                (uv[:, 0] >= b)
-                & (uv[:, 0] <= intr.width_px - 1 - b)
-                & (uv[:, 1] >= b)
-                & (uv[:, 1] <= intr.height_px - 1 - b)
-            )
-        out[cam] = inside & (depth > 0) & (cos_inc >= cos_max) & (rng <= params.max_range_mm)
-    return out
-
-
 def _attitude_angles(
     attitude: str, look: int, params: PlanParams, axis_deg: float | None = None
 ) -> tuple[float, float, float]:
@@ -195,62 +168,6 @@ def _attitude_angles(
                 f"{attitude} attitude needs {name} {value:.1f} deg, outside {lo}..{hi} deg"
             )
     return yaw, 0.0, roll
-
-
-def _path_order(points: np.ndarray, start: np.ndarray) -> list[int]:
-    """Open path through ``points`` (K, 2) from ``start``: nearest neighbour, then 2-opt."""
-    k = len(points)
-    left = list(range(k))
-    order: list[int] = []
-    here = start
-    while left:
-        nxt = min(left, key=lambda i: (float(np.linalg.norm(points[i] - here)), i))
-        order.append(nxt)
-        left.remove(nxt)
-        here = points[nxt]
-    nodes = np.vstack([start[None, :], points])
-    path = [0] + [i + 1 for i in order]
-
-    def d(i: int, j: int) -> float:
-        return float(np.linalg.norm(nodes[path[i]] - nodes[path[j]]))
-
-    improved = True
-    while improved:
-        improved = False
-        for i in range(0, len(path) - 2):
-            for j in range(i + 2, len(path)):
-                # Reverse path[i+1..j]; the tail j+1 may be absent (open path).
-                before = d(i, i + 1) + (d(j, j + 1) if j + 1 < len(path) else 0.0)
-                after = d(i, j) + (d(i + 1, j + 1) if j + 1 < len(path) else 0.0)
-                if after < before - 1e-9:
-                    path[i + 1 : j + 1] = path[i + 1 : j + 1][::-1]
-                    improved = True
-    return [p - 1 for p in path[1:]]
-
-
-def _shot_cost(a: tuple[float, ...], b: tuple[float, ...], params: PlanParams) -> float:
-    """Seconds to go from shot a to shot b at one stop (lift, yaw, pitch, roll)."""
-    rot = max(abs(b[i] - a[i]) for i in (1, 2, 3)) / params.platform_speed_deg_s
-    return max(rot, abs(b[0] - a[0]) / params.lift_speed_mm_s)
-
-
-def _order_shots(
-    shots: list[int],
-    keys: Sequence[tuple[float, ...]],
-    prev: tuple[float, ...] | None,
-    params: PlanParams,
-) -> list[int]:
-    def cost(seq: tuple[int, ...]) -> float:
-        c, here = 0.0, prev
-        for s in seq:
-            if here is not None:
-                c += _shot_cost(here, keys[s], params)
-            here = keys[s]
-        return c
-
-    if len(shots) <= 6:
-        return list(min(itertools.permutations(shots), key=lambda s: (cost(tuple(s)), tuple(s))))
-    return sorted(shots, key=lambda s: keys[s])
 
 
 def plan_stations(
@@ -332,10 +249,10 @@ def plan_stations(
     )
     ordered: list[dict] = []
     prev: tuple[float, ...] | None = None
-    for new_stop, s_idx in enumerate(_path_order(stop_xy, start)):
+    for new_stop, s_idx in enumerate(path_order(stop_xy, start)):
         here = [i for i, r in enumerate(rows) if r["stop"] == stops[s_idx]]
         keys = [(r["lift_mm"], r["yaw_deg"], r["pitch_deg"], r["roll_deg"]) for r in rows]
-        for i in _order_shots(here, keys, prev, params):
+        for i in order_shots(here, keys, prev, params):
             ordered.append({**rows[i], "stop_id": new_stop})
             prev = keys[i]
 
@@ -347,13 +264,13 @@ def plan_stations(
         r["travel_mm"] = float(np.linalg.norm(xy - here_xy))
         r["move_s"] = (
             r["travel_mm"] / params.agv_speed_mm_s
-            + (_shot_cost(here_key, key, params) if here_key else 0.0)
+            + (shot_cost(here_key, key, params) if here_key else 0.0)
             + params.settle_s
         )
         here_xy, here_key = xy, key
 
-    coverage = _coverage(scene, rig, ordered, mount)
-    _reject_if_uncovered(scene, coverage, params)
+    coverage = coverage_table(scene, rig, ordered, mount)
+    reject_if_uncovered(scene, coverage, params)
 
     stations = pd.DataFrame(
         {
@@ -402,7 +319,7 @@ def plan_stations(
         images=images,
         coverage=coverage,
         route_length_mm=route_length_mm(stations, start),
-        naive_route_length_mm=_travel([(r["agv_x_mm"], r["agv_y_mm"]) for r in naive], start),
+        naive_route_length_mm=travel_mm([(r["agv_x_mm"], r["agv_y_mm"]) for r in naive], start),
     )
 
 
@@ -421,93 +338,4 @@ def planned_pose(station: Mapping[str, Any], mount: PlatformMount | None = None)
         float(station["pitch_deg"]),
         float(station["roll_deg"]),
         mount or PlatformMount(),
-    )
-
-
-def _travel(points: list[tuple[float, float]], start: np.ndarray) -> float:
-    p = np.vstack([start[None, :], np.asarray(points, float).reshape(-1, 2)])
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-
-
-def route_length_mm(stations: pd.DataFrame, start_xy_mm: np.ndarray | None = None) -> float:
-    """AGV travel (mm) visiting ``stations`` rows in their order, from ``start_xy_mm`` if given."""
-    pts = list(zip(stations["agv_x_mm"], stations["agv_y_mm"], strict=True))
-    start = np.asarray(start_xy_mm if start_xy_mm is not None else pts[0], float)
-    return _travel(pts, start)
-
-
-def _coverage(scene: Scene, rig: Rig, ordered: list[dict], mount: PlatformMount) -> pd.DataFrame:
-    n = len(scene.target_id)
-    tgt, rays, sta, stp = [], [], [], []
-    for si, r in enumerate(ordered):
-        pose = world_from_rig(
-            r["agv_x_mm"],
-            r["agv_y_mm"],
-            r["agv_heading_deg"],
-            r["lift_mm"],
-            r["yaw_deg"],
-            r["pitch_deg"],
-            r["roll_deg"],
-            mount,
-        )
-        for cam in CAMERAS:
-            centre = (pose @ invert(rig.cam_from_rig(cam)))[:3, 3]
-            t = np.flatnonzero(r["vis"][cam])
-            ray = centre - scene.centre_mm[t]
-            tgt.append(t)
-            rays.append(ray / np.linalg.norm(ray, axis=1, keepdims=True))
-            sta.append(np.full(len(t), si))
-            stp.append(np.full(len(t), r["stop_id"]))
-    t_all = np.concatenate(tgt)
-    ray_all = np.concatenate(rays)
-    s_all, p_all = np.concatenate(sta), np.concatenate(stp)
-    n_img = np.bincount(t_all, minlength=n).astype(np.int64)
-    n_sta = np.bincount(np.unique(np.stack([t_all, s_all], 1), axis=0)[:, 0], minlength=n)
-    n_stp = np.bincount(np.unique(np.stack([t_all, p_all], 1), axis=0)[:, 0], minlength=n)
-    inc = np.degrees(
-        np.arccos(np.clip(np.einsum("ij,ij->i", ray_all, scene.normal[t_all]), -1.0, 1.0))
-    )
-    min_inc = np.full(n, np.inf)
-    np.minimum.at(min_inc, t_all, inc)
-    min_inc[np.isinf(min_inc)] = np.nan
-    best = np.zeros(n)
-    order = np.argsort(t_all, kind="stable")
-    bounds = np.searchsorted(t_all[order], np.arange(n + 1))
-    for k in range(n):
-        d = ray_all[order[bounds[k] : bounds[k + 1]]]
-        if len(d) > 1:
-            best[k] = np.degrees(np.arccos(np.clip((d @ d.T).min(), -1.0, 1.0)))
-    return pd.DataFrame(
-        {
-            "target_id": scene.target_id.astype(np.int64),
-            "kind": pd.array(scene.kind.astype(str), dtype=str),
-            "n_images": n_img,
-            "n_stations": n_sta.astype(np.int64),
-            "n_stops": n_stp.astype(np.int64),
-            "best_angle_deg": best,
-            "min_incidence_deg": min_inc,
-            "covered": np.zeros(n, dtype=bool),
-        }
-    )
-
-
-def _reject_if_uncovered(scene: Scene, cov: pd.DataFrame, params: PlanParams) -> None:
-    ok = (
-        (cov["n_images"] >= params.min_images)
-        & (cov["n_stations"] >= params.min_stations)
-        & (cov["best_angle_deg"] >= params.min_angle_deg)
-    )
-    cov["covered"] = ok.to_numpy()
-    if ok.all():
-        return
-    bad = cov[~ok].sort_values(["n_images", "best_angle_deg"])
-    w = bad.iloc[0]
-    i = int(np.flatnonzero(scene.target_id == w["target_id"])[0])
-    x, _, z = scene.centre_mm[i]
-    raise InputError(
-        f"plan cannot cover the antenna: {len(bad)} of {len(cov)} targets are seen in fewer than "
-        f"{params.min_images} images from {params.min_stations} stations with a "
-        f"{params.min_angle_deg:.0f} deg intersection angle; worst: target {int(w['target_id'])} at "
-        f"x={x:.0f} z={z:.0f} mm with {int(w['n_images'])} images, {int(w['n_stations'])} stations, "
-        f"{w['best_angle_deg']:.1f} deg"
     )

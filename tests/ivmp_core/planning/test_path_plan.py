@@ -11,13 +11,8 @@ import pytest
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import default_rig
 from ivmp_core.geometry.kinematics import PlatformMount, world_from_rig
-from ivmp_core.planning.path_plan import (
-    PlanParams,
-    _path_order,
-    plan_stations,
-    planned_pose,
-    route_length_mm,
-)
+from ivmp_core.planning.path_plan import PlanParams, plan_stations, planned_pose, route_length_mm
+from ivmp_core.planning.route import path_order
 from ivmp_core.simulation.scene import SceneParams, build_scene
 
 
@@ -104,7 +99,7 @@ def test_two_opt_route_is_optimal_on_small_sets():
     for _ in range(5):
         pts, start = rng.uniform(0, 10000, (7, 2)), np.zeros(2)
         best = min(length(pts, start, p) for p in itertools.permutations(range(7)))
-        assert length(pts, start, _path_order(pts, start)) <= best * 1.05
+        assert length(pts, start, path_order(pts, start)) <= best * 1.05
 
 
 @pytest.mark.parametrize(
