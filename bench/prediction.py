@@ -14,6 +14,16 @@ Nothing was tuned on these seeds: the prediction's only inputs are the plan, the
 and the plate campaign.
 
 Usage: .venv/bin/python bench/prediction.py [--seeds 20]
+
+Rendered runs (`--rendered STORE`: the store root of `bench/coverage_rendered.py --store DIR`,
+i.e. DIR/store, or of any `ivmp demo --store`): per stored demo run, the plan's predicted u
+(what the plan stage would now say for that run's config) beside the adjustment's own u and
+the flatness error (the report's simulation check); the prediction redone with the run's own
+calibrate-stage covariance instead of the expected one (the network part alone against the
+adjustment: u and per-axis RMS sigma, predicted / adjusted); the expected plate-dot sigma
+against the calibrate stage's residual; and extraction's sigmas per dot size against the sigma
+model (information-equivalent: sqrt(mean 1/sigma^2), what a network's precision follows).
+Then predicted u against the standard deviation of the errors over the runs.
 """
 
 from __future__ import annotations
@@ -48,13 +58,21 @@ from ivmp_core.simulation.scene import SceneParams, build_scene  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--rendered", metavar="STORE", help="score stored rendered demo runs")
     args = ap.parse_args()
+    if args.rendered:
+        from bench.prediction_rendered import score_store
+
+        score_store(args.rendered)
+        return
     scene = build_scene(SceneParams())
     rig = default_rig()
     plan = plan_stations(scene, rig, PlanParams())
     t0 = time.perf_counter()
-    sigma = SigmaModel(constant_px=NOISE_PX, major_factor=1.0)
-    pp = PredictionParams(sigma=sigma, plate_sigma_px=CAL_NOISE_PX, draws=1000)
+    sigma = SigmaModel(constant_px=NOISE_PX, major_exponent=0.0)
+    pp = PredictionParams(
+        sigma=sigma, plate_sigma_px=CAL_NOISE_PX, plate_sigma_factor=1.0, draws=1000
+    )
     pred = predict(scene, rig, poses_of(plan.stations), pp, PlateParams(), ViewParams())
     print(f"prediction: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     flat, corr, errs, u_run, sig_run = [], [], {}, [], []

@@ -40,6 +40,7 @@ from ivmp_core.planning.network_design import (
     PredictionParams,
     expected_calibration_covariance,
     panel_covariance,
+    plate_dot_sigma_px,
     predict,
 )
 from ivmp_core.planning.path_plan import Plan, PlanParams, lift_heights, plan_stations, planned_pose
@@ -175,9 +176,8 @@ def design_plan(
 
     def cal(v: ViewParams) -> np.ndarray:
         if v.n_views not in cal_cache:
-            cal_cache[v.n_views] = expected_calibration_covariance(
-                rig, plate, v, predict_params.plate_sigma_px
-            )
+            sigma_px = plate_dot_sigma_px(rig, plate, v, predict_params)
+            cal_cache[v.n_views] = expected_calibration_covariance(rig, plate, v, sigma_px)
         return cal_cache[v.n_views]
 
     def evaluate(p: PlanParams, v: ViewParams) -> tuple[float, float, dict[int, np.ndarray]]:

@@ -13,15 +13,21 @@ prediction and adjustment agree by construction; then the flatness Monte Carlo o
 The a-posteriori factor: `network_covariance` scales by sigma0^2 estimated from the residuals.
 A predicted network has none, so each observation is given a synthetic residual whose whitened
 size makes sigma0 exactly 1 (the stated sigmas are taken as true: the a-priori prediction). The
-same is done for the calibration (`calibration.rig_quality.rig_std`).
+same is done for the calibration (`plate_campaign`, through `calibration.rig_quality.rig_std`).
 
 The surface the Monte Carlo evaluates is the scene's declared antenna (design geometry and its
 declared deformation), as a user would enter the CAD shape and expected form; the prediction
-uses no measurement.
+uses no measurement. Drawn about that noise-free surface, the Monte Carlo's bias is the
+measurement's own (`predicted_u_mm`).
 
-The predicted network, its normal equations and the propagation to the flatness are one
-computation (~410 lines) that must stay identical in its assumptions to the adjustment it
-predicts; it is not split so that they are checked side by side.
+Where the 3x of issue 20 came from (rendered quick demos, seeds 1-4, `bench/prediction.py
+--rendered`): the plate dots were assumed centred to 0.02 px where the rendered plate's residual
+is 0.0074 px at quick and 0.0035 px at full resolution (the calibration's covariance 2.7x too
+large in sd, 87-97 % of the predicted variance); the sigma model gave the RMS of extraction's
+sigmas, 1.6x the information-equivalent one at 4-5 px and 1.2-1.3x above (`observation_sigma`);
+and the Monte Carlo's bias term was divided by sqrt 2 - 1 twice (1.3x at quick). With the run's
+own calibration covariance the prediction now gives the adjustment's u to 0.90-1.03 and its
+per-axis sigmas to 0.98-1.04.
 """
 
 from __future__ import annotations
@@ -30,21 +36,25 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import pandas as pd
 from pydantic import Field
 
-from ivmp_core.calibration.rig_quality import rig_std
 from ivmp_core.errors import InputError
+from ivmp_core.flatness.coverage_interval import U_BIAS_FRACTION, FigureUncertainty
 from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
-from ivmp_core.geometry.camera_model import CAMERAS, Rig, project
+from ivmp_core.geometry.camera_model import CAMERAS, Rig
 from ivmp_core.geometry.kinematics import invert
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.covariance import axis_sigmas, network_covariance
 from ivmp_core.photogrammetry.network import Network, observation_shapes, residuals_px
 from ivmp_core.planning.observation_sigma import SigmaModel, centre_covariance
-from ivmp_core.simulation.calibration_views import PlateParams, ViewParams, plate_views
+from ivmp_core.planning.planned_observations import planned_observations
+from ivmp_core.planning.plate_campaign import (  # noqa: F401 (re-exported)
+    expected_calibration_covariance,
+    plate_dot_sigma_px,
+)
+from ivmp_core.simulation.calibration_views import PlateParams, ViewParams
 from ivmp_core.simulation.observations import ObservationNoise
 from ivmp_core.simulation.scene import Scene
 
@@ -58,8 +68,19 @@ class PredictionParams(Params):
 
     enabled: bool = True
     sigma: SigmaModel = SigmaModel()
-    plate_sigma_px: float = Field(default=0.02, gt=0.0)
-    """Plate dots (28 mm, ~40-55 px) centred this well; bench/accuracy's assumption."""
+    plate_sigma_px: float | None = Field(default=None, gt=0.0)
+    """Set: every plate dot centred this well (px per coordinate; an observation-level
+    campaign's noise). None: from the dots' planned image sizes (`plate_dot_sigma_px`)."""
+    plate_floor_px: float = Field(default=0.0095, gt=0.0)
+    """The rendered plate's a-posteriori dot residual (px per coordinate, the calibrate stage's
+    ``rms_px`` / sqrt 2) is ``plate_floor_px * sqrt(mean(6 / d))`` over the dots' minor
+    diameters d (px), an edge fit's sqrt law: 0.0074 px at quick resolution (d ~ 11 px, demo
+    seeds 1-2) and 0.0035 px at full (d ~ 43 px, bench/calibration_honesty.py) both give
+    0.0093-0.0098."""
+    plate_sigma_factor: float = Field(default=1.23, ge=1.0)
+    """The rendered plate calibration's covariance is understated by this factor in sd
+    (chi2 / dof 1.51 over 96 dof, bench/calibration_honesty.py): its errors are this much
+    larger than its residuals say, so the prediction carries it."""
     draws: int = Field(default=200, ge=50, le=20000)
     seed: int = Field(default=0, ge=0)
 
@@ -93,131 +114,6 @@ def _unit_sigma0_residuals(shape: np.ndarray | None, sigma: np.ndarray, size: fl
     if shape is not None:
         w = np.einsum("nij,nj->ni", np.linalg.inv(shape), w)
     return w * sigma[:, None]
-
-
-def expected_calibration_covariance(
-    rig: Rig, plate: PlateParams, views: ViewParams, sigma_px: float
-) -> np.ndarray:
-    """The (24, 24) covariance (`rig_quality` order) a plate campaign of ``views`` would give.
-
-    The same linearisation as the calibrate stage's (`rig_std`), at the true solution, with
-    every dot seen in both cameras and the stated ``sigma_px`` as its a-posteriori sigma.
-    """
-    if views.n_views < 3:
-        raise InputError(f"a plate campaign needs at least 3 views, got {views.n_views}")
-    jj, ii = np.divmod(np.arange(plate.cols * plate.rows), plate.cols)
-    obj = np.column_stack([ii * plate.spacing_mm, jj * plate.spacing_mm, np.zeros(len(ii))])
-    height = (plate.rows - 1) * plate.spacing_mm + 2 * plate.border_mm
-    world_from_board = np.eye(4)
-    world_from_board[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]
-    world_from_board[:3, 3] = [
-        plate.border_mm,
-        0.0,
-        plate.stand_height_mm + height - plate.border_mm,
-    ]
-    dots_w = obj @ world_from_board[:3, :3].T + world_from_board[:3, 3]
-    n_res = 2 * 2 * len(obj) * views.n_views
-    n_par = 2 * 9 + 6 + 6 * views.n_views
-    size = sigma_px * np.sqrt((n_res - n_par) / n_res)
-    main_px: list[np.ndarray] = []
-    asst_px: list[np.ndarray] = []
-    rvecs: list[np.ndarray] = []
-    tvecs: list[np.ndarray] = []
-    signs = np.where(np.arange(2 * len(obj)).reshape(-1, 2) % 2 == 0, 1.0, -1.0)
-    for view in plate_views(rig, plate, views):
-        rig_from_world = invert(view.world_from_rig)
-        for cam, out in (("main", main_px), ("assistant", asst_px)):
-            uv, _ = project(dots_w, rig.cam_from_rig(cam) @ rig_from_world, rig.intrinsics(cam))
-            out.append(uv + size * signs)
-        main_from_board = rig_from_world @ world_from_board
-        rvecs.append(cv2.Rodrigues(main_from_board[:3, :3])[0].ravel())
-        tvecs.append(main_from_board[:3, 3])
-    cams = tuple(
-        (rig.intrinsics(c).matrix, np.asarray(rig.intrinsics(c).dist, float)) for c in CAMERAS
-    )
-    a_from_m = rig.assistant_from_main
-    std = rig_std(
-        [obj] * len(rvecs),
-        main_px,
-        asst_px,
-        cams[0],
-        cams[1],
-        cv2.Rodrigues(a_from_m[:3, :3])[0].ravel(),
-        a_from_m[:3, 3],
-        rvecs,
-        tvecs,
-    )
-    return std.covariance
-
-
-def planned_observations(
-    scene: Scene, rig: Rig, world_from_rig: Mapping[int, np.ndarray], rules: ObservationNoise
-) -> pd.DataFrame:
-    """Every target a planned image would measure (no rendering, vectorised).
-
-    The measurability rules are the observation-level simulation's (`ObservationNoise`:
-    border, minor diameter, incidence); the image ellipse is the linearised projection of the
-    dot (its semi-axes are the singular values of d(uv)/d(dot plane) times the radius), which
-    differs from `render.ellipse_truth`'s exact conic by the perspective second order only.
-
-    Returns:
-        station_id, camera ('main'|'assistant'), point (index into the scene's targets)
-        int64/str; semi_major_px, semi_minor_px, angle_deg float64.
-    """
-    cos_max = np.cos(np.radians(rules.max_incidence_deg))
-    out = []
-    for station_id in sorted(world_from_rig):
-        rig_from_world = invert(np.asarray(world_from_rig[station_id], dtype=float))
-        for cam in CAMERAS:
-            intr = rig.intrinsics(cam)
-            cfw = rig.cam_from_rig(cam) @ rig_from_world
-            r = cfw[:3, :3]
-            c = scene.centre_mm @ r.T + cfw[:3, 3]
-            n = scene.normal @ r.T
-            rng = np.linalg.norm(c, axis=1)
-            cos_inc = -np.einsum("ij,ij->i", c, n) / rng
-            uv, depth = project(scene.centre_mm, cfw, intr)
-            z = np.where(c[:, 2] > 1.0, c[:, 2], np.nan)
-            # d(x, y)/d(camera point) of the pinhole, then the dot's in-plane basis (radius r).
-            e1 = scene.axis_x @ r.T
-            e2 = np.cross(n, e1)
-            jac = np.zeros((len(c), 2, 3))
-            jac[:, 0, 0] = intr.fx_px / z
-            jac[:, 0, 2] = -intr.fx_px * c[:, 0] / z**2
-            jac[:, 1, 1] = intr.fy_px / z
-            jac[:, 1, 2] = -intr.fy_px * c[:, 1] / z**2
-            a = (
-                np.einsum("nij,njk->nik", jac, np.stack([e1, e2], 2))
-                * scene.radius_mm[:, None, None]
-            )
-            a = np.nan_to_num(a)
-            u_svd, s_svd, _ = np.linalg.svd(a)
-            major, minor = s_svd[:, 0], s_svd[:, 1]
-            b = rules.border_px
-            with np.errstate(invalid="ignore"):
-                seen = (
-                    (depth > 0)
-                    & (uv[:, 0] - major >= b)
-                    & (uv[:, 0] + major <= intr.width_px - 1 - b)
-                    & (uv[:, 1] - major >= b)
-                    & (uv[:, 1] + major <= intr.height_px - 1 - b)
-                    & (2.0 * minor >= rules.min_diameter_px)
-                    & (cos_inc >= cos_max)
-                )
-            idx = np.flatnonzero(seen)
-            out.append(
-                pd.DataFrame(
-                    {
-                        "station_id": np.int64(station_id),
-                        "camera": cam,
-                        "point": idx.astype(np.int64),
-                        "semi_major_px": major[idx],
-                        "semi_minor_px": minor[idx],
-                        "angle_deg": np.degrees(np.arctan2(u_svd[idx, 1, 0], u_svd[idx, 0, 0])),
-                    }
-                )
-            )
-    return pd.concat(out, ignore_index=True)
 
 
 def predicted_network(
@@ -352,6 +248,20 @@ def panel_covariance(
     )
 
 
+def predicted_u_mm(fig: FigureUncertainty) -> float:
+    """The flatness u a measurement would have, from the Monte Carlo on the noise-free design.
+
+    The flatness stage's u combines the draws' spread with the bias correction's uncertainty,
+    0.3 x the bias, which it estimates as b_mc / (sqrt 2 - 1) because its draws add a second
+    dose of noise on top of noisy points. Drawn about the noise-free design, the draws carry
+    one dose, so their mean excess ``mc_bias_mm`` is the measurement's bias itself: dividing it
+    by sqrt 2 - 1 again (as the stage's summary does) overstated the prediction 1.3x at quick
+    resolution (rendered demos, 20 seeds: predicted 0.045 against a spread of 0.033 mm).
+    """
+    u_bias = U_BIAS_FRACTION * max(fig.mc_bias_mm, 0.0)
+    return float(np.hypot(fig.u_mc_mm, u_bias))
+
+
 def predict(
     scene: Scene,
     rig: Rig,
@@ -375,13 +285,16 @@ def predict(
     cal = (
         calibration_cov
         if calibration_cov is not None
-        else expected_calibration_covariance(rig, plate, views, params.plate_sigma_px)
+        else expected_calibration_covariance(
+            rig, plate, views, plate_dot_sigma_px(rig, plate, views, params)
+        )
     )
     pc = panel_covariance(scene, rig, world_from_rig, params.sigma, cal)
     c_panel, xyz, panel = pc.covariance_mm2, pc.xyz_mm, pc.index
-    unc = flatness_uncertainty(
-        xyz, UncertaintyParams(draws=params.draws, seed=params.seed), covariance_mm2=c_panel
-    )
+    # A fixed number of draws: a prediction is not a verdict, and 200 draws give u to ~5 %
+    # (the stage's adaptive doubling would make 4x as many to settle its interval's ends).
+    mc = UncertaintyParams(draws=params.draws, seed=params.seed, adaptive=False)
+    fig = flatness_uncertainty(xyz, mc, covariance_mm2=c_panel).get("all", "exact")
     sig = axis_sigmas(c_panel)
     mode, v = _weakest_mode(xyz[:, :2], c_panel[2::3, 2::3])
     k = int(np.argmax(sig[:, 2]))
@@ -406,7 +319,7 @@ def predict(
     return Prediction(
         points=points,
         covariance_mm2=c_panel,
-        flatness_u_mm=float(unc.get("all", "exact").u_mm),
+        flatness_u_mm=predicted_u_mm(fig),
         n_observations=pc.n_observations,
         weakest_mode=mode,
         worst=worst,

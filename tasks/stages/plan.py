@@ -30,7 +30,7 @@ from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import COVERAGE, PLAN_IMAGES, PREDICTED_POINTS, STATIONS
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("plan", 3)  # 3: campaign time without the driver's polling latency
+SPEC = StageSpec("plan", 4)  # 4: the prediction fitted to rendered runs (sigma, plate, MC bias)
 
 
 def kinematics_from(devices: DevicesConfig) -> CampaignKinematics:

@@ -26,10 +26,13 @@ def test_sigma_model_size_and_obliquity() -> None:
     sig, cov = centre_covariance(
         np.array([2.25, 5.0, 10.0]), np.array([2.25, 5.0, 5.0]), np.array([0.0, 0.0, 90.0])
     )
-    assert sig[0] == pytest.approx(0.030, rel=1e-9)  # 4.5 px round dot: extraction's RMSE
+    # 4.5 px round dot: the information-equivalent sigma extraction reports (0.0101-0.0105)
+    assert sig[0] == pytest.approx(0.0105, rel=1e-9)
     assert cov[1, 0, 0] == pytest.approx(cov[1, 1, 1]) and cov[1, 0, 1] == pytest.approx(0.0)
-    # ratio 2 with the major axis along v: v twice as uncertain as u
-    assert np.sqrt(cov[2, 1, 1] / cov[2, 0, 0]) == pytest.approx(2.0, rel=1e-9)
+    # 10 px round dot: the edge-fit floor 0.0075 sqrt(6 / d)
+    assert sig[1] == pytest.approx(0.0075 * np.sqrt(0.6), rel=1e-9)
+    # ratio 2 with the major axis along v: v 2^0.75 = 1.68 times as uncertain as u
+    assert np.sqrt(cov[2, 1, 1] / cov[2, 0, 0]) == pytest.approx(2**0.75, rel=1e-9)
 
 
 def test_travel_time_and_campaign_breakdown() -> None:
