@@ -77,10 +77,11 @@ class PredictionParams(Params):
     diameters d (px), an edge fit's sqrt law: 0.0074 px at quick resolution (d ~ 11 px, demo
     seeds 1-2) and 0.0035 px at full (d ~ 43 px, bench/calibration_honesty.py) both give
     0.0093-0.0098."""
-    plate_sigma_factor: float = Field(default=1.23, ge=1.0)
-    """The rendered plate calibration's covariance is understated by this factor in sd
-    (chi2 / dof 1.51 over 96 dof, bench/calibration_honesty.py): its errors are this much
-    larger than its residuals say, so the prediction carries it."""
+    plate_sigma_factor: float = Field(default=1.0, ge=1.0)
+    """A further factor on the expected dot residual (1 = the calibrate stage's own model).
+    The rendered plate calibration's understatement (chi2 / dof 1.51 from the residuals alone)
+    is carried by the calibrate stage's centring floor, which the expected covariance adds as
+    the calibrate stage does (`plate_campaign`), so it is not counted here again."""
     draws: int = Field(default=200, ge=50, le=20000)
     seed: int = Field(default=0, ge=0)
 

@@ -4,8 +4,9 @@ The same linearisation as the calibrate stage's (`calibration.rig_quality.rig_st
 true solution, with synthetic residuals of the expected dot error: the calibration is unweighted
 least squares with one a-posteriori sigma, so one figure for all the dots is what its
 covariance sees. That figure comes from the dots' planned image sizes (an edge fit's sqrt law,
-measured on rendered plates) times the rendered calibration's measured understatement
-(`network_design.PredictionParams`: ``plate_floor_px``, ``plate_sigma_factor``).
+measured on rendered plates; `network_design.PredictionParams.plate_floor_px`), and the
+calibrate stage's stated centring floor is added to it in quadrature exactly as there
+(`binocular.CENTRING_FLOOR_PX`, `rig_quality`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from ivmp_core.calibration.binocular import CENTRING_FLOOR_PX
 from ivmp_core.calibration.rig_quality import rig_std
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import CAMERAS, Rig, project
@@ -48,7 +50,11 @@ def plate_dot_sigma_px(
 
 
 def expected_calibration_covariance(
-    rig: Rig, plate: PlateParams, views: ViewParams, sigma_px: float
+    rig: Rig,
+    plate: PlateParams,
+    views: ViewParams,
+    sigma_px: float,
+    centring_floor_px: float = CENTRING_FLOOR_PX,
 ) -> np.ndarray:
     """The (24, 24) covariance (`rig_quality` order) a plate campaign of ``views`` would give.
 
@@ -56,6 +62,7 @@ def expected_calibration_covariance(
     every dot seen in both cameras and the stated ``sigma_px`` (per coordinate) as its
     a-posteriori sigma. The synthetic residuals alternate in sign between coordinates and
     between views, so that no dot shows a mean residual over the views (a systematic).
+    ``centring_floor_px``: the calibrate stage's systematic centring term (`rig_std`).
     """
     if views.n_views < 3:
         raise InputError(f"a plate campaign needs at least 3 views, got {views.n_views}")
@@ -100,5 +107,6 @@ def expected_calibration_covariance(
         a_from_m[:3, 3],
         rvecs,
         tvecs,
+        centring_floor_px=centring_floor_px,
     )
     return std.covariance

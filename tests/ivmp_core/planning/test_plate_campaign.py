@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ivmp_core.calibration.binocular import CENTRING_FLOOR_PX
 from ivmp_core.flatness.uncertainty import UncertaintyParams, flatness_uncertainty
 from ivmp_core.geometry.camera_model import PROFILES, default_rig
 from ivmp_core.planning.network_design import PredictionParams, predicted_u_mm
@@ -19,7 +20,7 @@ def test_plate_dot_sigma_follows_the_dot_size_and_the_measured_residual() -> Non
     # The calibrate stage's residual on the rendered full-resolution plate: 0.0035 px per
     # coordinate (demo seed 5; rms_px 0.0049 / sqrt 2), not the 0.02 px once assumed.
     assert full == pytest.approx(0.0035, rel=0.12)
-    assert plate_dot_sigma_px(rig, plate, views, PredictionParams()) == pytest.approx(1.23 * full)
+    assert plate_dot_sigma_px(rig, plate, views, PredictionParams()) == pytest.approx(full)
     # Binned cameras see the dots smaller: the sqrt law of an edge fit
     binned = rig.binned(PROFILES["quick"].binning)
     quick = plate_dot_sigma_px(binned, plate, views.model_copy(update={"n_views": 10}), honest)
@@ -30,11 +31,15 @@ def test_plate_dot_sigma_follows_the_dot_size_and_the_measured_residual() -> Non
 
 def test_expected_calibration_covariance_scales_with_the_dot_sigma() -> None:
     rig, plate, views = default_rig(), PlateParams(), ViewParams(n_views=6)
-    one = expected_calibration_covariance(rig, plate, views, 0.004)
-    two = expected_calibration_covariance(rig, plate, views, 0.008)
+    one = expected_calibration_covariance(rig, plate, views, 0.004, centring_floor_px=0.0)
+    two = expected_calibration_covariance(rig, plate, views, 0.008, centring_floor_px=0.0)
     d1, d2 = np.diag(one), np.diag(two)
     keep = d1 > 0
     np.testing.assert_allclose(d2[keep] / d1[keep], 4.0, rtol=1e-6)
+    # The calibrate stage's centring floor is added in quadrature, as the stage adds it.
+    floored = np.diag(expected_calibration_covariance(rig, plate, views, 0.004))
+    factor = (0.004**2 + CENTRING_FLOOR_PX**2) / 0.004**2
+    np.testing.assert_allclose(floored[keep] / d1[keep], factor, rtol=1e-3)
 
 
 @pytest.mark.slow  # 12000 minimum zones: about a minute on an idle core
