@@ -36,6 +36,7 @@ import pandas as pd
 from scipy.spatial import cKDTree
 
 from ivmp_core.targets.candidates import Candidate, estimate_noise_sigma, find_candidates
+from ivmp_core.targets.centre_noise import pool_centre_noise
 from ivmp_core.targets.codes import CodeRingGeometry
 from ivmp_core.targets.ellipse_fit import Ellipse
 from ivmp_core.targets.extraction_params import ExtractionParams
@@ -312,6 +313,7 @@ def extract_targets(image: np.ndarray, params: ExtractionParams | None = None) -
             drop = {id(t) for t in weak if marginal_near_blob(t, blobs, tree, reach)}
             targets = [t for t in targets if id(t) not in drop]
     targets = _drop_unlike_neighbours(targets, params, rejected)
+    targets = pool_centre_noise(targets, params.noise_pool_dof, params.sigma_scale)
     n_too_large = rejected["too large"] + (n_oversize if capped else 0)
     names = tuple(f.name for f in families)
     table = _table(targets, names)
@@ -346,10 +348,13 @@ def _drop_unlike_neighbours(
     elongated than their `_NEIGHBOURS` nearest targets: in a field of 16 px dots a 4 px
     speck (printed text, a glint on carbon weave) or an arc of a code ring whose dot was not
     found is not a target; neighbours on one surface share size and incidence. Counted as
-    ``"unlike its neighbours"``. Needs more than `_NEIGHBOURS` targets; off when both
-    settings are 0."""
+    ``"unlike its neighbours"``; an edge much sharper than the neighbours' (a dot darkened
+    inside a hot spot's bright rim, a glint; `ExtractionParams.min_edge_width_vs_neighbours`)
+    as ``"edge unlike its neighbours"``. Needs more than `_NEIGHBOURS` targets; off when all
+    three settings are 0."""
     size_ratio, elongation = params.min_size_vs_neighbours, params.max_elongation_vs_neighbours
-    if len(targets) <= _NEIGHBOURS or (size_ratio <= 0 and elongation <= 0):
+    sharp = params.min_edge_width_vs_neighbours
+    if len(targets) <= _NEIGHBOURS or (size_ratio <= 0 and elongation <= 0 and sharp <= 0):
         return targets
     centres = np.array([t.ellipse.centre for t in targets])
     major = np.array([t.ellipse.semi_major_px for t in targets])
@@ -362,6 +367,13 @@ def _drop_unlike_neighbours(
     if elongation > 0:
         drop |= ratio > np.median(ratio[near], axis=1) + elongation
     rejected["unlike its neighbours"] += int(drop.sum())
+    if sharp > 0:
+        width = np.array([t.edge_width_px for t in targets])
+        # Against the image's median, not the neighbours': hot-spot dots come in clusters.
+        edge = ~drop & (width < sharp * np.median(width))
+        if edge.any():
+            rejected["edge unlike its neighbours"] += int(edge.sum())
+        drop |= edge
     return [t for t, d in zip(targets, drop, strict=True) if not d]
 
 

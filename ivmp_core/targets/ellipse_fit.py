@@ -154,6 +154,14 @@ class EllipseFit:
     residual_rms_px: float
     centre_cov_px2: np.ndarray
     coverage: float
+    edge_var_px2: float = 0.0
+    """Per-edge-point variance (px^2) that ``centre_cov_px2`` is scaled from: the odd-harmonic
+    estimate expressed per point (or the plain residual variance when there are too few points
+    for two odd harmonics); ``centre_cov_px2 = edge_var_px2 * centre_cov_unit``."""
+    edge_var_dof: float = 0.0
+    """Degrees of freedom of ``edge_var_px2`` (2 per odd harmonic, or points - 5)."""
+    centre_cov_unit: np.ndarray | None = None
+    """(2, 2) centre covariance per unit edge-point variance (px^2 / px^2): the geometry."""
 
     @property
     def inlier_fraction(self) -> float:
@@ -266,23 +274,29 @@ def fit_ellipse_robust(
     if det <= 1e-9:
         return None
     n_pts = inlier_pts.shape[0]
-    low = _odd_harmonic_variance(ellipse, inlier_pts, d)
+    low, n_odd = _odd_harmonic_variance(ellipse, inlier_pts, d)
     # Per-point variance that reproduces the centre variance: for a circle with N points,
     # var(centre) = s2 * 2 / N, so s2_equivalent = low * N / 2.
     s2_centre = low * n_pts / 2.0 if low is not None else s2
-    cov = (s2_centre / det) * np.array([[svv, -suv], [-suv, suu]])
+    unit = np.array([[svv, -suv], [-suv, suu]]) / det
     return EllipseFit(
         ellipse=ellipse,
         inliers=inliers,
         residual_rms_px=math.sqrt(s2),
-        centre_cov_px2=cov,
+        centre_cov_px2=s2_centre * unit,
         coverage=_coverage(ellipse, inlier_pts, params.coverage_bins),
+        edge_var_px2=s2_centre,
+        edge_var_dof=float(2 * n_odd if low is not None else dof),
+        centre_cov_unit=unit,
     )
 
 
-def _odd_harmonic_variance(ellipse: Ellipse, points: np.ndarray, d: np.ndarray) -> float | None:
+def _odd_harmonic_variance(
+    ellipse: Ellipse, points: np.ndarray, d: np.ndarray
+) -> tuple[float | None, int]:
     """Centre variance (px^2, per axis) predicted from the odd harmonics 3, 5, 7, ... of the
-    residuals around the ellipse; None when there are too few points for two of them.
+    residuals around the ellipse, and how many odd harmonics it averages; (None, 0) when
+    there are too few points for two of them.
 
     The centre is the first harmonic of the radial residual. Noise, correlated along the edge
     by blur and the gradient filter, puts about the same power into every low harmonic, so
@@ -295,7 +309,7 @@ def _odd_harmonic_variance(ellipse: Ellipse, points: np.ndarray, d: np.ndarray) 
     k_max = min(9, (n - 1) // 4)
     odd = [k for k in range(3, k_max + 1, 2)]
     if len(odd) < 2:
-        return None
+        return None, 0
     xy = ellipse.local(points)
     t = np.arctan2(xy[:, 1] / ellipse.semi_minor_px, xy[:, 0] / ellipse.semi_major_px)
     ks = np.arange(1, k_max + 1)
@@ -305,4 +319,4 @@ def _odd_harmonic_variance(ellipse: Ellipse, points: np.ndarray, d: np.ndarray) 
     idx = np.array(odd) - 1
     a = coef[1 + idx]
     b = coef[1 + k_max + idx]
-    return float(np.mean(a * a + b * b) / 2.0)
+    return float(np.mean(a * a + b * b) / 2.0), len(odd)

@@ -68,6 +68,13 @@ class ExtractionParams(Params):
     max_elongation_vs_neighbours: float = Field(default=1.0, ge=0)
     """A target whose axis ratio exceeds its 6 nearest targets' median by more than this is
     dropped (an arc of a code ring whose dot was not found). 0 = off."""
+    min_edge_width_vs_neighbours: float = Field(default=0.7, ge=0, lt=1)
+    """A target whose edge width is below this fraction of the median over the image's
+    targets is dropped (counted "edge unlike its neighbours"): a target's edge blur is the
+    lens's and the other targets share it (rendered: 1.8-2.1 px at every dot size), while the sharp outline of a dot darkened by a flash
+    hot spot inside its bright rim, or of a specular glint, is not a target's edge (on MMVII's
+    panel such dots had edge widths 0.8-1.3 px among 2.3 px neighbours and centres off by
+    0.17 px RMS). 0 = off."""
     border_margin_px: float = Field(default=2.0, ge=0)
     """The fitted ellipse plus one edge width must stay this far inside the image (targets
     cut by the border are dropped)."""
@@ -104,6 +111,9 @@ class ExtractionParams(Params):
     noise 0.5-5 grey levels and PSF sigma 0.5-1.2 px, where the RMS of (error / sigma) came
     out 1.22-1.33 unscaled (0.94-1.02 scaled): harmonics 3-9 of the edge residuals carry a
     little less power than the first, which is the one that moves the centre."""
+    noise_pool_dof: float = Field(default=8.0, ge=0, le=1e6)
+    """Weight (degrees of freedom) of the image's pooled edge-noise model against each dot's
+    own 8-dof estimate (`ivmp_core.targets.centre_noise`); 0 = each dot's own estimate."""
     ellipse_fit: EllipseFitParams = EllipseFitParams()
 
     @model_validator(mode="after")

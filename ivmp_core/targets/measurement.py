@@ -62,6 +62,11 @@ class MeasuredTarget:
     saturated: bool
     marginal: bool
     """Accepted on the clean-background test only (see `ExtractionParams.min_contrast_local_snr`)."""
+    edge_var_px2: float = 0.0
+    """The fit's own per-edge-point variance (`EllipseFit.edge_var_px2`), before sigma_scale."""
+    edge_var_dof: float = 0.0
+    cov_unit: np.ndarray | None = None
+    """(2, 2) centre covariance per unit edge-point variance (`EllipseFit.centre_cov_unit`)."""
 
 
 def _median(x: np.ndarray) -> float:
@@ -348,6 +353,9 @@ def _measure_blob(
         ring=ring,
         saturated=saturated,
         marginal=bool(marginal),
+        edge_var_px2=fit.edge_var_px2,
+        edge_var_dof=fit.edge_var_dof,
+        cov_unit=fit.centre_cov_unit,
     )
 
 
