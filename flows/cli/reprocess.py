@@ -64,6 +64,10 @@ def run(args: argparse.Namespace) -> int:
     data = apply_overrides(
         merge(base, {"acquire": {"replay": replay.model_dump(mode="json")}}), args.set
     )
+    extract = data.setdefault("extract", {})
+    if isinstance(extract, dict) and not {"code_family", "code_bits"} & set(extract):
+        # Photographs from outside: let the run find their code family (and say which).
+        extract["code_family"] = "auto"
     config = build(InspectionConfig, data, f"reprocess {args.folder}").resolved()
     from flows.task_runners import check_runner
     from ivmp_core.errors import InputError

@@ -315,7 +315,12 @@ def _odd_harmonic_variance(
     ks = np.arange(1, k_max + 1)
     kt = t[:, None] * ks[None, :]
     design = np.concatenate([np.ones((n, 1)), np.cos(kt), np.sin(kt)], axis=1)
-    coef, *_ = np.linalg.lstsq(design, d, rcond=None)
+    # Normal equations: harmonics up to 9 of points all round the ellipse are well
+    # conditioned, and this is several times cheaper than an SVD (it runs for every dot).
+    try:
+        coef = np.linalg.solve(design.T @ design, design.T @ d)
+    except np.linalg.LinAlgError:
+        coef, *_ = np.linalg.lstsq(design, d, rcond=None)
     idx = np.array(odd) - 1
     a = coef[1 + idx]
     b = coef[1 + k_max + idx]

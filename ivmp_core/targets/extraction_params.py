@@ -106,11 +106,14 @@ class ExtractionParams(Params):
     """Gaussian sigma applied to each patch before the gradient. 1.0 cuts the centre error
     by a third on noisy (SNR < 50), blurred (PSF sigma >= 1 px) images but doubles it on
     targets under 8 px across, so it is off by default."""
-    sigma_scale: float = Field(default=1.3, gt=0)
-    """Multiplies the fit-derived centre sigma. 1.3 is calibrated on rendered targets over
-    noise 0.5-5 grey levels and PSF sigma 0.5-1.2 px, where the RMS of (error / sigma) came
-    out 1.22-1.33 unscaled (0.94-1.02 scaled): harmonics 3-9 of the edge residuals carry a
-    little less power than the first, which is the one that moves the centre."""
+    sigma_scale: float = Field(default=1.2, gt=0)
+    """Multiplies the fit-derived centre sigma (after `noise_pool_dof`'s shrinkage): harmonics
+    3-9 of the edge residuals carry a little less power than the first, which is the one that
+    moves the centre. 1.2 is set on rendered demo views (`bench/centring.py`, quick and full,
+    seed 0), where RMS error / sigma per dot size comes out 0.82-1.04 and the whitened error
+    0.84-1.02; on MMVII's real panel (not tuned on) the adjustment's residuals, once a smooth
+    per-image field is removed, give 1.12. Before pooling it was 1.3, which also made up for
+    the scatter of each dot's own 8-dof estimate."""
     noise_pool_dof: float = Field(default=8.0, ge=0, le=1e6)
     """Weight (degrees of freedom) of the image's pooled edge-noise model against each dot's
     own 8-dof estimate (`ivmp_core.targets.centre_noise`); 0 = each dot's own estimate."""

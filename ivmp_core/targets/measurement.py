@@ -113,6 +113,19 @@ class _Blob:
     box: tuple[int, int, int, int]
 
 
+def _order_statistics(
+    patch: np.ndarray, flat: np.ndarray, ks: tuple[int, int], counts: np.ndarray | None
+) -> dict[int, float]:
+    """The ``ks``-th smallest values of ``flat``; from the 256-bin histogram ``counts`` of an
+    8-bit patch when given (the same values as a partition, several times cheaper: this runs
+    for every candidate, and most candidates on a textured frame are no target)."""
+    if counts is None:
+        ordered = np.partition(flat, (min(ks), max(ks)))
+        return {k: float(ordered[k]) for k in ks}
+    cum = np.cumsum(counts)
+    return {k: float(np.searchsorted(cum, k + 1)) for k in ks}
+
+
 def _blobs(
     patch: np.ndarray,
     polarity: str,
@@ -120,6 +133,7 @@ def _blobs(
     faint: float,
     texture_ratio: float,
     min_size: float = 0.0,
+    counts: np.ndarray | None = None,
 ) -> list[_Blob] | None:
     """Blobs of the patch thresholded half-way between its background and its extreme.
 
@@ -129,7 +143,8 @@ def _blobs(
 
     The coarse candidate search can merge a small dot with its code ring or a neighbour; this
     full-resolution split separates them. Blobs touching the patch border (pieces of the
-    ring, of neighbours, or targets cut by the image border) are left out.
+    ring, of neighbours, or targets cut by the image border) are left out. ``counts``: the
+    histogram of an 8-bit patch (`_order_statistics`), or None.
     """
     # The target covers at most ~30 % of its padded patch, so the 10th percentile is the
     # background even where a code ring fills most of the patch border.
@@ -139,7 +154,7 @@ def _blobs(
         k_bg, k_top = int(0.10 * (n_px - 1)), int(0.995 * (n_px - 1))
     else:
         k_bg, k_top = int(0.90 * (n_px - 1)), int(0.005 * (n_px - 1))
-    ordered = np.partition(flat, (min(k_bg, k_top), max(k_bg, k_top)))
+    ordered = _order_statistics(patch, flat, (k_bg, k_top), counts)
     mid = 0.5 * (float(ordered[k_bg]) + float(ordered[k_top]))
     mask = patch > mid if polarity == "light" else patch < mid
     peak = abs(float(ordered[k_top]) - float(ordered[k_bg]))
@@ -206,7 +221,9 @@ def measure_candidate(
     pad = int(0.35 * cand.size_px) + 3
     u0, v0 = max(cand.u0 - pad, 0), max(cand.v0 - pad, 0)
     u1, v1 = min(cand.u1 + pad, w), min(cand.v1 + pad, h)
-    patch = img[v0:v1, u0:u1].astype(np.float32)
+    raw = img[v0:v1, u0:u1]
+    patch = raw.astype(np.float32)
+    counts = np.bincount(raw.ravel(), minlength=256) if raw.dtype == np.uint8 else None
     # Cheap early exit (most candidates on paper texture or print): too faint to pass the
     # full-scale floor and not even 0.6 x as far above the patch's background texture as the
     # clean-background test later asks (that test's spread, nearer the dot and with the dot's
@@ -218,6 +235,7 @@ def measure_candidate(
         ctx.min_contrast,
         0.6 * p.min_contrast_local_snr,
         cand.min_blob_px,
+        counts,
     )
     if all_blobs is None:
         return ["weak on a textured background"]

@@ -37,7 +37,7 @@ from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import EXTRACTION_STATUS, IMAGES, OBSERVATIONS
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("extract", 2)
+SPEC = StageSpec("extract", 3)
 SUMMARY_FILE = "extract_summary.json"
 _FAMILY_PREFIX = "_family:"
 
