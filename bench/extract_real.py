@@ -1,6 +1,7 @@
 """Extraction on real photographs: MMVII's CERN-coded panel (39 frames, 2000 x 1333).
 
     .venv/bin/python bench/extract_real.py [--family auto] [--images N] [--every K]
+        [--baseline REV [--baseline-params JSON]]
 
 Prints four tables, no truth needed (the independent reference is held back):
 
@@ -16,15 +17,25 @@ Prints four tables, no truth needed (the independent reference is held back):
 4. centring precision without a reference: sigma_px from the ellipse-fit residuals
    (percentiles), and the centre shift when the edges are found on a smoothed patch
    (``edge_smoothing_px`` 0 -> 1, a different edge threshold) on every ``--every``-th image,
-   RMS per axis, for the coded and the uncoded dots.
+   RMS per axis, for the coded and the uncoded dots;
+5. with ``--baseline REV``: the extraction of git revision REV (its ``ivmp_core`` and ``tasks``,
+   exported to a temporary folder and run in a subprocess with ``--baseline-params``, default
+   MMVII's config before this bench's revision: ``{"code_family": "cern14"}``) on the same
+   images in the same run, image by image in turn with ours, so that both see the same load:
+   targets, decodes, distinct numbers, sigma_px median, CPU per frame (thread time), and the
+   ratios ours / baseline. Ours uses the dataset config's ``[extract]``
+   (configs/datasets/circ_coded_panel.toml) with ``code_family`` from ``--family``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
+import tempfile
 import time
+import tomllib
 from collections import Counter
 from pathlib import Path
 
@@ -42,6 +53,85 @@ from ivmp_core.targets.family_choice import choose_family  # noqa: E402
 from tasks.sources.image_files import read_image  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "circ_coded_panel_mmvii" / "images"
+CONFIG = ROOT / "configs" / "datasets" / "circ_coded_panel.toml"
+
+# Runs in the exported baseline tree: one image path per stdin line, one JSON line back.
+_WORKER = """
+import json, sys, time
+sys.path.insert(0, sys.argv[1])
+from ivmp_core.targets.detection import ExtractionParams, extract_targets
+from tasks.sources.image_files import read_image
+params = ExtractionParams(**json.loads(sys.argv[2]))
+for line in sys.stdin:
+    image = read_image(line.strip())
+    c0 = time.thread_time()
+    t = extract_targets(image, params).targets
+    cpu = time.thread_time() - c0
+    codes = [int(c) for c in t["code_id"].dropna()]
+    print(json.dumps({"cpu_s": cpu, "targets": len(t), "codes": codes,
+                      "sigma": [float(x) for x in t["sigma_px"]]}), flush=True)
+"""
+
+
+class Baseline:
+    """The extraction of another git revision, in a subprocess fed one image at a time."""
+
+    def __init__(self, rev: str, params: dict) -> None:
+        self.dir = tempfile.TemporaryDirectory(prefix="ivmp_baseline_")
+        archive = subprocess.run(
+            ["git", "archive", rev, "ivmp_core", "tasks"], cwd=ROOT, capture_output=True, check=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", self.dir.name], input=archive, check=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _WORKER, self.dir.name, json.dumps(params)],
+            cwd=self.dir.name,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+
+    def extract(self, path: Path) -> dict:
+        assert self.proc.stdin and self.proc.stdout
+        self.proc.stdin.write(f"{path}\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def close(self) -> None:
+        if self.proc.stdin:
+            self.proc.stdin.close()
+        self.proc.wait()
+        self.dir.cleanup()
+
+
+def _comparison(rev: str, ours: list[dict], base: list[dict]) -> None:
+    print(f"\n## ours vs the extraction of {rev} (same images, same run)\n")
+    print(f"| figure | {rev} | ours | ours / {rev} |")
+    print("|---|---|---|---|")
+
+    def row(name: str, b: float, o: float, fmt: str = ".0f") -> None:
+        print(f"| {name} | {b:{fmt}} | {o:{fmt}} | {o / b if b else float('nan'):.2f} |")
+
+    for label, key in (("targets", "targets"),):
+        row(label, sum(r[key] for r in base), sum(r[key] for r in ours))
+    row("decodes", sum(len(r["codes"]) for r in base), sum(len(r["codes"]) for r in ours))
+    row(
+        "distinct numbers",
+        len({c for r in base for c in r["codes"]}),
+        len({c for r in ours for c in r["codes"]}),
+    )
+    row(
+        "sigma_px median",
+        float(np.median([x for r in base for x in r["sigma"]])),
+        float(np.median([x for r in ours for x in r["sigma"]])),
+        ".4f",
+    )
+    row(
+        "CPU per frame, median s",
+        float(np.median([r["cpu_s"] for r in base])),
+        float(np.median([r["cpu_s"] for r in ours])),
+        ".3f",
+    )
+    row("CPU all frames, s", sum(r["cpu_s"] for r in base), sum(r["cpu_s"] for r in ours), ".1f")
 
 
 def _baseline(grey: np.ndarray) -> tuple[int, float]:
@@ -70,11 +160,17 @@ def main() -> None:
     ap.add_argument("--family", default="auto")
     ap.add_argument("--images", type=int, default=0, help="first N images only (0 = all)")
     ap.add_argument("--every", type=int, default=4, help="smoothing-shift test on every K-th")
+    ap.add_argument("--baseline", default=None, metavar="REV", help="git revision to compare")
+    ap.add_argument("--baseline-params", default='{"code_family": "cern14"}', metavar="JSON")
     args = ap.parse_args()
     if not DATA.is_dir():
         sys.exit(f"data not found at {DATA}")
     paths = sorted(DATA.glob("*.tif"))[: args.images or None]
-    params = ExtractionParams(code_family=args.family)
+    config = tomllib.loads(CONFIG.read_text()).get("extract", {})
+    params = ExtractionParams(**{**config, "code_family": args.family})
+    baseline = Baseline(args.baseline, json.loads(args.baseline_params)) if args.baseline else None
+    ours_rows: list[dict] = []
+    base_rows: list[dict] = []
     smooth = params.model_copy(update={"edge_smoothing_px": 1.0})
     rows, tables, families, shifts = [], [], [], []
     print(
@@ -84,9 +180,19 @@ def main() -> None:
     for k, path in enumerate(paths):
         image = read_image(path)
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if baseline is not None:
+            base_rows.append(baseline.extract(path))
         c0 = time.thread_time()
         ex = extract_targets(image, params)
         ms = 1e3 * (time.thread_time() - c0)
+        ours_rows.append(
+            {
+                "cpu_s": ms / 1e3,
+                "targets": len(ex.targets),
+                "codes": [int(c) for c in ex.targets["code_id"].dropna()],
+                "sigma": ex.targets["sigma_px"].tolist(),
+            }
+        )
         n_blob, s_blob = _baseline(grey)
         t = ex.targets.assign(image_id=path.stem)
         tables.append(t)
@@ -153,6 +259,9 @@ def main() -> None:
             f"| {'coded' if coded else 'uncoded'} | {sp[0]:.3f} / {sp[1]:.3f} / {sp[2]:.3f} | "
             f"{su:.3f} / {sv:.3f} | {n} |"
         )
+    if baseline is not None:
+        baseline.close()
+        _comparison(args.baseline, ours_rows, base_rows)
 
 
 if __name__ == "__main__":
