@@ -23,6 +23,7 @@ from ivmp_core.targets.code_families import CodeFamily
 from ivmp_core.targets.code_ring import NO_RING, RingReading, read_families
 from ivmp_core.targets.ellipse_fit import Ellipse, fit_ellipse_robust, geometric_distances
 from ivmp_core.targets.extraction_params import ExtractionParams
+from ivmp_core.targets.patch_blobs import PatchBlob, edge_zone, patch_blobs
 from ivmp_core.targets.subpixel_edges import EdgePoints, subpixel_edge_points
 
 
@@ -103,107 +104,10 @@ def _inside_image(ellipse: Ellipse, shape: tuple[int, ...], margin: float) -> bo
     )
 
 
-@dataclass(frozen=True)
-class _Blob:
-    """A full-resolution blob inside a patch: label mask, centroid (patch px), bbox."""
-
-    mask: np.ndarray
-    u_px: float
-    v_px: float
-    box: tuple[int, int, int, int]
-
-
-def _order_statistics(
-    patch: np.ndarray, flat: np.ndarray, ks: tuple[int, int], counts: np.ndarray | None
-) -> dict[int, float]:
-    """The ``ks``-th smallest values of ``flat``; from the 256-bin histogram ``counts`` of an
-    8-bit patch when given (the same values as a partition, several times cheaper: this runs
-    for every candidate, and most candidates on a textured frame are no target)."""
-    if counts is None:
-        ordered = np.partition(flat, (min(ks), max(ks)))
-        return {k: float(ordered[k]) for k in ks}
-    cum = np.cumsum(counts)
-    return {k: float(np.searchsorted(cum, k + 1)) for k in ks}
-
-
-def _blobs(
-    patch: np.ndarray,
-    polarity: str,
-    min_area: float,
-    faint: float,
-    texture_ratio: float,
-    min_size: float = 0.0,
-    counts: np.ndarray | None = None,
-) -> list[_Blob] | None:
-    """Blobs of the patch thresholded half-way between its background and its extreme.
-
-    None, before any labelling, when the extreme is less than ``faint`` and less than
-    ``texture_ratio`` x the spread (1.2533 x mean absolute deviation) of the pixels on the
-    background side of the threshold: a faint bump on texture.
-
-    The coarse candidate search can merge a small dot with its code ring or a neighbour; this
-    full-resolution split separates them. Blobs touching the patch border (pieces of the
-    ring, of neighbours, or targets cut by the image border) are left out. ``counts``: the
-    histogram of an 8-bit patch (`_order_statistics`), or None.
-    """
-    # The target covers at most ~30 % of its padded patch, so the 10th percentile is the
-    # background even where a code ring fills most of the patch border.
-    flat = patch.ravel()
-    n_px = flat.size
-    if polarity == "light":
-        k_bg, k_top = int(0.10 * (n_px - 1)), int(0.995 * (n_px - 1))
-    else:
-        k_bg, k_top = int(0.90 * (n_px - 1)), int(0.005 * (n_px - 1))
-    ordered = _order_statistics(patch, flat, (k_bg, k_top), counts)
-    mid = 0.5 * (float(ordered[k_bg]) + float(ordered[k_top]))
-    mask = patch > mid if polarity == "light" else patch < mid
-    peak = abs(float(ordered[k_top]) - float(ordered[k_bg]))
-    if peak < faint:
-        rest = flat[~mask.ravel()]
-        spread = 1.2533 * float(np.mean(np.abs(rest - ordered[k_bg]))) if rest.size else 0.0
-        if peak < texture_ratio * spread:
-            return None
-    n, labels, stats, centroids = cv2.connectedComponentsWithStats(
-        mask.astype(np.uint8), connectivity=8
-    )
-    ph, pw = patch.shape
-    # Filter the components with array operations: on textured patches (carbon fibre under a
-    # flash) there are hundreds of specks per patch, and a Python loop over them all cost
-    # more than measuring the targets.
-    sx, sy, sw, sh, sa = stats[1:].T
-    keep = (sa >= min_area) & (sx > 0) & (sy > 0) & (sx + sw < pw) & (sy + sh < ph)
-    keep &= np.maximum(sw, sh) >= min_size
-    blobs = []
-    for i in np.flatnonzero(keep) + 1:
-        x, y, bw, bh = (int(v) for v in stats[i, :4])
-        blobs.append(
-            _Blob(labels == i, float(centroids[i, 0]), float(centroids[i, 1]), (x, y, bw, bh))
-        )
-    return blobs
-
-
 # Canny edges of a blurred dot a few px across lie inside its outline: on rendered 4-5 px
 # dots (PSF sigma ~0.7 px) the fitted minor axis comes out up to 8 % short. Such dots are
 # let through as marginal (below).
 _FIT_MINOR_SHRINK = 0.8
-_DILATE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-
-
-def _edge_zone(blob: _Blob) -> np.ndarray:
-    """Where the blob's outline edges may lie: the blob dilated 2 px; for a large blob
-    (> 40 px across) without its holes and deep interior, so that what is printed on a large
-    disc (dots of the other polarity) does not feed the disc's ellipse fit."""
-    mask = blob.mask.astype(np.uint8)
-    near = cv2.dilate(mask, _DILATE)
-    side = min(blob.box[2], blob.box[3])
-    if side <= 40:
-        return near
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    filled = cv2.drawContours(np.zeros_like(mask), contours, -1, 1, -1)
-    k = int(0.1 * side) | 1
-    core = cv2.erode(filled, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    near[core > 0] = 0
-    return near
 
 
 def measure_candidate(
@@ -228,7 +132,7 @@ def measure_candidate(
     # full-scale floor and not even 0.6 x as far above the patch's background texture as the
     # clean-background test later asks (that test's spread, nearer the dot and with the dot's
     # blur modelled out, comes out lower).
-    all_blobs = _blobs(
+    all_blobs = patch_blobs(
         patch,
         cand.polarity,
         ctx.min_area,
@@ -260,7 +164,7 @@ def measure_candidate(
 
 def _measure_blob(
     cand: Candidate,
-    blob: _Blob,
+    blob: PatchBlob,
     all_edges: EdgePoints,
     pix: np.ndarray,
     origin: tuple[int, int],
@@ -268,7 +172,7 @@ def _measure_blob(
 ) -> MeasuredTarget | str:
     img, p = ctx.image, ctx.params
     u0, v0 = origin
-    near = _edge_zone(blob)
+    near = edge_zone(blob)
     keep = near[pix[:, 1], pix[:, 0]] > 0
     edges = all_edges.select(keep)
     radial = edges.points - np.array([blob.u_px, blob.v_px])
