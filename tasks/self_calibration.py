@@ -1,6 +1,7 @@
 """Self-calibration (`calibrate.mode = "self"`) across the stages, for campaigns without a
 calibration: the calibrate stage stores a starting rig (intrinsics from EXIF or config keys,
-`ivmp_core.calibration.self_calibration.initial_intrinsics`; a placeholder relative pose), the
+`ivmp_core.calibration.self_calibration.initial_intrinsics`; on a simulated run from the
+simulated cameras' nominal lens and sensor; a placeholder relative pose), the
 reconstruct stage replaces the relative pose by the robust mean of the registered stations'
 (`relative_pose_from_stations`) and stores it as `rig_initial.json`, and the adjust stage
 starts from that rig and refines intrinsics and relative pose (rig-constrained, self-
@@ -64,6 +65,40 @@ def starting_rig(replay: Any, params: SelfCalibrationParams) -> tuple[Rig, dict[
             "image": first.path,
             "focal_length_mm": params.focal_length_mm or exif,
             "focal_length_from": "config" if params.focal_length_mm else "EXIF",
+            "fx_px": cams[cam].fx_px,
+        }
+    rig = Rig(main=cams["main"], assistant=cams["assistant"], t_mm=(-params.baseline_mm, 0.0, 0.0))
+    return rig, sources
+
+
+def simulated_starting_rig(
+    cameras: Rig, params: SelfCalibrationParams
+) -> tuple[Rig, dict[str, Any]]:
+    """The starting rig of a simulated run (`ivmp demo --set calibrate.mode=self`) from what
+    the simulated cameras' EXIF and data sheet would say, never from their true calibration:
+    the lens's nominal focal length (EXIF FocalLength, whole mm: a prime lens reports its
+    nominal value), the sensor width (image size x pixel pitch) and the image size. The
+    principal point starts at the image centre, distortion at zero, and the relative pose is
+    a placeholder that the reconstruct stage replaces by the registered stations' robust mean,
+    as on real photographs. `calibrate.nominal` keys win over these values when set."""
+    cams: dict[str, CameraIntrinsics] = {}
+    sources: dict[str, Any] = {}
+    for cam in CAMERAS:
+        sim = cameras.intrinsics(cam)
+        exif_focal = float(round(sim.focal_mm))
+        sensor_width_mm = sim.width_px * sim.pixel_um / 1000.0
+        cams[cam] = initial_intrinsics(
+            sim.width_px,
+            sim.height_px,
+            params,
+            exif_focal_mm=exif_focal,
+            exif_sensor_width_mm=sensor_width_mm,
+            label=f"simulated {cam} camera",
+        )
+        sources[cam] = {
+            "image": f"simulated {cam} camera ({sim.width_px} x {sim.height_px} px)",
+            "focal_length_mm": params.focal_length_mm or exif_focal,
+            "focal_length_from": "config" if params.focal_length_mm else "nominal lens",
             "fx_px": cams[cam].fx_px,
         }
     rig = Rig(main=cams["main"], assistant=cams["assistant"], t_mm=(-params.baseline_mm, 0.0, 0.0))

@@ -21,13 +21,19 @@ from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from ivmp_core.photogrammetry.colmap_model import (
     ColmapModel,
+    apply_network,
     build_model,
     read_points,
     read_poses,
     to_network,
 )
 from ivmp_core.photogrammetry.colmap_rig import CAMERA_IDS, rig_from_colmap
-from ivmp_core.photogrammetry.network import Network, residuals_px, whitened
+from ivmp_core.photogrammetry.network import (
+    Network,
+    residuals_px,
+    weighted_refinement,
+    whitened,
+)
 
 # Median of a 2-D standard normal vector's length (Rayleigh): sqrt(2 ln 2).
 _RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
@@ -134,6 +140,22 @@ def _reject(
     return out, s0
 
 
+def _fit_distortion(
+    model: ColmapModel, rig: Rig, params: AdjustParams, free: tuple[str, ...], station: int
+) -> None:
+    """Self-calibration: fit the distortion (pycolmap holds it) before residuals are judged.
+
+    Started without a calibration, the distortion is zero, and a real lens's displaces the
+    image corners by many pixels: judged so, rejection would shed the correct observations
+    at the image edges (10 % of them on the quick demo) instead of the outliers."""
+    cur = model_rig(model, rig, params)
+    net, targets, stations = to_network(
+        model, cur, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
+    )
+    weighted_refinement(net, np.arange(len(net.uv)), stations.index(station), 20)
+    apply_network(model, net, targets, stations)
+
+
 @dataclass
 class Rounds:
     """The robust solves with rejection (`solve_rejecting`): the last model and what it left."""
@@ -188,6 +210,8 @@ def solve_rejecting(
             }
         fixed_station, fixed_frame = _fixed_frame(model, params)
         _solve(model, params, fixed_frame, loss_px)
+        if params.refine_distortion:
+            _fit_distortion(model, rig, params, free, fixed_station)
         cur_rig = model_rig(model, rig, params)
         net, _, _ = to_network(
             model, cur_rig, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights

@@ -45,8 +45,9 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # v4: rejection bounded by adjust.max_reject_fraction (summary: rejection_bounded);
 # v5: the covariance stored factored; v6: points3d.on_surface from the surface selection
 # (surface_selection.json); v7: summary records redundancy and whether a covariance was
-# computed (adjust.compute_covariance = false writes none).
-SPEC = StageSpec("adjust", 7)
+# computed (adjust.compute_covariance = false writes none); v8: self-calibration fits the
+# distortion before each rejection round (`robust_solve._fit_distortion`).
+SPEC = StageSpec("adjust", 8)
 
 
 class AdjustStageParams(Params):

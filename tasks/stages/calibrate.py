@@ -7,6 +7,8 @@ simulator renders stereo views of a dot plate (`ivmp_core.simulation.calibration
 simulation's true cameras, the panel images' noise and blur), and
 `ivmp_core.calibration.binocular.calibrate_rig_from_views` turns them into the rig. The true
 cameras are only the simulator's camera model here, as in `acquire`; nothing reads a truth table.
+Self mode (`calibrate.mode = "self"`, replayed or simulated): no campaign; `rig.json` is the
+starting rig (`tasks.self_calibration`) that reconstruct and adjust refine.
 
 Writes: `rig.json` (the `ivmp calibrate --json` form: rms_px, main/assistant {fx, fy, cx, cy,
 dist, std, width_px, height_px}, assistant_from_main {R, t_mm, t_mm_std, ...}), a copy of the
@@ -109,19 +111,23 @@ def stage_params(
     replay: Any = None,
 ) -> CalibrateStageParams:
     """The stage parameters for a run: the file's path and hash taken now, the campaign, or
-    (self mode, on a replay) the starting rig from the images' EXIF and the config.
+    (self mode) the starting rig: on a replay from the images' EXIF and the config, on a
+    simulated run from the simulated cameras' nominal lens and sensor
+    (`tasks.self_calibration.simulated_starting_rig`).
 
     Raises InputError when images are not simulated and no calibration file is configured.
     """
-    if config.mode == "self":
-        if replay is None:
-            raise InputError(
-                "calibrate.mode=self needs stored photographs (ivmp reprocess); a simulated "
-                "run calibrates on its plate"
-            )
-        from tasks.self_calibration import starting_rig
+    if config.mode == "self":  # no plate campaign: the adjustment calibrates the rig
+        from tasks.self_calibration import simulated_starting_rig, starting_rig
 
-        rig, sources = starting_rig(replay, config.nominal)
+        if replay is not None:
+            rig, sources = starting_rig(replay, config.nominal)
+        elif simulated:  # the simulated cameras' nominal lens and sensor, not their truth
+            rig, sources = simulated_starting_rig(cameras, config.nominal)
+        else:
+            raise InputError(
+                "calibrate.mode=self needs photographs (ivmp reprocess) or a simulated run"
+            )
         note = "; ".join(
             f"{c}: f {s['focal_length_mm']:g} mm from {s['focal_length_from']}, "
             f"fx {s['fx_px']:.1f} px"
