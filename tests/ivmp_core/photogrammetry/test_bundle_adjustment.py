@@ -8,7 +8,7 @@ import pytest
 from adjust_sim import Case, errors, initial, make_case, noisy
 
 from ivmp_core.errors import InputError
-from ivmp_core.geometry.camera_model import CameraIntrinsics
+from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics
 from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from ivmp_core.photogrammetry.bundle_adjustment import AdjustResult, adjust
 from ivmp_core.photogrammetry.colmap_model import pose_matrix
@@ -236,3 +236,27 @@ def test_a_small_reject_k_is_bounded_and_fails_the_gate_instead_of_the_network(c
     rmse = np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0))
     assert (rmse < 0.01).all()
     assert _run(case).summary["rejection_bounded"] is None
+
+
+def test_self_calibration_from_zero_distortion_rejects_no_good_observation(case: Case) -> None:
+    # Self-calibration starts from a pinhole (no distortion): the lens's true distortion moves
+    # the image corners by pixels. Judged against that start, rejection shed the correct edge
+    # observations; the distortion is fitted before each rejection round instead.
+    rig = case.rig.model_copy(
+        update={c: case.rig.intrinsics(c).model_copy(update={"dist": (0.0,) * 5}) for c in CAMERAS}
+    )
+    poses, pts = initial(case, seed=1)
+    p = AdjustParams(
+        refine_sensor_from_rig=True,
+        refine_focal_length=True,
+        refine_principal_point=True,
+        refine_distortion=True,
+        propagate_calibration=False,
+    )
+    obs = noisy(case, 2, NOISE_PX)  # no outlier in them
+    r = adjust(obs, case.images, rig, poses, case.tracks, pts, case.bars, p)
+    assert r.summary["n_rejected"] <= 0.005 * len(case.tracks), r.summary["n_rejected"]
+    assert r.summary["sigma0"] == pytest.approx(1.0, abs=0.15)
+    for cam in CAMERAS:
+        true_k1 = case.rig.intrinsics(cam).dist[0]
+        assert r.rig.intrinsics(cam).dist[0] == pytest.approx(true_k1, rel=0.05)

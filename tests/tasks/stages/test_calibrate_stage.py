@@ -254,3 +254,33 @@ def test_a_rig_value_out_of_range_is_one_line_naming_the_field(
     msg = str(err.value)
     assert msg.endswith("rig_cal.json: camera 'main': fx_px: Input should be greater than 0")
     assert "\n" not in msg and "pydantic" not in msg and "http" not in msg
+
+
+def test_self_mode_on_a_simulated_run_skips_the_plate_and_starts_from_the_nominal_lens(
+    tmp_path: Path,
+) -> None:
+    from tasks.self_calibration import SELF_FILE, self_calibration_of
+
+    config = calibrate.CalibrateParams(mode="self")
+    params = calibrate.stage_params(config, TRUE_RIG, RenderParams(), seed=1, simulated=True)
+    assert params.campaign is None and params.rig_file is None and params.self_rig is not None
+    store = Store(tmp_path / "store")
+    out = Path(run_stage(store, calibrate.SPEC, params, {}, calibrate._compute).ref.dir)
+    rig = stage_outputs.read_rig(out)
+    nominal_fx = 24.0 / (5.5e-3 * 4)  # 24 mm lens, 5.5 um pixels binned 4 x 4
+    for cam in ("main", "assistant"):
+        c = rig.intrinsics(cam)
+        assert c.fx_px == pytest.approx(nominal_fx) and c.fy_px == pytest.approx(nominal_fx)
+        assert (c.cx_px, c.cy_px) == ((c.width_px - 1) / 2, (c.height_px - 1) / 2)
+        assert c.dist == (0.0,) * 5  # nothing of the simulator's lens distortion
+    assert rig.assistant.fx_px != TRUE_RIG.assistant.fx_px  # not the true (calibrated) value
+    assert self_calibration_of(out) is not None and (out / SELF_FILE).is_file()
+    assert pd.read_parquet(out / "calibration_views.parquet").empty  # no plate was rendered
+
+
+def test_self_mode_without_photographs_or_a_simulation_is_one_line() -> None:
+    with pytest.raises(InputError, match="calibrate.mode=self needs photographs") as err:
+        calibrate.stage_params(
+            calibrate.CalibrateParams(mode="self"), TRUE_RIG, RenderParams(), 0, False
+        )
+    assert "\n" not in str(err.value)
