@@ -63,6 +63,7 @@ from ivmp_core.photogrammetry.robust_solve import (
 )
 from ivmp_core.photogrammetry.scale_bars import (
     ScaleBarSpec,
+    bar_distances,
     bar_scale_factor,
     bar_target_ids,
     check_bar_specs,
@@ -71,6 +72,7 @@ from ivmp_core.photogrammetry.scale_bars import (
 )
 from ivmp_core.photogrammetry.sparse_covariance import (
     add_bar_scale_uncertainty_factored,
+    condition_on_distances,
     sparse_network_covariance,
 )
 
@@ -152,6 +154,7 @@ class _Refined:
     used: np.ndarray
     steps: int
     ecc: Eccentricity | None
+    distances: np.ndarray | None  # self-calibration: the bars observed in the adjustment
 
 
 @dataclass
@@ -186,27 +189,38 @@ def _check_inputs(
 
 
 def _refine(
-    solved: Rounds, observations: pd.DataFrame, params: AdjustParams, free: tuple[str, ...]
+    solved: Rounds,
+    observations: pd.DataFrame,
+    params: AdjustParams,
+    free: tuple[str, ...],
+    bars: Sequence[ScaleBarSpec],
 ) -> _Refined:
     """Gauss-Newton steps weighing each observation by its own sigma, then the eccentricity
-    passes (the measured points corrected, stepped again)."""
+    passes (the measured points corrected, stepped again). Self-calibrating with the relative
+    pose refined, the bars are observations of these steps: on a flat panel seen obliquely a
+    focal length error stretches the network along the viewing direction (x) against y, a
+    mode the images hardly see and the bars (one along x, one along y) measure."""
     model = solved.model
     net, targets, stations = to_network(
         model, solved.rig, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
     )
+    distances = None
+    if free and params.refine_sensor_from_rig:
+        n_img = {str(k): int(v) for k, v in model.obs["target_id"].value_counts().items()}
+        distances = bar_distances(bars, {t: i for i, t in enumerate(targets)}, n_img)
     used = np.arange(len(net.uv))
     fixed_index = stations.index(solved.fixed_station)
     # Distortion is only refined here, from pycolmap's optimum: allow steps to convergence.
     n_steps = max(params.weighted_steps, 20) if params.refine_distortion else params.weighted_steps
-    steps = weighted_refinement(net, used, fixed_index, n_steps)
+    steps = weighted_refinement(net, used, fixed_index, n_steps, distances)
     measured_uv = net.uv.copy()
     semi_major = observations["semi_major_px"].to_numpy(dtype=float)[model.obs["obs_index"]]
     ecc = None
     for _ in range(params.eccentricity_passes):
         ecc = network_eccentricity(net, semi_major, params.eccentricity_neighbours)
         net.uv = measured_uv - ecc.bias_px
-        steps += weighted_refinement(net, used, fixed_index, max(n_steps, 3))
-    return _Refined(net, targets, stations, used, steps, ecc)
+        steps += weighted_refinement(net, used, fixed_index, max(n_steps, 3), distances)
+    return _Refined(net, targets, stations, used, steps, ecc, distances)
 
 
 def _scale_by_bars(
@@ -255,9 +269,11 @@ def _panel_covariance(
     point_of: dict[str, int],
     params: AdjustParams,
     rig_covariance: np.ndarray | None,
+    distances: np.ndarray | None = None,
 ) -> _PanelCovariance:
     """sigma0 and, with `compute_covariance`, the panel points' covariance (with the
-    calibration's and the bars' certificates' when they enter)."""
+    calibration's and the bars' certificates' when they enter; `distances`: the bars observed
+    in the adjustment, `condition_on_distances`)."""
     if not params.compute_covariance:  # sigma0 still gates the run; no uncertainty follows
         sigma0, redundancy = network_sigma0(net, used, params.refine_sensor_from_rig)
         return _PanelCovariance(None, sigma0, float("nan"), redundancy)
@@ -273,10 +289,13 @@ def _panel_covariance(
         for b in bars
         if b.target_id_a in point_of and b.target_id_b in point_of
     ]
+    points = cov.points
+    if distances is not None and len(distances) >= 2:
+        points = condition_on_distances(points, net.X, distances)
     if params.refine_sensor_from_rig and bar_rows:
-        cov_panel = add_bar_scale_uncertainty_factored(cov.points, net.X, panel, bar_rows)
+        cov_panel = add_bar_scale_uncertainty_factored(points, net.X, panel, bar_rows)
     else:
-        cov_panel = cov.points.selected(panel)
+        cov_panel = points.selected(panel)
     return _PanelCovariance(cov_panel, cov.sigma0, cov.calibration_share, cov.redundancy)
 
 
@@ -366,7 +385,7 @@ def adjust(
     free = free_intrinsics(params)
     solved = solve_rejecting(observations, images, rig, poses, tracks, points, params, free)
     model, excluded = solved.model, solved.excluded
-    refined = _refine(solved, observations, params, free)
+    refined = _refine(solved, observations, params, free, bars)
     net, targets, stations, used = refined.net, refined.targets, refined.stations, refined.used
 
     bar_ids = bar_target_ids(bars)
@@ -380,7 +399,9 @@ def adjust(
     a_from_w = _to_antenna_datum(net, panel)
     apply_network(model, net, targets, stations)
 
-    cov = _panel_covariance(net, used, panel, bars, point_of, params, rig_covariance)
+    cov = _panel_covariance(
+        net, used, panel, bars, point_of, params, rig_covariance, refined.distances
+    )
     final_rig = model_rig(model, rig, params)
     points3d, perm = _points_table(net, points, refined, panel, bar_ids, n_img, cov.covariance)
     ends_mm = {t: net.X[point_of[t]] for t in end_ids if t in point_of}
@@ -414,6 +435,8 @@ def adjust(
         "n_panel_points": int(len(points3d)),
         "fixed_station": solved.fixed_station,
         "scale_source": scaling.note,
+        # Self-calibrating: the bars entered the adjustment (their gates then check little).
+        "bars_observed_in_adjustment": 0 if refined.distances is None else len(refined.distances),
         "scale": scale_kind(bars, params.refine_sensor_from_rig, scaling.scaled),
         "scale_factor": scaling.scale,
         "scale_factor_u": scaling.scale_u,

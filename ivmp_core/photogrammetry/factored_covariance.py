@@ -119,6 +119,12 @@ class FactoredCovariance:
         cam = self.coupling @ solve_triangular(self.camera_factor, cam, lower=True, trans="T")
         return local + cam + self.lowrank @ (self.lowrank.T @ m)
 
+    def times(self, m: np.ndarray) -> np.ndarray:
+        """Cov(x) @ m over all P network points (3P, j), whatever the output selection."""
+        t_m = m + self.transform_b @ (self.transform_a.T @ m)  # T^T m
+        out = self._y_times(t_m)
+        return out + self.transform_a @ (self.transform_b.T @ out) + self.post @ (self.post.T @ m)
+
     def blocks(self) -> np.ndarray:
         """(N, 3, 3) marginal covariance of each output point, mm^2."""
         p = self.n_network

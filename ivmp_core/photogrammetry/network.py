@@ -246,8 +246,33 @@ def apply_step(net: Network, delta: np.ndarray) -> None:
     net.X += delta[net.point_col0 :].reshape(-1, 3)
 
 
+def distance_rows(net: Network, distances: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Weighted Jacobian (k, n_params) and residuals (k,) of known point-to-point distances.
+
+    ``distances``: (k, 4) rows (point a, point b, length mm, sigma mm), e.g. scale bars'
+    certificates as observations of the adjustment (`bundle_adjustment`)."""
+    a, b = distances[:, 0].astype(int), distances[:, 1].astype(int)
+    length, sigma = distances[:, 2], distances[:, 3]
+    d = net.X[b] - net.X[a]
+    m = np.linalg.norm(d, axis=1)
+    unit = d / (m * sigma)[:, None]
+    k = len(distances)
+    cols = net.point_col0 + np.concatenate([3 * b[:, None], 3 * a[:, None]], 1)[:, :, None]
+    cols = (cols + np.arange(3)).reshape(k, 6)
+    vals = np.concatenate([unit, -unit], 1)
+    jac = sp.csr_matrix(
+        (vals.reshape(-1), (np.repeat(np.arange(k), 6), cols.reshape(-1))),
+        shape=(k, net.n_params),
+    )
+    return jac, (length - m) / sigma
+
+
 def weighted_refinement(
-    net: Network, used: np.ndarray, fixed_frame: int, iterations: int = 3
+    net: Network,
+    used: np.ndarray,
+    fixed_frame: int,
+    iterations: int = 3,
+    distances: np.ndarray | None = None,
 ) -> int:
     """Gauss-Newton on the sigma-weighted least squares of the ``used`` observations.
 
@@ -255,11 +280,15 @@ def weighted_refinement(
     these steps move its optimum to the weighted one, which is the estimate the covariance
     describes. The gauge stays the same: ``fixed_frame``'s pose columns are held. Returns the
     number of steps taken (stops when the largest point step is below 1e-7 mm).
+    ``distances``: known distances observed too (`distance_rows`), or None.
     """
     keep = np.ones(net.n_params, dtype=bool)
     keep[6 * fixed_frame : 6 * fixed_frame + 6] = False
     for k in range(iterations):
         jac, res = jacobian(net, used)
+        if distances is not None and len(distances):
+            jd, rd = distance_rows(net, distances)
+            jac, res = sp.vstack([jac, jd]).tocsr(), np.concatenate([res, rd])
         j = jac[:, np.flatnonzero(keep)]
         n_mat = (j.T @ j).tocsc()
         g = j.T @ res

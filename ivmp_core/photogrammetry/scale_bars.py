@@ -183,3 +183,18 @@ def evaluate_bars(
         )
     df = pd.DataFrame(rows, columns=[*SCALE_BAR_COLUMNS, "detail"])
     return df.astype({"bar_id": "int64", "passed": bool})
+
+
+def bar_distances(
+    bars: Sequence[ScaleBarSpec], point_of: Mapping[str, int], n_img: Mapping[str, int]
+) -> np.ndarray:
+    """(k, 4) the bars whose ends were both triangulated (seen in >= 2 images) as distance
+    observations: network point a, point b, certified length mm, sigma mm (the certificate's,
+    floored at 1 um as in `bar_scale_factor`)."""
+    rows = [
+        (point_of[b.target_id_a], point_of[b.target_id_b], b.certified_length_mm,
+         max(b.certificate_u_mm, 1e-3))
+        for b in bars
+        if all(t in point_of and n_img.get(t, 0) >= 2 for t in (b.target_id_a, b.target_id_b))
+    ]  # fmt: skip
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 4)

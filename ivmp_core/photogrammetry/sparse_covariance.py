@@ -190,3 +190,34 @@ def add_bar_scale_uncertainty_factored(
     out = out.with_post(np.sqrt(cert_var) * centred[:, None])
     out = out.transformed(-g6, g6)
     return out.selected(panel)
+
+
+def condition_on_distances(
+    cov: FactoredCovariance, X: np.ndarray, distances: np.ndarray
+) -> FactoredCovariance:
+    """The covariance of all P points when known distances (`scale_bars.bar_distances`) are
+    observations of the adjustment too, the scale excepted (`add_bar_scale_uncertainty_factored`
+    adds the bars' scale after this).
+
+    ``cov``: all P points (output order = network order) in the 7-parameter datum, scaled.
+    The linear update of a Gaussian on the distance observations ``l = J x + g s + n``,
+    n ~ N(0, R), with the scale s a free nuisance (g: the lengths, what a relative scale
+    moves them by): ``S = J Q J^T + R``, ``P = S^-1 - S^-1 g (g^T S^-1 g)^-1 g^T S^-1``,
+    ``K = Q J^T P``; then ``Q' = (I - K J) Q (I - K J)^T + K R K^T`` (= ``Q - Q J^T P J Q``),
+    kept factored: a rank-k transform and a rank-k post term. With one distance it changes
+    nothing (the scale takes it all)."""
+    a, b = distances[:, 0].astype(int), distances[:, 1].astype(int)
+    k, p = len(distances), len(X)
+    d = X[b] - X[a]
+    m = np.linalg.norm(d, axis=1)
+    jt = np.zeros((3 * p, k))  # J^T: d length / d coordinates
+    for i in range(k):
+        jt[3 * b[i] : 3 * b[i] + 3, i] += d[i] / m[i]
+        jt[3 * a[i] : 3 * a[i] + 3, i] -= d[i] / m[i]
+    q_jt = cov.times(jt)
+    r = np.diag(distances[:, 3] ** 2)
+    s_inv = np.linalg.inv(jt.T @ q_jt + r)
+    sg = s_inv @ m
+    proj = s_inv - np.outer(sg, sg) / float(m @ sg)
+    gain = q_jt @ proj
+    return cov.transformed(-gain, jt).with_post(gain @ np.sqrt(r))

@@ -46,7 +46,8 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # v5: the covariance stored factored; v6: points3d.on_surface from the surface selection
 # (surface_selection.json); v7: summary records redundancy and whether a covariance was
 # computed (adjust.compute_covariance = false writes none); v8: self-calibration fits the
-# distortion before each rejection round (`robust_solve._fit_distortion`).
+# distortion before each rejection round (`robust_solve._fit_distortion`), and observes the
+# scale bars in its weighted steps and covariance (`sparse_covariance.condition_on_distances`).
 SPEC = StageSpec("adjust", 8)
 
 

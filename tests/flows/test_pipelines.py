@@ -219,9 +219,10 @@ def test_inspection_stage_parameters_of_the_default_config() -> None:
 
 def test_self_calibration_frees_every_intrinsic_and_the_relative_pose_in_the_adjustment() -> None:
     cfg = inspection({"calibrate": {"mode": "self"}, "adjust": {"scale_bars": []}})
-    (adjust,) = [s for s in pipeline_steps("inspection") if s.name == "adjust"]
-    got = adjust.params(cfg, SOURCE).model_dump(mode="json")  # calibrate needs the photographs
+    got_all = params("inspection", cfg)  # the demo in self mode: no plate campaign
+    got = got_all["adjust"]
     assert contains(got, {"adjust": REFINED_BY_SELF_CALIBRATION, "scale_bars": []}) == []
+    assert got_all["calibrate"]["campaign"] is None and got_all["calibrate"]["self_rig"]
     ordinary = params("inspection", inspection({}))["adjust"]["adjust"]
     assert not any(ordinary[k] == v for k, v in REFINED_BY_SELF_CALIBRATION.items())
 
