@@ -158,3 +158,44 @@ def test_factored_equals_dense_on_a_self_calibrated_scale_free_network(case: Cas
     fu = flatness_uncertainty(xyz, MC, covariance_mm2=factored).get()
     eig = flatness_uncertainty(xyz, MC, covariance_mm2=d_cov).get()
     assert eig.u_mc_mm == pytest.approx(fu.u_mc_mm, rel=0.2)
+
+
+def test_bars_observed_in_a_self_calibration_equal_the_dense_joint_adjustment(case: Case) -> None:
+    """Self-calibration with the bars as distance observations: the factored path (the
+    scale-free covariance conditioned on the bars, `condition_on_distances`, then the bars'
+    scale) must equal the dense inverse of the normal equations with the bars' rows in them
+    (6-parameter inner constraints on the panel), and the bars must leave the similarity-only
+    covariance's stretch along x."""
+    from ivmp_core.photogrammetry.covariance import datum_basis
+    from ivmp_core.photogrammetry.network import INTRINSIC_NAMES, distance_rows, jacobian
+    from ivmp_core.photogrammetry.sparse_covariance import (
+        add_bar_scale_uncertainty_factored,
+        condition_on_distances,
+        sparse_network_covariance,
+    )
+
+    net = _network(case, free=INTRINSIC_NAMES, sensor=True)
+    used = np.arange(len(net.uv))
+    _, _, panel, bars = _setup(case, False)
+    dist = np.array(bars, dtype=float)
+    weighted_refinement(net, used, 0, 10, dist)
+    lengths = np.linalg.norm(net.X[dist[:, 1].astype(int)] - net.X[dist[:, 0].astype(int)], axis=1)
+    assert np.abs(lengths - dist[:, 2]).max() < 0.005  # the bars' certificates, 5 um
+    sparse = sparse_network_covariance(net, used, panel, True)
+    conditioned = condition_on_distances(sparse.points, net.X, dist)
+    factored = add_bar_scale_uncertainty_factored(conditioned, net.X, panel, bars)
+    similarity_only = add_bar_scale_uncertainty_factored(sparse.points, net.X, panel, bars)
+    jac, _ = jacobian(net, used)
+    jd, _ = distance_rows(net, dist)
+    n_mat = (jac.T @ jac).toarray() / sparse.sigma0**2 + (jd.T @ jd).toarray()
+    m = len(n_mat)
+    rows = net.point_col0 + (3 * panel[:, None] + np.arange(3)).reshape(-1)
+    c = np.zeros((m, 6))
+    c[rows] = np.linalg.qr(datum_basis(net.X[panel], scale=False))[0]
+    bordered = np.block([[n_mat, c], [c.T, np.zeros((6, 6))]])
+    d_cov = np.linalg.inv(bordered)[:m, :m][np.ix_(rows, rows)]
+    scale = np.abs(d_cov).max()
+    np.testing.assert_allclose(factored.blocks(), _blocks(d_cov), rtol=0, atol=1e-8 * scale)
+    rms = np.sqrt((factored.sigmas() ** 2).mean(axis=0))
+    rms_similarity = np.sqrt((similarity_only.sigmas() ** 2).mean(axis=0))
+    assert rms[0] < 0.5 * rms_similarity[0] and rms[2] < 0.5 * rms_similarity[2]
