@@ -11,13 +11,15 @@ residual exceeds ``reject_k`` robust sigma0 are rejected (the worst per target p
 with its reason) and the adjustment repeats until none is; a few Gauss-Newton steps then weigh
 each observation by its own sigma_px (pycolmap cannot) and self-calibrate distortion (k1, k2,
 p1, p2, k3: COLMAP would free FULL_OPENCV's rational terms too). With the rig refined, scale comes from
-the bars' certificates (a similarity about the origin); without, the bars only check it. The
+the bars' certificates (a similarity about the origin); self-calibrating, the bars are also
+distance observations of the weighted steps and of the covariance; without, the bars only
+check it. The
 result is moved into the antenna datum (`datum`), and the full marginal covariance of the panel
 points comes from `covariance` in the free-network datum, scaled by sigma0^2.
 
 `adjust` runs these as named steps: `robust_solve.solve_rejecting` (the pycolmap solves and the
 rejection rounds), `_refine` (weighted steps, eccentricity), `_scale_by_bars`,
-`_to_antenna_datum`, `_panel_covariance`, `_points_table`. (About 430 lines: the steps share
+`_to_antenna_datum`, `_panel_covariance`, `_points_table`. (About 470 lines: the steps share
 the adjustment's intermediate network and are read in order here; the robust solves, the
 tables and the parameters are already their own modules.)
 """
@@ -407,6 +409,9 @@ def adjust(
     ends_mm = {t: net.X[point_of[t]] for t in end_ids if t in point_of}
     seen = _images_seeing(tracks, observations, excluded, solved.img_station, set(stations))
     bars_df = evaluate_bars(bars, ends_mm, params.bar_gate, seen)
+    if refined.distances is not None and len(refined.distances) >= 2 and len(bars_df):
+        note = "observed in the self-calibrating adjustment: no independent check"
+        bars_df["detail"] = [f"{d}; {note}" if d else note for d in bars_df["detail"]]
     ecc = refined.ecc
     residuals = residual_table(
         net,

@@ -262,4 +262,5 @@ def test_self_calibration_from_zero_distortion_rejects_no_good_observation(case:
         assert r.rig.intrinsics(cam).dist[0] == pytest.approx(true_k1, rel=0.05)
     # the bars are observations of the self-calibrating adjustment: no stretch of x against y
     assert r.summary["bars_observed_in_adjustment"] == 2
+    assert r.scale_bars["detail"].str.contains("no independent check").all()
     assert np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0)).max() < 0.01
