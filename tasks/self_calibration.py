@@ -3,7 +3,9 @@ calibration: the calibrate stage stores a starting rig (intrinsics from EXIF or 
 `ivmp_core.calibration.self_calibration.initial_intrinsics`; on a simulated run from the
 simulated cameras' nominal lens and sensor; a placeholder relative pose), the
 reconstruct stage replaces the relative pose by the robust mean of the registered stations'
-(`relative_pose_from_stations`) and stores it as `rig_initial.json`, and the adjust stage
+(`relative_pose_from_stations`), refines that rig by one self-calibrating adjustment of a
+first reconstruction (`bootstrapped_rig`), matches again with it and stores it as
+`rig_initial.json`, and the adjust stage
 starts from that rig and refines intrinsics and relative pose (rig-constrained, self-
 calibrating; scale free: bars or known distances fix it, else it is recorded as unknown).
 """
@@ -30,6 +32,7 @@ from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
 SELF_FILE = "self_calibration.json"  # in the calibrate stage: the mode and the starting values
 INITIAL_RIG_FILE = "rig_initial.json"  # in the reconstruct stage: the rig with its relative pose
 EXIF_FOCAL_LENGTH = 37386
+FIRST_PASS_TOLERANCE_PX = 20.0  # `bootstrapped_rig`'s registration tolerances
 
 
 def exif_focal_mm(path: str | Path) -> float | None:
@@ -168,6 +171,58 @@ def with_station_relative_pose(
         "scale": "nominal baseline (unknown until scale bars or distances fix it)",
     }
     return new, record
+
+
+def bootstrapped_rig(
+    rig: Rig, observations: pd.DataFrame, images: pd.DataFrame, recon_params: Any
+) -> tuple[Rig, dict[str, Any]]:
+    """`rig` (the stations' relative pose on the nominal intrinsics) refined by one
+    self-calibrating adjustment of a first reconstruction, and a JSON record of it.
+
+    The nominal start has no distortion, so uncoded targets near the image edges do not match
+    (quick demo: 165 of 195 targets, a few left on two rays with 10x the others' sigma); the
+    reconstruct stage then matches again with this rig, and adjust self-calibrates from it.
+    Without bars the scale of this pass is free: the baseline is put back to its nominal
+    length. A failed pass keeps `rig` (recorded, not an error)."""
+    from ivmp_core.photogrammetry.adjust_params import AdjustParams
+    from ivmp_core.photogrammetry.bundle_adjustment import adjust
+    from ivmp_core.photogrammetry.reconstruction import reconstruct
+
+    params = AdjustParams(
+        refine_sensor_from_rig=True,
+        refine_focal_length=True,
+        refine_principal_point=True,
+        refine_distortion=True,
+        propagate_calibration=False,
+        compute_covariance=False,
+        eccentricity_passes=0,
+    )
+    # The nominal rig is off by the lens's distortion (at full resolution some 100 px in the
+    # corners, 1.7 px RMS on a station's coded targets): the first pass registers with
+    # tolerances that allow it; its matches only start the self-calibration.
+    tol = FIRST_PASS_TOLERANCE_PX
+    loose = recon_params.model_copy(
+        update={
+            "rig_fit_min_px": max(recon_params.rig_fit_min_px, tol),
+            "max_station_rms_px": max(recon_params.max_station_rms_px, tol),
+            "ransac_max_error_px": max(recon_params.ransac_max_error_px, tol),
+        }
+    )
+    try:
+        first = reconstruct(observations, images, rig, loose)
+        res = adjust(observations, images, rig, first.poses, first.tracks, first.points, (), params)
+    except InputError as exc:
+        return rig, {"applied": False, "reason": str(exc)}
+    t = np.asarray(res.rig.t_mm, dtype=float)
+    t *= float(np.linalg.norm(rig.t_mm)) / float(np.linalg.norm(t))
+    new = res.rig.model_copy(update={"t_mm": tuple(float(v) for v in t)})
+    return new, {
+        "applied": True,
+        "first_pass_points": int(len(first.points)),
+        "first_pass_registered": int(first.poses["registered"].sum()),
+        "sigma0": float(res.summary["sigma0"]),
+        "n_rejected": int(res.summary["n_rejected"]),
+    }
 
 
 def read_initial_rig(reconstruct_dir: str | Path) -> Rig | None:

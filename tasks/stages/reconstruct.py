@@ -20,6 +20,7 @@ from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
 from ivmp_core.photogrammetry.reconstruction import reconstruct
 from tasks.self_calibration import (
     INITIAL_RIG_FILE,
+    bootstrapped_rig,
     rig_json,
     self_calibration_of,
     with_station_relative_pose,
@@ -29,7 +30,8 @@ from tasks.storage.schemas import MATCH_LOG, RECON_POINTS, RECON_POSES, TRACKS
 from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("reconstruct", 1)
+# v2: self-calibration matches with the rig of a first self-calibrating pass (bootstrapped_rig).
+SPEC = StageSpec("reconstruct", 2)
 
 
 def _summary(result: Any) -> dict[str, Any]:
@@ -59,7 +61,12 @@ def _compute(
     self_params = self_calibration_of(inputs["calibrate"].dir)
     if self_params is not None:  # no calibration: the relative pose from the stations first
         rig, record = with_station_relative_pose(rig, observations, images, self_params)
-        writer.write_json(INITIAL_RIG_FILE, rig_json(rig, "self-calibration: stations' mean"))
+        print("reconstruct: self-calibration: a first pass to refine the rig", file=sys.stderr)
+        rig, record["bootstrap"] = bootstrapped_rig(rig, observations, images, params)
+        writer.write_json(
+            INITIAL_RIG_FILE,
+            rig_json(rig, "self-calibration: stations' mean, refined by a first pass"),
+        )
         writer.write_json("relative_pose_stations.json", record)
     result = reconstruct(observations, images, rig, params)
     writer.write_table(RECON_POSES, result.poses)

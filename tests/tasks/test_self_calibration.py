@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from ivmp_core.calibration.self_calibration import SelfCalibrationParams, initial_intrinsics
@@ -38,3 +39,36 @@ def test_a_missing_focal_length_is_one_line() -> None:
     with pytest.raises(InputError, match="no focal length") as err:
         initial_intrinsics(1644, 1096, SelfCalibrationParams(), None, 36.0)
     assert "\n" not in str(err.value)
+
+
+def test_the_first_pass_refines_the_nominal_rig_towards_the_simulators_lens() -> None:
+    """From the nominal lens (no distortion) and the stations' relative pose, one
+    self-calibrating pass finds the lens's distortion, and matching with its rig finds every
+    target with no wrong correspondence (the loose first pass split some: 229 tracks for
+    195 targets)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "ivmp_core" / "photogrammetry"))
+    from recon_sim import correspondence_errors, simulate
+
+    from ivmp_core.photogrammetry.reconstruct_params import ReconstructParams
+    from ivmp_core.photogrammetry.reconstruction import reconstruct
+    from tasks.self_calibration import bootstrapped_rig, with_station_relative_pose
+
+    sim = simulate(noise_px=0.02, seed=5)  # observation level, the default scene
+    start, _ = simulated_starting_rig(sim.rig, SelfCalibrationParams())
+    start, _ = with_station_relative_pose(
+        start, sim.observations, sim.images, SelfCalibrationParams()
+    )
+    rig, record = bootstrapped_rig(start, sim.observations, sim.images, ReconstructParams())
+    assert record["applied"], record
+    for cam in ("main", "assistant"):
+        got, true = rig.intrinsics(cam), sim.rig.intrinsics(cam)
+        assert got.dist[0] == pytest.approx(true.dist[0], rel=0.05)
+        # without bars this pass's focal length is weak (the adjust stage observes them)
+        assert abs(got.fx_px - true.fx_px) < 0.002 * true.fx_px
+    again = reconstruct(sim.observations, sim.images, rig, ReconstructParams())
+    wrong = correspondence_errors(again.tracks, sim)
+    assert wrong == {"wrong_code": 0, "mixed_tracks": 0, "split_targets": 0, "missing_targets": 0}
+    assert np.linalg.norm(rig.t_mm) == pytest.approx(np.linalg.norm(start.t_mm))
