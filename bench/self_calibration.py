@@ -25,6 +25,8 @@ and the distortion's error at the image corner (px).
 Usage: .venv/bin/python bench/self_calibration.py [--seeds 301-305] [--full] [--store DIR]
        [--port 4297] [--set KEY=VALUE ...]
        .venv/bin/python bench/self_calibration.py --summarise LOG [LOG ...]
+(the second form prints the table of the RUN lines of earlier runs; a later log's line for the
+same seed and mode wins, e.g. a rerun with `--modes self`)
 Quick mode takes ~1-2 min per seed and mode on an idle 2-core machine; --full ~3-5 min.
 """
 
@@ -179,7 +181,7 @@ def print_table(rows: list[dict], mode_name: str) -> None:
     )
     print("\nPer seed (self): RMSE x/y/z mm; sigma/RMSE; flatness err / u; adjusted rig - true rig")
     print(
-        "(focal px, principal point px, distortion at the corner px; main | assistant; baseline mm)\n"
+        "(focal px, principal point px, distortion at the corner px; main; assistant; baseline mm)\n"
     )
     print(
         "| seed | RMSE self | RMSE plate | sigma/RMSE self | flat err / u self | rig errors self | rig errors plate |"
@@ -190,7 +192,7 @@ def print_table(rows: list[dict], mode_name: str) -> None:
 
         def rig(r: dict) -> str:
             return (
-                f"{r['main_df_px']:+.2f}, {r['main_dc_px']:.2f}, {r['main_ddist_px']:.2f} | "
+                f"{r['main_df_px']:+.2f}, {r['main_dc_px']:.2f}, {r['main_ddist_px']:.2f}; "
                 f"{r['assistant_df_px']:+.2f}, {r['assistant_dc_px']:.2f}, "
                 f"{r['assistant_ddist_px']:.2f}; {r['baseline_mm']:+.3f}"
             )
@@ -208,7 +210,7 @@ def rows_from_logs(paths: list[str]) -> list[dict]:
         for line in Path(path).read_text().splitlines():
             if line.startswith("RUN "):
                 r = json.loads(line[4:])
-                rows.setdefault((r["seed"], r["mode"]), r)
+                rows[(r["seed"], r["mode"])] = r  # a later log's rerun wins
     return list(rows.values())
 
 
@@ -219,6 +221,7 @@ def main() -> int:
     ap.add_argument("--store", default=None, help="store root (default: a temporary folder)")
     ap.add_argument("--port", type=int, default=4297, help="port of this bench's Prefect server")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--modes", default="plate,self", help="which runs per seed (plate,self)")
     ap.add_argument("--summarise", nargs="+", metavar="LOG", help="table of earlier runs' logs")
     args = ap.parse_args()
     name = "full-resolution" if args.full else "quick"
@@ -237,7 +240,7 @@ def main() -> int:
     rows = []
     try:
         for seed in _seeds(args.seeds):
-            for mode in MODES:
+            for mode in args.modes.split(","):
                 r = run_mode(seed, mode, args.full, env, args.set)
                 rows.append(r)
                 print(seed_line(r), flush=True)
