@@ -52,6 +52,10 @@ class SelfCalibrationParams(Params):
     min_correspondences: int = Field(default=8, ge=5)
     reject_k: float = Field(default=3.0, gt=0.0)
     min_reject_deg: float = Field(default=0.5, gt=0.0)
+    first_pass: bool = True
+    """Refine the start by one self-calibrating adjustment of a first reconstruction and match
+    again with it (`tasks.self_calibration.bootstrapped_rig`): the nominal start has no
+    distortion, and targets near the image edges do not match without it."""
 
 
 def initial_intrinsics(

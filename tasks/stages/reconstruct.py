@@ -61,8 +61,9 @@ def _compute(
     self_params = self_calibration_of(inputs["calibrate"].dir)
     if self_params is not None:  # no calibration: the relative pose from the stations first
         rig, record = with_station_relative_pose(rig, observations, images, self_params)
-        print("reconstruct: self-calibration: a first pass to refine the rig", file=sys.stderr)
-        rig, record["bootstrap"] = bootstrapped_rig(rig, observations, images, params)
+        if self_params.first_pass:
+            print("reconstruct: self-calibration: a first pass refines the rig", file=sys.stderr)
+            rig, record["first_pass"] = bootstrapped_rig(rig, observations, images, params)
         writer.write_json(
             INITIAL_RIG_FILE,
             rig_json(rig, "self-calibration: stations' mean, refined by a first pass"),
