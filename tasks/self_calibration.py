@@ -32,7 +32,8 @@ from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
 SELF_FILE = "self_calibration.json"  # in the calibrate stage: the mode and the starting values
 INITIAL_RIG_FILE = "rig_initial.json"  # in the reconstruct stage: the rig with its relative pose
 EXIF_FOCAL_LENGTH = 37386
-FIRST_PASS_TOLERANCE_PX = 20.0  # `bootstrapped_rig`'s registration tolerances
+FIRST_PASS_TOLERANCE_PX = 10.0  # `bootstrapped_rig`'s registration acceptance
+FIRST_PASS_MAX_FOCAL_CHANGE = 0.05  # beyond it the first pass diverged: its rig is not used
 
 
 def exif_focal_mm(path: str | Path) -> float | None:
@@ -198,21 +199,24 @@ def bootstrapped_rig(
         eccentricity_passes=0,
     )
     # The nominal rig is off by the lens's distortion (at full resolution some 100 px in the
-    # corners, 1.7 px RMS on a station's coded targets): the first pass registers with
-    # tolerances that allow it; its matches only start the self-calibration.
+    # corners, 1.7 px RMS on a station's coded targets): the first pass accepts a rig fit and
+    # stations that far off (RANSAC and matching keep their tolerances); its matches only
+    # start the self-calibration.
     tol = FIRST_PASS_TOLERANCE_PX
     loose = recon_params.model_copy(
         update={
             "rig_fit_min_px": max(recon_params.rig_fit_min_px, tol),
             "max_station_rms_px": max(recon_params.max_station_rms_px, tol),
-            "ransac_max_error_px": max(recon_params.ransac_max_error_px, tol),
         }
     )
     try:
         first = reconstruct(observations, images, rig, loose)
         res = adjust(observations, images, rig, first.poses, first.tracks, first.points, (), params)
-    except InputError as exc:
-        return rig, {"applied": False, "reason": str(exc)}
+    except (InputError, ValueError) as exc:  # ValueError: a diverged camera (pydantic)
+        return rig, {"applied": False, "reason": str(exc).splitlines()[0]}
+    moved = max(abs(res.rig.intrinsics(c).fx_px / rig.intrinsics(c).fx_px - 1.0) for c in CAMERAS)
+    if not moved < FIRST_PASS_MAX_FOCAL_CHANGE:
+        return rig, {"applied": False, "reason": f"focal length moved by {moved:.1%}"}
     t = np.asarray(res.rig.t_mm, dtype=float)
     t *= float(np.linalg.norm(rig.t_mm)) / float(np.linalg.norm(t))
     new = res.rig.model_copy(update={"t_mm": tuple(float(v) for v in t)})
