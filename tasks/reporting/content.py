@@ -36,6 +36,13 @@ NOT_VALIDATED = {
     ),
 }
 
+# A self-calibrated network (calibrate.mode = "self": intrinsics and relative pose adjusted)
+# reported sigmas smaller than its errors on rendered demos (bench/self_calibration.py).
+SELF_CALIBRATION_NOT_VALIDATED = (
+    "interval not validated for a self-calibrated rig: on rendered quick demos its sigmas were"
+    " about 0.64x the errors across the panel and along its normal (issue 18)"
+)
+
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).
 ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
 
@@ -173,6 +180,15 @@ def lineage(store: Store, inputs: dict[str, StageRef]) -> list[dict[str, Any]]:
     for name, ref in sorted(inputs.items()):
         visit(name, ref.key)
     return list(seen.values())
+
+
+def interval_note_of(adjust_summary: dict[str, Any] | None, note: str | None) -> str | None:
+    """Why the interval is not validated: `note` (the mode's), else a self-calibrated rig's
+    (its intrinsics and relative pose adjusted: `SELF_CALIBRATION_NOT_VALIDATED`), else None."""
+    adjusted = str((adjust_summary or {}).get("calibration_uncertainty", ""))
+    if note is None and adjusted.startswith("adjusted"):
+        return SELF_CALIBRATION_NOT_VALIDATED
+    return note
 
 
 def simulation_check(
@@ -325,6 +341,7 @@ def collect(
             content.truth_check["simulation"] = json.loads(sim_file.read_text())
     _note_calibration_uncertainty(content)
     content.lineage = lineage(store, inputs)
+    interval_note = content.interval_note = interval_note_of(content.adjust_summary, interval_note)
     content.verdict = decide(
         summary, tolerance_mm, failed_gates(content.adjust), decision_rule, interval_note
     )

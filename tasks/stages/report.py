@@ -36,8 +36,9 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 
 # 3: ISO 14253-1 decision rule on the bias-corrected estimate (report.decision_rule);
 # 4: the block of targets left out of the flatness (tasks.reporting.selection);
-# 5: the quick-resolution "not validated" note gives the 20-seed coverage (issue 21).
-SPEC = StageSpec("report", 5)
+# 5: the quick-resolution "not validated" note gives the 20-seed coverage (issue 21);
+# 6: a self-calibrated rig's interval is not validated either (issue 18).
+SPEC = StageSpec("report", 6)
 
 
 class ReportParams(Params):

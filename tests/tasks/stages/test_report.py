@@ -208,3 +208,17 @@ def test_headline_with_unknown_monte_carlo_error() -> None:
     text = headline_figure(summary)
     assert "U = -0.0500 / +0.0600 mm" in text and "unknown (< 500 draws)" in text
     assert decide(summary, 5.0, []).verdict == "NOT PROVEN"
+
+
+def test_a_self_calibrated_rig_leaves_the_interval_not_validated() -> None:
+    from tasks.reporting.content import SELF_CALIBRATION_NOT_VALIDATED, interval_note_of
+
+    adjusted = {"calibration_uncertainty": "adjusted: the refined intrinsics and relative pose"}
+    assert interval_note_of(adjusted, None) == SELF_CALIBRATION_NOT_VALIDATED
+    assert interval_note_of(adjusted, NOT_VALIDATED["quick"]) == NOT_VALIDATED["quick"]
+    assert interval_note_of({"calibration_uncertainty": "propagated"}, None) is None
+    assert interval_note_of(None, None) is None
+    summary = {"flatness_mm": 0.1, "flatness_estimate_mm": 0.1, "flatness_u_mm": 0.01}
+    summary["flatness_ci95_mm"] = [0.08, 0.12]
+    verdict = decide(summary, 0.5, [], "iso14253-1", SELF_CALIBRATION_NOT_VALIDATED)
+    assert verdict.status == "not-proven"
