@@ -39,8 +39,9 @@ NOT_VALIDATED = {
 # A self-calibrated network (calibrate.mode = "self": intrinsics and relative pose adjusted)
 # reported sigmas smaller than its errors on rendered demos (bench/self_calibration.py).
 SELF_CALIBRATION_NOT_VALIDATED = (
-    "interval not validated for a self-calibrated rig: on rendered quick demos its sigmas were"
-    " about 0.64x the errors across the panel and along its normal (issue 18)"
+    "interval not validated for a self-calibrated rig: on 5 rendered quick demos (seeds"
+    " 301-305, issue 18) its sigmas were 0.66x the errors across the panel and 0.68x along"
+    " its normal, its flatness u 0.70x the flatness error"
 )
 
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).
