@@ -32,7 +32,9 @@ from tasks.storage.store import StageRef, Store
 NOT_VALIDATED = {
     "quick": (
         "interval not validated at this resolution: on rendered quick demos it covered the"
-        " true flatness in 16 of 20 runs (seeds 71-90, issue 21; u understated about 1.2x)"
+        " true flatness in 19 of 20 runs (seeds 91-110, issue 21), but its estimate sat 0.016 mm"
+        " below the truth on average (the noise-bias correction over-corrects there) and the"
+        " miss lay above the interval, the side a wrong PASS comes from"
     ),
 }
 

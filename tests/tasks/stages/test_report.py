@@ -63,7 +63,7 @@ def test_verdict_uses_the_estimate_and_the_monte_carlo_error() -> None:
     # A mode whose interval is not validated (quick) proves nothing under the ISO rule.
     note = NOT_VALIDATED["quick"]
     v = decide(summary, 0.6, [], "iso14253-1", note)
-    assert (v.verdict, v.status) == ("NOT PROVEN", "not-proven") and "16 of 20" in v.reason
+    assert (v.verdict, v.status) == ("NOT PROVEN", "not-proven") and "19 of 20" in v.reason
     assert decide(summary, 0.6, [], "simple-acceptance", note).verdict == "PASS"
 
 
