@@ -16,8 +16,11 @@ the table gives the binomial probability of the observed count or fewer under 95
 
 Usage: .venv/bin/python bench/coverage_rendered.py [--seeds 31-50] [--full] [--store DIR]
        [--port 4291] [--set KEY=VALUE ...]
+       .venv/bin/python bench/coverage_rendered.py --rescore --store DIR [--full] [--port P]
        .venv/bin/python bench/coverage_rendered.py [--full] --summarise LOG [LOG ...]
-(the second form prints the table of the seed lines of earlier runs, e.g. one seed range split
+(the --rescore form reruns the flatness and report stages of the demo runs already stored in
+DIR with the current code: a change of the interval's model scored without rendering again; the
+--summarise form prints the table of the seed lines of earlier runs, e.g. one seed range split
 over several processes with their own --store and --port)
 Quick mode takes ~1 min per seed on an idle 2-core machine (longer when shared); --full is
 ~10x that.
@@ -56,6 +59,11 @@ def run_seed(seed: int, full: bool, env: dict[str, str], sets: list[str]) -> dic
     cmd += [] if full else ["--quick"]
     for s in sets:
         cmd += ["--set", s]
+    return scored_run(seed, cmd, env)
+
+
+def scored_run(seed: int, cmd: list[str], env: dict[str, str]) -> dict[str, object]:
+    """Run one `ivmp` command that prints a run summary as JSON, and score its report."""
     t0 = time.perf_counter()
     out = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=7200)
     if out.returncode != 0:
@@ -78,6 +86,28 @@ def run_seed(seed: int, full: bool, env: dict[str, str], sets: list[str]) -> dic
         "draws": summary.get("flatness_draws"),
         "seconds": time.perf_counter() - t0,
     }
+
+
+def stored_demo_runs(store: Path) -> dict[int, str]:
+    """The demo runs of a store made by this bench, by seed (the last completed run per seed;
+    reruns, e.g. earlier rescores, are left out)."""
+    runs: dict[int, str] = {}
+    for path in sorted((store / "runs").glob("*/run.json")):
+        run = json.loads(path.read_text())
+        cmd = run.get("command") or []
+        if run.get("parent_run") or "demo" not in cmd or run.get("status") != "complete":
+            continue
+        runs[int(cmd[cmd.index("--seed") + 1])] = run["run_id"]
+    return runs
+
+
+def rescore_seed(seed: int, run_id: str, env: dict[str, str], sets: list[str]) -> dict[str, object]:
+    """Rerun a stored demo run's flatness and report stages with the current code, and score
+    it: the interval's model can be changed and checked without rendering again."""
+    cmd = [sys.executable, "-m", "flows.cli", "rerun", run_id, "--from", "flatness", "--json"]
+    for s in sets:
+        cmd += ["--set", s]
+    return scored_run(seed, cmd, env)
 
 
 def print_table(mode: str, ok: list[dict[str, object]]) -> None:
@@ -135,6 +165,11 @@ def main() -> int:
     ap.add_argument("--port", type=int, default=4291, help="port of this bench's Prefect server")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument(
+        "--rescore",
+        action="store_true",
+        help="rerun the flatness and report of the demo runs already in --store (current code)",
+    )
+    ap.add_argument(
         "--summarise",
         nargs="+",
         metavar="LOG",
@@ -159,9 +194,16 @@ def main() -> int:
     mode = "full" if args.full else "quick"
     print(f"coverage of the 95 % interval, rendered {mode} demos, store {root}", flush=True)
     rows = []
+    stored = stored_demo_runs(root / "store") if args.rescore else {}
+    seeds = sorted(stored) if args.rescore else _seeds(args.seeds)
+    if args.rescore:
+        print(f"rescoring {len(stored)} stored runs (flatness and report rerun)", flush=True)
     try:
-        for seed in _seeds(args.seeds):
-            r = run_seed(seed, args.full, env, args.set)
+        for seed in seeds:
+            if args.rescore:
+                r = rescore_seed(seed, stored[seed], env, args.set)
+            else:
+                r = run_seed(seed, args.full, env, args.set)
             rows.append(r)
             if "error" in r:
                 print(f"seed {seed}: FAILED {r['error']}", flush=True)

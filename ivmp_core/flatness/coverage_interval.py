@@ -5,25 +5,32 @@ extreme points, so noise makes it larger on average (a max of noisy values is bi
 most when many points compete for the extremes (a cylindrical bow: whole rows of targets share
 the extreme height). The draws, which add a second dose of the same noise on top of the
 measured points, show the effect: their mean exceeds the measured figure F by b_mc. The bias
-of F itself is estimated as bias = b_mc / (sqrt(2) - 1): where the bias matters it grows like
-the noise's standard deviation (the width of a max of competing noisy values), and the draws
-see noise variance 2 sigma^2 against the measurement's sigma^2, so b_mc = (sqrt(2) - 1) bias;
-where the extremes are well separated b_mc and bias are both ~0. (Using b_mc itself, the
-plain bootstrap correction, leaves ~60 % of the bias in: bench/coverage.py.) The corrected
-estimate is F - bias. The correction carries a standard uncertainty u_bias = 0.3 bias
-(`U_BIAS_FRACTION`), from two measured parts (bench/coverage.py, 100 repetitions per regime,
-observation-level and covariance modes): the estimate varies from one measurement to the next
-by 0.18-0.24 of itself (it depends on which points happen to compete), and the sqrt growth it
-assumes overstates the bias by 4-39 % where the extremes are partly separated (there the bias
-grows faster than sigma); sqrt(0.22^2 + 0.2^2) ~ 0.3. (0.4 bias over-covered the waves regime,
-100 %; a rectangular [0, 2 bias], bias / sqrt(3), over-covered three of six regimes; fitting the
-growth exponent from a second, wider set of draws doubled the estimate's spread, 0.37-0.48, and
-under-covered, 75-87 %.) The standard uncertainty `u_mm` combines the spread of the draws
-`u_mc_mm` with u_bias; the 95 % interval is the reflected (basic bootstrap) interval about the
-corrected estimate, each side widened in quadrature by 1.96 u_bias. GUM S1's plain
-probabilistically symmetric interval [q2.5, q97.5] of the draws is reported beside it
-(`mc_interval_mm`): it is centred on F + b_mc, above F, while the truth lies below F, so it
-under-covers whenever the bias is not negligible against u.
+of F itself is bias = s b_mc, where s depends on how the bias grows with the noise's standard
+deviation sigma (the draws see noise variance 2 sigma^2 against the measurement's sigma^2):
+
+* growth like sigma (fully competing extremes: the width of a max of noisy values) gives
+  b_mc = (sqrt(2) - 1) bias, s = 1 / (sqrt(2) - 1) = 2.414 (`BIAS_SCALE_LINEAR`);
+* growth like sigma^2 or faster (partly separated extremes: a near-tie decided by the noise)
+  gives b_mc >= bias, s <= 1 (`BIAS_SCALE_QUADRATIC`).
+
+Real networks lie between the two, and which one is not known from one measurement, so s is
+taken as rectangular between them: s = 1.707 (`BIAS_SCALE`), with standard uncertainty
+(2.414 - 1) / (2 sqrt 3) b_mc = 0.24 bias. The corrected estimate is F - bias. Measured:
+s = 2.414, the former rule, over-corrected on every rendered set (estimate - true: -0.0155 mm
+on quick demos 91-110, -0.0016 mm on full-resolution 72-90; the realised bias was 0.62 and
+0.76 of the estimate), because the growth is faster than sigma where extremes are partly
+separated (bench/coverage.py: 4-39 %) and because the covariance's sigmas are conservative
+(1.15-1.19 in z: the draws' noise is larger than the measurement's). The plain bootstrap
+correction, s = 1, leaves ~60 % of the bias in on a noise-dominated panel (bench/coverage.py).
+The correction carries a standard uncertainty u_bias = 0.325 bias (`U_BIAS_FRACTION`): the
+scale's 0.24 and the estimate's own variation from one measurement to the next, 0.18-0.24 of
+itself (bench/coverage.py: it depends on which points happen to compete), in quadrature. The
+standard uncertainty `u_mm` combines the spread of the draws `u_mc_mm` with u_bias; the 95 %
+interval is the reflected (basic bootstrap) interval about the corrected estimate, each side
+widened in quadrature by 1.96 u_bias. GUM S1's plain probabilistically symmetric interval
+[q2.5, q97.5] of the draws is reported beside it (`mc_interval_mm`): it is centred on
+F + b_mc, above F, while the truth lies below F, so it under-covers whenever the bias is not
+negligible against u.
 
 Noise-dominated figures: when the corrected interval reaches 0 (the bias is as large as the
 figure allows: the points cannot tell the surface from a flat one), the bias model has left the
@@ -51,10 +58,17 @@ import numpy as np
 from ivmp_core.flatness.plane_fit import FloatArray
 
 Method = Literal["exact", "lsq"]
-# bias / b_mc when the bias grows like the noise's standard deviation (module docstring).
-BIAS_SCALE = 1.0 / (np.sqrt(2.0) - 1.0)
-# u_bias / bias: spread and model error of the bias estimate, measured (module docstring).
-U_BIAS_FRACTION = 0.3
+# bias / b_mc when the bias grows like the noise's standard deviation, and like its square
+# (module docstring); the scale used is the middle of the two, rectangular between them.
+BIAS_SCALE_LINEAR = 1.0 / (np.sqrt(2.0) - 1.0)
+BIAS_SCALE_QUADRATIC = 1.0
+BIAS_SCALE = 0.5 * (BIAS_SCALE_LINEAR + BIAS_SCALE_QUADRATIC)
+# Standard uncertainty of the scale, as a fraction of BIAS_SCALE (rectangular, 0.24).
+_SCALE_REL_U = (BIAS_SCALE_LINEAR - BIAS_SCALE_QUADRATIC) / (2.0 * np.sqrt(3.0)) / BIAS_SCALE
+# The bias estimate's relative variation between measurements, measured (bench/coverage.py).
+_ESTIMATE_REL_SPREAD = 0.22
+# u_bias / bias: the scale's uncertainty and the estimate's spread in quadrature (0.325).
+U_BIAS_FRACTION = float(np.hypot(_SCALE_REL_U, _ESTIMATE_REL_SPREAD))
 # Groups of draws whose spread gives the Monte Carlo standard errors (module docstring): up
 # to GROUPS of at least GROUP_DRAWS each (a 2.5 % quantile of fewer is little more than the
 # extreme draw); with fewer than MIN_GROUPS the standard errors are unknown (infinite).
@@ -75,7 +89,7 @@ class FigureUncertainty:
         u_bias_mm: standard uncertainty of the bias correction, U_BIAS_FRACTION x bias_mm, mm.
         mc_mean_mm: mean of the draws, mm.
         mc_bias_mm: mc_mean_mm - value_mm, mm.
-        bias_mm: estimated noise bias of value_mm: max(0, mc_bias_mm) / (sqrt(2) - 1), mm.
+        bias_mm: estimated noise bias of value_mm: BIAS_SCALE x max(0, mc_bias_mm), mm.
         corrected_mm: value_mm - bias_mm, clamped at 0: the measurand's estimate, mm.
         ci95_mm: (low, high) 95 % coverage interval for the true figure, mm; always contains
             corrected_mm and never collapses to a point above the data (module docstring).

@@ -42,7 +42,9 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # 4: the 95 % interval never collapses at 0 (noise-dominated rule); MC standard errors;
 #    only the points3d rows with on_surface (summary: excluded_target_ids, excluded_reasons,
 #    and the adjustment's `scale`).
-SPEC = StageSpec("flatness", 5)
+# 6: the noise-bias scale is the middle of its linear and quadratic bounds (1.707, not 2.414),
+#    u_bias 0.325 x bias (issue 21: the old scale over-corrected on every rendered set).
+SPEC = StageSpec("flatness", 6)
 
 
 def summary_rows(result: FlatnessResult, scope: str) -> list[dict[str, object]]:
