@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from ivmp_core.flatness.evaluation import FlatnessParams
+from tasks.stage import StageSpec
 from tasks.stages.flatness import evaluate_points_table, flatness_tables
 from tasks.storage.schemas import DEVIATIONS, FLATNESS_SUMMARY, POINTS3D
 from tasks.storage.stage_outputs import points_input, surface_points
@@ -109,21 +110,44 @@ def _summary_scopes(
     return out
 
 
+def _other_version(store: Store, run: dict[str, Any], spec: StageSpec, what: str) -> str | None:
+    """One line when the run's stage was made by another version of its code than this
+    software's: its figures follow from that version's model (e.g. flatness v5's noise-bias
+    scale), so comparing them with this version's would blame the run for the code's change."""
+    if spec.name not in run.get("stages", {}):
+        return None
+    ref = store.ref_from_run(run, spec.name)
+    made = store.read_manifest(ref).get("stage_version")
+    if made == spec.version:
+        return None
+    sha = (run.get("software") or {}).get("git_sha") or "unknown"
+    return (
+        f"{ref.dir}/manifest.json: made by {spec.name} stage version {made}, this software is"
+        f" version {spec.version}: the {what} is not recomputed (audit it with the software"
+        f" that made the run, git {sha})"
+    )
+
+
 def recompute_problems(store: Store, run: dict[str, Any]) -> list[str]:
     """Audit check (flows.audit.AuditCheck): figures that do not reproduce, one line each."""
     if "flatness" not in run.get("stages", {}):
         return [f"run {run.get('run_id')}: no flatness stage to recompute"]
     from flows.audit_adjustment import adjustment_problems
     from flows.audit_uncertainty import uncertainty_problems, verdict_problems
+    from tasks.stages import adjust, flatness, report
 
     problems: list[str] = []
-    for what, check in (
-        ("flatness", _flatness_problems),
-        ("adjustment residuals and sigma0", adjustment_problems),
-        ("flatness uncertainty", uncertainty_problems),
-        ("verdict", verdict_problems),
+    for what, check, spec in (
+        ("flatness", _flatness_problems, None),
+        ("adjustment residuals and sigma0", adjustment_problems, adjust.SPEC),
+        ("flatness uncertainty", uncertainty_problems, flatness.SPEC),
+        ("verdict", verdict_problems, report.SPEC),
     ):
         try:
+            other = None if spec is None else _other_version(store, run, spec, what)
+            if other is not None:
+                problems.append(other)
+                continue
             problems += check(store, run)
         except Exception as exc:  # a damaged table is reported, the audit goes on
             problems.append(f"run {run.get('run_id')}: {what} could not be recomputed ({exc})")

@@ -172,3 +172,19 @@ def test_covariance_scaled_with_its_sigmas_is_caught_by_its_scale(
     problems = recompute_problems(store, full)
     assert any("what the points' own rays and sigma0 imply" in p for p in problems), problems
     assert not any("covariance does not match the points' sigmas" in p for p in problems)
+
+
+def test_a_run_of_another_stage_version_is_said_not_blamed(
+    runs: tuple[Store, dict, dict], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A run made before a model change (flatness v5's noise-bias scale): its uncertainty follows
+    # from that version's model, so this software says it cannot recompute it rather than list
+    # every figure as altered.
+    from dataclasses import replace
+
+    store, full, _ = runs
+    monkeypatch.setattr(flatness, "SPEC", replace(flatness.SPEC, version=flatness.SPEC.version + 1))
+    problems = recompute_problems(store, full)
+    assert len(problems) == 1, problems
+    assert "made by flatness stage version" in problems[0]
+    assert "flatness uncertainty is not recomputed" in problems[0]
