@@ -29,14 +29,10 @@ from tasks.storage.store import StageRef, Store
 
 # Modes whose 95 % interval did not cover the truth as often as it says, on rendered runs: the
 # report says so, and the ISO rule gives NOT PROVEN rather than decide on such an interval.
-NOT_VALIDATED = {
-    "quick": (
-        "interval not validated at this resolution: on rendered quick demos it covered the"
-        " true flatness in 19 of 20 runs (seeds 91-110, issue 21), but its estimate sat 0.016 mm"
-        " below the truth on average (the noise-bias correction over-corrects there) and the"
-        " miss lay above the interval, the side a wrong PASS comes from"
-    ),
-}
+# None now: the quick resolution's note was lifted with flatness v6's noise-bias scale (issue 21:
+# untuned quick demos 111-130 cover in 18 of 20, estimate - true -0.003 mm, u / RMS error 1.16;
+# 91-110, on which the scale was chosen, 19 of 20; full resolution 72-90 19 of 19).
+NOT_VALIDATED: dict[str, str] = {}
 
 # A self-calibrated network (calibrate.mode = "self": intrinsics and relative pose adjusted)
 # reported sigmas smaller than its errors on rendered demos (bench/self_calibration.py).

@@ -39,7 +39,8 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # 5: the quick-resolution "not validated" note gives the 20-seed coverage (issue 21);
 # 6: a self-calibrated rig's interval is not validated either (issue 18).
 # 7: the quick note gives seeds 91-110 (19 of 20; the estimate over-corrected, issue 21).
-SPEC = StageSpec("report", 7)
+# 8: quick-resolution intervals are validated (flatness v6's bias scale; issue 21).
+SPEC = StageSpec("report", 8)
 
 
 class ReportParams(Params):

@@ -60,11 +60,13 @@ def test_verdict_uses_the_estimate_and_the_monte_carlo_error() -> None:
     assert decide(summary, 0.6, []).verdict == "PASS"
     assert decide(summary, 0.561, []).verdict == "NOT PROVEN"
     assert decide(summary, 0.561, [], "simple-acceptance").verdict == "PASS"
-    # A mode whose interval is not validated (quick) proves nothing under the ISO rule.
-    note = NOT_VALIDATED["quick"]
+    # A mode whose interval is not validated proves nothing under the ISO rule.
+    note = "interval not validated in this mode: it covered in 9 of 12 runs"
     v = decide(summary, 0.6, [], "iso14253-1", note)
-    assert (v.verdict, v.status) == ("NOT PROVEN", "not-proven") and "19 of 20" in v.reason
+    assert (v.verdict, v.status) == ("NOT PROVEN", "not-proven") and "9 of 12" in v.reason
     assert decide(summary, 0.6, [], "simple-acceptance", note).verdict == "PASS"
+    # Quick-resolution intervals are validated since flatness v6 (issue 21: rendered seeds 91-130).
+    assert "quick" not in NOT_VALIDATED
 
 
 def _panel(n: int = 120, seed: int = 0) -> pd.DataFrame:
@@ -215,7 +217,8 @@ def test_a_self_calibrated_rig_leaves_the_interval_not_validated() -> None:
 
     adjusted = {"calibration_uncertainty": "adjusted: the refined intrinsics and relative pose"}
     assert interval_note_of(adjusted, None) == SELF_CALIBRATION_NOT_VALIDATED
-    assert interval_note_of(adjusted, NOT_VALIDATED["quick"]) == NOT_VALIDATED["quick"]
+    mode_note = "interval not validated in this mode"
+    assert interval_note_of(adjusted, mode_note) == mode_note
     assert interval_note_of({"calibration_uncertainty": "propagated"}, None) is None
     assert interval_note_of(None, None) is None
     summary = {"flatness_mm": 0.1, "flatness_estimate_mm": 0.1, "flatness_u_mm": 0.01}
