@@ -169,8 +169,17 @@ class FlatnessUncertainty:
         }
 
 
-def covariance_factor(cov_mm2: ArrayLike, psd_rel_tol: float = 1e-9) -> tuple[FloatArray, float]:
-    """L (m, r) with L L^T = cov over its positive eigen-directions, and the smallest eigenvalue.
+def covariance_factor(
+    cov_mm2: ArrayLike, psd_rel_tol: float = 1e-9
+) -> tuple[FloatArray, float, int]:
+    """L (m, m) with L L^T = cov over its positive eigen-directions, the smallest eigenvalue,
+    and the rank r (the number of those directions).
+
+    L is the symmetric square root V sqrt(lambda) V^T over the kept eigenvectors V, not
+    V sqrt(lambda): eigenvectors of near-equal eigenvalues rotate freely under round-off (BLAS
+    threads, another machine), V sqrt(lambda) with them, and so would the draws of a seeded
+    Monte Carlo (0.5-0.8 % of u on a designed network); the symmetric root is unique, so the
+    draws move only by the round-off.
 
     Raises InputError when cov is not square, not finite, not symmetric or not PSD (rule in the
     module docstring).
@@ -194,7 +203,8 @@ def covariance_factor(cov_mm2: ArrayLike, psd_rel_tol: float = 1e-9) -> tuple[Fl
             f"-{tol:.3g} (= {psd_rel_tol:g} x the largest, the round-off allowance)"
         )
     keep = lam > tol
-    return vec[:, keep] * np.sqrt(lam[keep]), lam_min
+    kept = vec[:, keep]
+    return (kept * np.sqrt(lam[keep])) @ kept.T, lam_min, int(keep.sum())
 
 
 def _sigmas_factor(sigmas_mm: ArrayLike, n: int) -> FloatArray:
@@ -218,7 +228,7 @@ def _figures(points: FloatArray) -> tuple[float, float]:
 def draw_deltas(
     rng: np.random.Generator, m: int, factor: FloatArray | None, scale: FloatArray | None
 ) -> FloatArray:
-    """(m, 3n) coordinate errors of m draws: z @ L^T for a covariance factor L (3n, r), else
+    """(m, 3n) coordinate errors of m draws: z @ L^T for a covariance factor L (3n, 3n), else
     z * sigmas (3n,) for independent sigmas; z standard normal from `rng`, in order. The one
     place where draws are made (a sparse covariance would change only this)."""
     if factor is not None:
@@ -308,8 +318,8 @@ def flatness_uncertainty(
             raise InputError(
                 f"covariance is {cov.shape}, expected ({3 * n}, {3 * n}) for {n} points"
             )
-        factor, lam_min = covariance_factor(cov, params.psd_rel_tol)
-        rank, source = factor.shape[1], "covariance"
+        factor, lam_min, rank = covariance_factor(cov, params.psd_rel_tol)
+        source = "covariance"
     else:
         assert sigmas_mm is not None
         scale = _sigmas_factor(sigmas_mm, n)

@@ -121,9 +121,11 @@ def test_psd_rule() -> None:
     cov = a @ a.T  # rank 8: four zero eigenvalues, round-off makes some slightly negative
     lam, vec = np.linalg.eigh(cov)
     lam[0] = -1e-12 * lam[-1]
-    factor, lam_min = covariance_factor(vec @ np.diag(lam) @ vec.T)
-    assert factor.shape == (12, 8) and lam_min < 0
+    factor, lam_min, rank = covariance_factor(vec @ np.diag(lam) @ vec.T)
+    assert factor.shape == (12, 12) and rank == 8 and lam_min < 0
     np.testing.assert_allclose(factor @ factor.T, cov, atol=1e-9 * lam[-1])
+    np.testing.assert_allclose(factor, factor.T, atol=1e-12 * lam[-1])  # the symmetric root
+
     lam[0] = -1e-4 * lam[-1]
     with pytest.raises(InputError, match="not positive semi-definite"):
         covariance_factor(vec @ np.diag(lam) @ vec.T)
@@ -138,6 +140,27 @@ def test_psd_rule() -> None:
         sig = np.full((4, 3), 0.01)
         sig[2, 2] = -1
         flatness_uncertainty(points, FAST, sigmas_mm=sig)
+
+
+def test_draws_do_not_follow_a_rotation_of_degenerate_eigenvectors() -> None:
+    # Two equal eigenvalues: any rotation of their eigenvectors is an equally valid eigh result
+    # (round-off decides which one BLAS returns); the seeded draws must not depend on it.
+    rng = np.random.default_rng(1)
+    q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    lam = np.array([0.0, 1.0, 2.0, 2.0, 3.0, 4.0])
+    cov = q @ np.diag(lam) @ q.T
+    c, s = np.cos(0.7), np.sin(0.7)
+    q2 = q.copy()
+    q2[:, 2], q2[:, 3] = c * q[:, 2] + s * q[:, 3], -s * q[:, 2] + c * q[:, 3]
+    cov2 = q2 @ np.diag(lam) @ q2.T  # the same matrix up to round-off
+    np.testing.assert_allclose(cov, cov2, atol=1e-14)
+    f1, _, _ = covariance_factor(cov)
+    f2, _, _ = covariance_factor(cov2)
+    root = q @ np.diag(np.sqrt(lam)) @ q.T  # the unique symmetric root, whichever basis
+    np.testing.assert_allclose(f1, root, atol=1e-12)
+    np.testing.assert_allclose(f2, root, atol=1e-12)
+    z = np.random.default_rng(0).standard_normal((4, 6))
+    np.testing.assert_allclose(z @ f1.T, z @ f2.T, atol=1e-12)
 
 
 def bowed_grid(amplitude_mm: float = 0.25) -> np.ndarray:
