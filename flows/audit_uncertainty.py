@@ -115,7 +115,8 @@ def uncertainty_problems(store: Store, run: dict[str, Any]) -> list[str]:
     else:
         for key in fresh.index:
             for col in fresh.columns:
-                a, b = stored.at[key, col], fresh.at[key, col]
+                a: Any = stored.at[key, col]
+                b: Any = fresh.at[key, col]
                 if not close(
                     a.item() if hasattr(a, "item") else a, b.item() if hasattr(b, "item") else b
                 ):
@@ -160,7 +161,7 @@ def verdict_problems(store: Store, run: dict[str, Any]) -> list[str]:
                 f"{report_path}: summary {key} {(report.get('summary') or {}).get(key)!r}, "
                 f"the flatness stage's summary.json says {summary.get(key)!r}"
             )
-    adjust = {}
+    adjust: dict[str, Any] = {}
     if "adjust" in run.get("stages", {}):
         adjust, _ = read_adjust_tables(store, store.ref_from_run(run, "adjust"))
     note = NOT_VALIDATED.get(params.camera_profile or "")
