@@ -18,6 +18,7 @@ paper quotes; we keep the quoted lens and pixel, which fix the image scale.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,11 +70,11 @@ class CameraIntrinsics(Params):
     def max_field_r2(self) -> float:
         """Largest undistorted r^2 = x^2 + y^2 where the distortion model is trusted: the
         image corners' plus 25 %. Beyond it a polynomial fitted inside the frame can fold
-        far-off points back into the image, so `project` returns NaN there."""
-        w, h = self.width_px - 1.0, self.height_px - 1.0
-        corners = np.array([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]])
-        xd = (corners - [self.cx_px, self.cy_px]) / [self.fx_px, self.fy_px]
-        return float((undistort(xd, self.dist) ** 2).sum(axis=1).max() * 1.25**2)
+        far-off points back into the image, so `project` returns NaN there. Cached per set of
+        intrinsics (`project` asks for it on every call)."""
+        return _max_field_r2(
+            self.width_px, self.height_px, self.fx_px, self.fy_px, self.cx_px, self.cy_px, self.dist
+        )
 
     def binned(self, factor: int) -> CameraIntrinsics:
         """The same camera read out with ``factor`` x ``factor`` binning (same field of view).
@@ -96,6 +97,23 @@ class CameraIntrinsics(Params):
                 "pixel_um": self.pixel_um * factor,
             }
         )
+
+
+@functools.lru_cache(maxsize=64)
+def _max_field_r2(
+    width_px: int,
+    height_px: int,
+    fx_px: float,
+    fy_px: float,
+    cx_px: float,
+    cy_px: float,
+    dist: tuple[float, float, float, float, float],
+) -> float:
+    """`CameraIntrinsics.max_field_r2` (a pure function of these numbers, hence the cache)."""
+    w, h = width_px - 1.0, height_px - 1.0
+    corners = np.array([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]])
+    xd = (corners - [cx_px, cy_px]) / [fx_px, fy_px]
+    return float((undistort(xd, dist) ** 2).sum(axis=1).max() * 1.25**2)
 
 
 def distort(xy: np.ndarray, dist: tuple[float, ...] | np.ndarray) -> np.ndarray:

@@ -183,7 +183,7 @@ def design_plan(
     def evaluate(p: PlanParams, v: ViewParams) -> tuple[float, float, dict[int, np.ndarray]]:
         plan = plan_stations(scene, rig, p)
         poses = poses_of(plan.stations)
-        pc = panel_covariance(scene, rig, poses, predict_params.sigma, cal(v))
+        pc = panel_covariance(scene, rig, poses, predict_params.sigma, cal(v), fast=True)
         return pc.proxy_mm, campaign_time(plan.stations, kin, v.n_views).total_s, poses
 
     def monte_carlo(v: ViewParams, poses: dict[int, np.ndarray]) -> float:

@@ -54,6 +54,7 @@ from ivmp_core.planning.plate_campaign import (  # noqa: F401 (re-exported)
     expected_calibration_covariance,
     plate_dot_sigma_px,
 )
+from ivmp_core.planning.reduced_covariance import reduced_network_covariance
 from ivmp_core.simulation.calibration_views import PlateParams, ViewParams
 from ivmp_core.simulation.observations import ObservationNoise
 from ivmp_core.simulation.scene import Scene
@@ -224,14 +225,30 @@ def panel_covariance(
     world_from_rig: Mapping[int, np.ndarray],
     sigma: SigmaModel,
     calibration_cov: np.ndarray | None,
+    *,
+    fast: bool = False,
 ) -> PanelCovariance:
-    """The predicted covariance of the panel targets (no Monte Carlo; see `predict`)."""
+    """The predicted covariance of the panel targets (no Monte Carlo; see `predict`).
+
+    ``fast``: by pose elimination (`reduced_covariance`, 2-4x faster on designed plans), equal
+    to the default dense form (the adjust stage's `network_covariance`) to 1e-13 relative.
+    The Monte Carlo keeps the dense form: its eigen-factor of the covariance turns even
+    round-off into other draws (clustered eigenvalues' eigenvectors rotate), and the 200-draw
+    u then moves by its own sampling noise (0.8 % on the 0.002 mm design), so a prediction is
+    reproducible bit for bit only on the same covariance; the design's ranking (`proxy_mm`, a
+    trace) is continuous in it and uses the fast form."""
     net, panel, keep = predicted_network(scene, rig, world_from_rig, sigma)
-    cov = network_covariance(net, np.arange(len(net.uv)), panel, False, calibration_cov)
+    used = np.arange(len(net.uv))
+    form = reduced_network_covariance if fast else network_covariance
+    cov = form(net, used, panel, False, calibration_cov)
     scene_panel = keep[panel]
-    rows = (3 * panel[:, None] + np.arange(3)).reshape(-1)
-    block = np.kron(np.eye(len(panel)), ANTENNA_FROM_WORLD_R)
-    c_panel = block @ cov.points_mm2[np.ix_(rows, rows)] @ block.T
+    # ANTENNA_FROM_WORLD_R on each point's block, as a signed permutation of the coordinates
+    # (the same numbers as the block-diagonal product, without its dense 3P x 3P matmuls).
+    perm = np.argmax(np.abs(ANTENNA_FROM_WORLD_R), axis=1)
+    sign = ANTENNA_FROM_WORLD_R[np.arange(3), perm]
+    rows = (3 * panel[:, None] + perm).reshape(-1)
+    signs = np.tile(sign, len(panel))
+    c_panel = cov.points_mm2[np.ix_(rows, rows)] * signs[:, None] * signs[None, :]
     c_panel = 0.5 * (c_panel + c_panel.T)
     centre = scene.centre_mm[scene_panel]
     xyz = (centre - centre.mean(axis=0)) @ ANTENNA_FROM_WORLD_R.T

@@ -79,19 +79,30 @@ def check_plate_views(views: ViewParams) -> None:
         )
 
 
+def one_blas_thread() -> Any:
+    """A context with BLAS on one thread. The prediction is many dense solves of a few hundred
+    unknowns (eigh, inv); OpenBLAS's threads gain nothing at that size on 2 cores and, when the
+    machine is busy, spin: the 0.002 mm design's eigh took 70x the CPU of one thread
+    (bench/design_speed.py). Results differ by float round-off only."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def design_config(params: PlanStageParams) -> Design:
     """The design to ``params.plan.target_flatness_u_mm`` (see `design_search`)."""
     check_plate_views(params.views)
-    return design_plan(
-        build_scene(params.scene),
-        params.rig,
-        params.plan,
-        params.views,
-        params.plate,
-        params.kinematics,
-        params.predict,
-        progress=lambda line: print(line, file=sys.stderr, flush=True),
-    )
+    with one_blas_thread():
+        return design_plan(
+            build_scene(params.scene),
+            params.rig,
+            params.plan,
+            params.views,
+            params.plate,
+            params.kinematics,
+            params.predict,
+            progress=lambda line: print(line, file=sys.stderr, flush=True),
+        )
 
 
 def plan_and_predict(
@@ -99,6 +110,13 @@ def plan_and_predict(
 ) -> tuple[Plan, list[str], Prediction | str | None, Any]:
     """The plan (design moves replayed), why each station is in it, its prediction, its time."""
     check_plate_views(params.views)
+    with one_blas_thread():
+        return _plan_and_predict(params)
+
+
+def _plan_and_predict(
+    params: PlanStageParams,
+) -> tuple[Plan, list[str], Prediction | str | None, Any]:
     scene = build_scene(params.scene)
     plan, views, reasons = replay_design(scene, params.rig, params.plan, params.views)
     pred: Prediction | str | None = None

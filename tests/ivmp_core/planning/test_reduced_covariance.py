@@ -1,0 +1,76 @@
+"""The pose-eliminated covariance equals the dense one; the faster design gives the same design."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_limits
+
+from ivmp_core.errors import InputError
+from ivmp_core.geometry.camera_model import default_rig
+from ivmp_core.photogrammetry.covariance import network_covariance
+from ivmp_core.planning.campaign_time import CampaignKinematics
+from ivmp_core.planning.design_search import design_plan, poses_of
+from ivmp_core.planning.network_design import (
+    PredictionParams,
+    expected_calibration_covariance,
+    plate_dot_sigma_px,
+    predicted_network,
+)
+from ivmp_core.planning.path_plan import PlanParams, plan_stations
+from ivmp_core.planning.reduced_covariance import reduced_network_covariance
+from ivmp_core.simulation.calibration_views import PlateParams, ViewParams
+from ivmp_core.simulation.scene import SceneParams, build_scene
+
+
+@pytest.fixture(scope="module")
+def network() -> tuple:
+    scene = build_scene(SceneParams())
+    rig = default_rig()
+    poses = poses_of(plan_stations(scene, rig, PlanParams()).stations)
+    pp = PredictionParams()
+    cal = expected_calibration_covariance(
+        rig, PlateParams(), ViewParams(), plate_dot_sigma_px(rig, PlateParams(), ViewParams(), pp)
+    )
+    net, panel, _ = predicted_network(scene, rig, poses, pp.sigma)
+    return net, panel, cal
+
+
+@pytest.mark.parametrize("with_calibration", [False, True])
+def test_reduced_equals_dense(network: tuple, with_calibration: bool) -> None:
+    net, panel, cal = network
+    used = np.arange(len(net.uv))
+    cal = cal if with_calibration else None
+    dense = network_covariance(net, used, panel, False, cal)
+    fast = reduced_network_covariance(net, used, panel, False, cal)
+    scale = np.abs(dense.points_mm2).max()
+    assert np.abs(fast.points_mm2 - dense.points_mm2).max() < 1e-10 * scale
+    assert fast.sigma0 == pytest.approx(dense.sigma0, rel=1e-12)
+    assert (fast.redundancy, fast.datum_defect) == (dense.redundancy, dense.datum_defect)
+    assert fast.calibration_share == pytest.approx(dense.calibration_share, rel=1e-10)
+    assert (dense.calibration_share > 0.1) == with_calibration
+
+
+def test_reduced_rejects_an_undetermined_frame(network: tuple) -> None:
+    net, panel, _ = network
+    keep = np.flatnonzero(net.frame != 3)
+    few = np.concatenate([keep, np.flatnonzero(net.frame == 3)[:2]])  # frame 3 sees 2 points
+    with pytest.raises(InputError, match="not determined"):
+        reduced_network_covariance(net, np.sort(few), panel, False)
+
+
+def test_design_is_unchanged_by_the_fast_ranking() -> None:
+    """A small design (0.0035 mm on the default scene: one move) with this stop's faster code
+    gives the baseline's design, u and campaign (fe54843, run with one BLAS thread as the plan
+    stage runs it): the ranking's fast covariance changes nothing, and the Monte Carlo runs on
+    the same dense covariance. (With OpenBLAS's own threads the baseline's 0.0032 mm design
+    gave u 0.0031311 against 0.0031482 on one thread: the 200-draw Monte Carlo's eigen-factor
+    turns round-off into other draws; the plan stage therefore holds BLAS to one thread.)"""
+    scene = build_scene(SceneParams())
+    rig = default_rig()
+    args = (ViewParams(), PlateParams(), CampaignKinematics(), PredictionParams())
+    with threadpool_limits(limits=1, user_api="blas"):
+        design = design_plan(scene, rig, PlanParams(target_flatness_u_mm=0.0035), *args)
+    assert design.params.design_moves == ("rolled_attitude",)
+    assert design.flatness_u_mm == pytest.approx(0.0033573047426514358, rel=1e-9)
+    assert design.campaign_s == pytest.approx(443.6257599087539, rel=1e-12)
