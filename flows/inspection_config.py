@@ -163,6 +163,7 @@ def plan_params(cfg: InspectionConfig) -> Any:
         kinematics=plan.kinematics_from(cfg.acquire.devices),
         plate=cfg.calibrate.plate,
         views=cfg.calibrate.views,
+        predict=plan.PredictionParams(calibration_mode=cfg.calibrate.mode),
     )
 
 

@@ -172,9 +172,14 @@ def design_plan(
     target = params.target_flatness_u_mm
     if target is None or not target > 0:
         raise InputError(f"plan.target_flatness_u_mm must be a positive number of mm, got {target}")
+    self_cal = predict_params.calibration_mode == "self"
+    if self_cal:  # no plate campaign to extend, none to time
+        moves = [m for m in moves if m != "plate_views"]
     cal_cache: dict[int, np.ndarray] = {}
 
-    def cal(v: ViewParams) -> np.ndarray:
+    def cal(v: ViewParams) -> np.ndarray | None:
+        if self_cal:
+            return None
         if v.n_views not in cal_cache:
             sigma_px = plate_dot_sigma_px(rig, plate, v, predict_params)
             cal_cache[v.n_views] = expected_calibration_covariance(rig, plate, v, sigma_px)
@@ -183,8 +188,11 @@ def design_plan(
     def evaluate(p: PlanParams, v: ViewParams) -> tuple[float, float, dict[int, np.ndarray]]:
         plan = plan_stations(scene, rig, p)
         poses = poses_of(plan.stations)
-        pc = panel_covariance(scene, rig, poses, predict_params.sigma, cal(v), fast=True)
-        return pc.proxy_mm, campaign_time(plan.stations, kin, v.n_views).total_s, poses
+        pc = panel_covariance(
+            scene, rig, poses, predict_params.sigma, cal(v), fast=True, self_calibrating=self_cal
+        )
+        views_s = 0 if self_cal else v.n_views
+        return pc.proxy_mm, campaign_time(plan.stations, kin, views_s).total_s, poses
 
     def monte_carlo(v: ViewParams, poses: dict[int, np.ndarray]) -> float:
         return predict(

@@ -35,6 +35,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -55,6 +56,11 @@ from ivmp_core.planning.plate_campaign import (  # noqa: F401 (re-exported)
     plate_dot_sigma_px,
 )
 from ivmp_core.planning.reduced_covariance import reduced_network_covariance
+from ivmp_core.planning.self_calibrated_covariance import (
+    SELF_FREE_INTRINSICS,
+    bar_rows,
+    self_calibrated_covariance,
+)
 from ivmp_core.simulation.calibration_views import PlateParams, ViewParams
 from ivmp_core.simulation.observations import ObservationNoise
 from ivmp_core.simulation.scene import Scene
@@ -85,6 +91,10 @@ class PredictionParams(Params):
     the calibrate stage does (`plate_campaign`), so it is not counted here again."""
     draws: int = Field(default=200, ge=50, le=20000)
     seed: int = Field(default=0, ge=0)
+    calibration_mode: Literal["campaign", "self"] = "campaign"
+    """Which calibration the prediction assumes (`calibrate.mode`): campaign, the plate
+    campaign's expected covariance as consider parameters; self, the adjustment calibrates
+    the rig (`self_calibrated_covariance`: no plate, no prior, the bars' scale)."""
 
 
 @dataclass(frozen=True)
@@ -119,10 +129,16 @@ def _unit_sigma0_residuals(shape: np.ndarray | None, sigma: np.ndarray, size: fl
 
 
 def predicted_network(
-    scene: Scene, rig: Rig, world_from_rig: Mapping[int, np.ndarray], sigma: SigmaModel
+    scene: Scene,
+    rig: Rig,
+    world_from_rig: Mapping[int, np.ndarray],
+    sigma: SigmaModel,
+    self_calibrating: bool = False,
 ) -> tuple[Network, np.ndarray, np.ndarray]:
     """The network the plan would give (true = design geometry: the targets seen from 2 or
-    more stations), its panel points (network indices) and each network point's scene index."""
+    more stations), its panel points (network indices) and each network point's scene index.
+    ``self_calibrating``: every intrinsic and the relative pose are unknowns of the network
+    (`self_calibrated_covariance`), the datum then has 7 parameters."""
     obs = planned_observations(scene, rig, world_from_rig, ObservationNoise())
     # A target seen from fewer than 2 stations is left out (one image pair alone would hang
     # on the rig baseline and may leave its station disconnected from the network).
@@ -161,10 +177,12 @@ def predicted_network(
         uv=np.zeros((len(obs), 2)),
         sigma=sig,
         shape=observation_shapes(cov, sig),
+        free_intrinsics=SELF_FREE_INTRINSICS if self_calibrating else ((), ()),
+        refine_sensor=self_calibrating,
     )
     net.uv = -residuals_px(net)  # the exact projections of the design geometry
     m = net.n_params
-    redundancy = 2 * len(obs) - m + 6
+    redundancy = 2 * len(obs) - m + (7 if self_calibrating else 6)
     if redundancy <= 0:
         raise InputError(f"{len(obs)} predicted observations cannot determine {m} unknowns")
     net.uv += _unit_sigma0_residuals(net.shape, sig, np.sqrt(redundancy / (2 * len(obs))))
@@ -227,6 +245,7 @@ def panel_covariance(
     calibration_cov: np.ndarray | None,
     *,
     fast: bool = False,
+    self_calibrating: bool = False,
 ) -> PanelCovariance:
     """The predicted covariance of the panel targets (no Monte Carlo; see `predict`).
 
@@ -236,19 +255,29 @@ def panel_covariance(
     round-off into other draws (clustered eigenvalues' eigenvectors rotate), and the 200-draw
     u then moves by its own sampling noise (0.8 % on the 0.002 mm design), so a prediction is
     reproducible bit for bit only on the same covariance; the design's ranking (`proxy_mm`, a
-    trace) is continuous in it and uses the fast form."""
-    net, panel, keep = predicted_network(scene, rig, world_from_rig, sigma)
+    trace) is continuous in it and uses the fast form.
+
+    ``self_calibrating``: the rig calibrates itself in the adjustment (`calibrate.mode =
+    "self"`, `self_calibrated_covariance`); ``calibration_cov`` and ``fast`` are then unused."""
+    net, panel, keep = predicted_network(scene, rig, world_from_rig, sigma, self_calibrating)
     used = np.arange(len(net.uv))
-    form = reduced_network_covariance if fast else network_covariance
-    cov = form(net, used, panel, False, calibration_cov)
+    if self_calibrating:
+        world = self_calibrated_covariance(net, panel, bar_rows(scene, keep))
+        share = 0.0
+        at = 3 * np.arange(len(panel))[:, None]
+    else:
+        form = reduced_network_covariance if fast else network_covariance
+        cov = form(net, used, panel, False, calibration_cov)
+        world, share = cov.points_mm2, float(cov.calibration_share)
+        at = 3 * panel[:, None]
     scene_panel = keep[panel]
     # ANTENNA_FROM_WORLD_R on each point's block, as a signed permutation of the coordinates
     # (the same numbers as the block-diagonal product, without its dense 3P x 3P matmuls).
     perm = np.argmax(np.abs(ANTENNA_FROM_WORLD_R), axis=1)
     sign = ANTENNA_FROM_WORLD_R[np.arange(3), perm]
-    rows = (3 * panel[:, None] + perm).reshape(-1)
+    rows = (at + perm).reshape(-1)
     signs = np.tile(sign, len(panel))
-    c_panel = cov.points_mm2[np.ix_(rows, rows)] * signs[:, None] * signs[None, :]
+    c_panel = world[np.ix_(rows, rows)] * signs[:, None] * signs[None, :]
     c_panel = 0.5 * (c_panel + c_panel.T)
     centre = scene.centre_mm[scene_panel]
     xyz = (centre - centre.mean(axis=0)) @ ANTENNA_FROM_WORLD_R.T
@@ -261,7 +290,7 @@ def panel_covariance(
         scene_panel,
         np.bincount(net.point, minlength=len(net.X))[panel].astype(np.int64),
         int(len(net.uv)),
-        float(cov.calibration_share),
+        share,
         proxy,
     )
 
@@ -295,19 +324,21 @@ def predict(
     Args:
         world_from_rig: station_id -> (4, 4) planned pose of the rig, mm (`planned_pose`).
         plate, views: the calibration campaign (its expected covariance is propagated);
-            ``calibration_cov`` given: that (24, 24) covariance instead.
+            ``calibration_cov`` given: that (24, 24) covariance instead. Neither is used when
+            ``params.calibration_mode`` is "self".
     Raises:
         InputError: a plan whose targets cannot all be measured, or that is not determined.
     """
     t0 = time.perf_counter()
+    self_cal = params.calibration_mode == "self"
     cal = (
         calibration_cov
-        if calibration_cov is not None
+        if calibration_cov is not None or self_cal
         else expected_calibration_covariance(
             rig, plate, views, plate_dot_sigma_px(rig, plate, views, params)
         )
     )
-    pc = panel_covariance(scene, rig, world_from_rig, params.sigma, cal)
+    pc = panel_covariance(scene, rig, world_from_rig, params.sigma, cal, self_calibrating=self_cal)
     c_panel, xyz, panel = pc.covariance_mm2, pc.xyz_mm, pc.index
     # A fixed number of draws: a prediction is not a verdict, and 200 draws give u to ~5 %
     # (the stage's adaptive doubling would make 4x as many to settle its interval's ends).

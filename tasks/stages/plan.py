@@ -30,7 +30,8 @@ from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import COVERAGE, PLAN_IMAGES, PREDICTED_POINTS, STATIONS
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("plan", 4)  # 4: the prediction fitted to rendered runs (sigma, plate, MC bias)
+SPEC = StageSpec("plan", 5)  # 4: the prediction fitted to rendered runs (sigma, plate, MC bias)
+# 5: the prediction follows calibrate.mode (self-calibration: no plate prior, no plate views)
 
 
 def kinematics_from(devices: DevicesConfig) -> CampaignKinematics:
@@ -89,9 +90,15 @@ def one_blas_thread() -> Any:
     return threadpool_limits(limits=1, user_api="blas")
 
 
+def plate_views_of(params: PlanStageParams) -> int:
+    """The plate views the campaign takes: none when the rig calibrates itself."""
+    return 0 if params.predict.calibration_mode == "self" else int(params.views.n_views)
+
+
 def design_config(params: PlanStageParams) -> Design:
     """The design to ``params.plan.target_flatness_u_mm`` (see `design_search`)."""
-    check_plate_views(params.views)
+    if plate_views_of(params):
+        check_plate_views(params.views)
     with one_blas_thread():
         return design_plan(
             build_scene(params.scene),
@@ -109,7 +116,8 @@ def plan_and_predict(
     params: PlanStageParams,
 ) -> tuple[Plan, list[str], Prediction | str | None, Any]:
     """The plan (design moves replayed), why each station is in it, its prediction, its time."""
-    check_plate_views(params.views)
+    if plate_views_of(params):
+        check_plate_views(params.views)
     with one_blas_thread():
         return _plan_and_predict(params)
 
@@ -129,7 +137,8 @@ def _plan_and_predict(
             if params.plan.target_flatness_u_mm is not None:
                 raise
             pred = f"no prediction: {exc}"  # e.g. the quick camera's dots are below 4 px
-    return plan, reasons, pred, campaign_time(plan.stations, params.kinematics, views.n_views)
+    views_taken = plate_views_of(params.model_copy(update={"views": views}))
+    return plan, reasons, pred, campaign_time(plan.stations, params.kinematics, views_taken)
 
 
 def summary(plan: Plan, pred: Prediction | str | None, ct: Any, params: PlanStageParams) -> dict:
@@ -145,7 +154,9 @@ def summary(plan: Plan, pred: Prediction | str | None, ct: Any, params: PlanStag
         # What the simulated clock measures (`campaign_s`): the stations, the plate campaign apart.
         "predicted_acquisition_s": ct.total_s - ct.breakdown["calibrating"],
         "campaign_breakdown_s": ct.breakdown,
-        "plate_views": int(params.views.n_views),
+        "plate_views": plate_views_of(params),
+        # Which calibration the prediction assumes: the plate campaign's, or self-calibration.
+        "calibration_mode": params.predict.calibration_mode,
         "design_moves": list(params.plan.design_moves),
     }
     if params.plan.target_flatness_u_mm is not None:

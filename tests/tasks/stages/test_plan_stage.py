@@ -9,6 +9,7 @@ import pytest
 
 from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import default_rig
+from ivmp_core.planning.network_design import PredictionParams
 from ivmp_core.planning.path_plan import PlanParams
 from ivmp_core.simulation.scene import SceneParams
 from tasks.stage import run_stage
@@ -42,3 +43,21 @@ def test_impossible_geometry_is_rejected_and_nothing_stored(tmp_path: Path) -> N
     with pytest.raises(InputError, match="cannot cover|no station sees"):
         run_stage(store, plan.SPEC, params, {}, plan._compute)
     assert not any((tmp_path / "stages" / "plan").glob("[!.]*"))
+
+
+def test_self_mode_campaign_drops_the_plate_views() -> None:
+    base = plan.PlanStageParams(scene=SceneParams(), rig=default_rig(), plan=PlanParams())
+    own = base.model_copy(update={"predict": PredictionParams(calibration_mode="self")})
+    out = {}
+    for name, p in (("campaign", base), ("self", own)):
+        result, _, pred, ct = plan.plan_and_predict(p)
+        out[name] = plan.summary(result, pred, ct, p)
+    a, b = out["campaign"], out["self"]
+    assert (a["calibration_mode"], b["calibration_mode"]) == ("campaign", "self")
+    assert a["plate_views"] == 16 and b["plate_views"] == 0
+    views_s = a["campaign_breakdown_s"]["calibrating"]
+    assert views_s == pytest.approx(16 * 20.0 + 0.96, rel=0.01)  # 20 s per view (operator)
+    assert b["predicted_campaign_s"] == pytest.approx(a["predicted_campaign_s"] - views_s)
+    assert b["predicted_acquisition_s"] == pytest.approx(a["predicted_acquisition_s"])
+    assert b["campaign_breakdown_s"]["calibrating"] == 0.0
+    assert b["predicted_flatness_u_mm"] >= a["predicted_flatness_u_mm"]
