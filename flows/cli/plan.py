@@ -31,6 +31,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(
         f"{out['n_stations']} stations, {out['n_images']} images, {out['plate_views']} plate views"
+        f" (calibration: {out['calibration_mode']})"
     )
     if "predicted_flatness_u_mm" in out:
         mode = out["predicted_weakest_mode"]

@@ -16,6 +16,13 @@ def test_plan_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
     assert 0.001 < out["predicted_flatness_u_mm"] < 0.05
     assert sum(out["campaign_breakdown_s"].values()) == pytest.approx(out["predicted_campaign_s"])
     assert "target_flatness_u_mm" not in out and out["design_moves"] == []
+    assert out["calibration_mode"] == "campaign"
+
+
+def test_plan_self_calibration(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["plan", "--set", "calibrate.mode=self"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first == "24 stations, 48 images, 0 plate views (calibration: self)"
 
 
 @pytest.mark.parametrize(
