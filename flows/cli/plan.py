@@ -42,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
             f"{worst['sz_mm']:.4f} mm at x={worst['x_mm']:.0f} y={worst['y_mm']:.0f} mm "
             f"(prediction {out['prediction_seconds']:.1f} s)"
         )
+        if "prediction_note" in out:
+            print(out["prediction_note"])
     else:
         print(out.get("prediction_note", "no prediction"))
     parts = ", ".join(f"{k} {v:.0f} s" for k, v in out["campaign_breakdown_s"].items())

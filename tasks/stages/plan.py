@@ -34,6 +34,13 @@ SPEC = StageSpec("plan", 5)  # 4: the prediction fitted to rendered runs (sigma,
 # 5: the prediction follows calibrate.mode (self-calibration: no plate prior, no plate views)
 
 
+SELF_NOTE = (
+    "the prediction assumes self-calibration (no plate campaign): the self-calibrating "
+    "adjustment's own covariance, whose sigmas were 0.66-0.68x the errors in y and z on "
+    "rendered quick demos (bench/self_calibration.py --seeds 301-305): not validated"
+)
+
+
 def kinematics_from(devices: DevicesConfig) -> CampaignKinematics:
     """The platform's kinematics as the device configs state them (commanded speeds from
     `platform.toml`, accelerations, settle times, homes and the trigger's readout from
@@ -164,6 +171,8 @@ def summary(plan: Plan, pred: Prediction | str | None, ct: Any, params: PlanStag
     if isinstance(pred, str):
         out["prediction_note"] = pred
     elif pred is not None:
+        if params.predict.calibration_mode == "self":
+            out["prediction_note"] = SELF_NOTE
         out.update(
             predicted_flatness_u_mm=pred.flatness_u_mm,
             predicted_observations=pred.n_observations,

@@ -60,4 +60,6 @@ def test_self_mode_campaign_drops_the_plate_views() -> None:
     assert b["predicted_campaign_s"] == pytest.approx(a["predicted_campaign_s"] - views_s)
     assert b["predicted_acquisition_s"] == pytest.approx(a["predicted_acquisition_s"])
     assert b["campaign_breakdown_s"]["calibrating"] == 0.0
+    assert "predicted_flatness_u_mm" in b, b.get("prediction_note")
     assert b["predicted_flatness_u_mm"] >= a["predicted_flatness_u_mm"]
+    assert "prediction_note" not in a and "not validated" in b["prediction_note"]
