@@ -42,8 +42,10 @@ def planned_observations(
         intr = rig.intrinsics(cam)
         cfw = rig.cam_from_rig(cam) @ rig_from_world  # (S, 4, 4)
         r = cfw[:, :3, :3]
-        c = np.einsum("nj,sij->sni", scene.centre_mm, r) + cfw[:, None, :3, 3]
-        n = np.einsum("nj,sij->sni", scene.normal, r)
+        # matmul per station as the one-station code had it (the same bits, not just close)
+        rt = np.swapaxes(r, 1, 2)
+        c = scene.centre_mm @ rt + cfw[:, None, :3, 3]
+        n = scene.normal @ rt
         rng = np.linalg.norm(c, axis=2)
         cos_inc = -np.einsum("snj,snj->sn", c, n) / rng
         z_cam = c[:, :, 2]
@@ -55,7 +57,7 @@ def planned_observations(
         uv = normalized_to_pixels(xy, intr).reshape(len(ids), n_t, 2)
         z = np.where(z_cam > 1.0, z_cam, np.nan)
         # d(x, y)/d(camera point) of the pinhole, then the dot's in-plane basis (radius r).
-        e1 = np.einsum("nj,sij->sni", scene.axis_x, r)
+        e1 = scene.axis_x @ rt
         e2 = np.cross(n, e1)
         jac = np.zeros((*c.shape[:2], 2, 3))
         jac[..., 0, 0] = intr.fx_px / z
