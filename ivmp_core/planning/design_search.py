@@ -22,6 +22,10 @@ Moves (the operator's options in classic network design):
 
 A design is the paper's parameters plus the moves in order (``plan.design_moves``), so the plan
 stage rebuilds it exactly and records, per station, the move that first brought it in.
+
+The ranking's covariance is the pose-eliminated form (`reduced_covariance`, equal to the dense
+one to round-off); the Monte Carlo's is the dense one (`network_design.panel_covariance`). With
+``calibration_mode = "self"`` the rig calibrates itself: no plate views are timed or added.
 """
 
 from __future__ import annotations
