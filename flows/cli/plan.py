@@ -23,8 +23,9 @@ def run(args: argparse.Namespace) -> int:
     from flows.plan_design import plan_stage_params
     from tasks.stages import plan
 
-    params = plan_stage_params(args)
-    result, reasons, pred, ct = plan.plan_and_predict(params)
+    with plan.one_blas_thread():  # nothing else runs in this process (see one_blas_thread)
+        params = plan_stage_params(args)
+        result, reasons, pred, ct = plan.plan_and_predict(params)
     out = plan.summary(result, pred, ct, params)
     if args.json:
         print(json.dumps(out, default=float))

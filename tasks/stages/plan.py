@@ -88,10 +88,11 @@ def check_plate_views(views: ViewParams) -> None:
 
 
 def one_blas_thread() -> Any:
-    """A context with BLAS on one thread. The prediction is many dense solves of a few hundred
-    unknowns (eigh, inv); OpenBLAS's threads gain nothing at that size on 2 cores and, when the
-    machine is busy, spin: the 0.002 mm design's eigh took 70x the CPU of one thread
-    (bench/design_speed.py). Results differ by float round-off only."""
+    """A context with BLAS on one thread (process-wide, so only where nothing else runs: the
+    design, made before a run starts, and `ivmp plan`). The prediction is many dense solves of
+    a few hundred unknowns (eigh, inv); OpenBLAS's threads gain nothing at that size on 2 cores
+    and, when the machine is busy, spin: an eigh of the 0.002 mm design's covariance took 70x
+    the CPU of one thread (bench/design_speed.py). Results differ by float round-off only."""
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=1, user_api="blas")
@@ -122,16 +123,13 @@ def design_config(params: PlanStageParams) -> Design:
 def plan_and_predict(
     params: PlanStageParams,
 ) -> tuple[Plan, list[str], Prediction | str | None, Any]:
-    """The plan (design moves replayed), why each station is in it, its prediction, its time."""
+    """The plan (design moves replayed), why each station is in it, its prediction, its time.
+
+    BLAS threads as the caller has them: inside a run the calibration runs beside this stage
+    in the same process, and a process-wide limit would change its round-off (`ivmp plan`,
+    which runs nothing else, calls this under `one_blas_thread`)."""
     if plate_views_of(params):
         check_plate_views(params.views)
-    with one_blas_thread():
-        return _plan_and_predict(params)
-
-
-def _plan_and_predict(
-    params: PlanStageParams,
-) -> tuple[Plan, list[str], Prediction | str | None, Any]:
     scene = build_scene(params.scene)
     plan, views, reasons = replay_design(scene, params.rig, params.plan, params.views)
     pred: Prediction | str | None = None
