@@ -179,3 +179,19 @@ def test_points_beyond_the_trusted_field_do_not_fold_into_the_image():
     assert 0 <= folded[0] < camera.width_px  # what the bare polynomial would claim
     uv, depth = project(far_off, np.eye(4), camera)
     assert np.isnan(uv).all() and depth[0] == 1000.0
+
+
+def test_max_field_r2_is_cached_per_intrinsics_and_exact() -> None:
+    from ivmp_core.geometry.camera_model import undistort
+
+    def direct(c: CameraIntrinsics) -> float:  # the uncached formula
+        w, h = c.width_px - 1.0, c.height_px - 1.0
+        corners = np.array([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]])
+        xd = (corners - [c.cx_px, c.cy_px]) / [c.fx_px, c.fy_px]
+        return float((undistort(xd, c.dist) ** 2).sum(axis=1).max() * 1.25**2)
+
+    plain = CameraIntrinsics()
+    barrel = CameraIntrinsics(dist=(-0.05, 0.01, 0.0, 0.0, 0.0))
+    for cam in (plain, barrel, plain, barrel):
+        assert cam.max_field_r2 == direct(cam)  # bit for bit, whatever was cached before
+    assert barrel.max_field_r2 > plain.max_field_r2  # barrel distortion: a wider field
