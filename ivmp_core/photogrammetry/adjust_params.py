@@ -18,6 +18,12 @@ class AdjustParams(Params):
     refine_focal_length: bool = False  # self-calibration per camera: fx, fy
     refine_principal_point: bool = False  # cx, cy
     refine_distortion: bool = False  # k1, k2, p1, p2, k3 (in the weighted steps, see below)
+    # Per-image intrinsics: each image's offset from its camera's value ("f": fx and fy
+    # together, the principal distance; "cx", "cy"), unknowns of the weighted steps, of the
+    # rejection's judgement and of the covariance. For a hand-held camera whose focus (and
+    # so its principal distance) moves between exposures; each needs its camera's value free
+    # (refine_focal_length for "f", refine_principal_point for "cx", "cy").
+    per_image_intrinsics: tuple[Literal["f", "cx", "cy"], ...] = ()
     loss: Literal["huber", "cauchy", "soft_l1", "trivial"] = "huber"
     loss_scale_sigmas: float = Field(default=3.0, gt=0.0, le=1000.0, allow_inf_nan=False)
     reject_k: float = Field(default=5.0, ge=2.0, le=100.0, allow_inf_nan=False)

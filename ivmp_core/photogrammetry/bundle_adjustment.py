@@ -39,7 +39,9 @@ from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from ivmp_core.photogrammetry.adjust_tables import (
+    check_image_terms,
     check_rig_fits_images,
+    image_offset_summary,
     qa_table,
     rejected_table,
     residual_table,
@@ -54,6 +56,7 @@ from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
 from ivmp_core.photogrammetry.network import (
     Network,
+    centre_image_offsets,
     weighted_refinement,
 )
 from ivmp_core.photogrammetry.network_eccentricity import Eccentricity, network_eccentricity
@@ -184,6 +187,7 @@ def _check_inputs(
 ) -> None:
     check_bar_specs(bars)
     check_rig_fits_images(rig, images)
+    check_image_terms(params)
     if params.sigma0_min >= params.sigma0_max:
         raise InputError("adjust: sigma0_min must be below sigma0_max")
     if len(tracks) < 6:
@@ -204,7 +208,12 @@ def _refine(
     mode the images hardly see and the bars (one along x, one along y) measure."""
     model = solved.model
     net, targets, stations = to_network(
-        model, solved.rig, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
+        model,
+        solved.rig,
+        (free, free),
+        params.refine_sensor_from_rig,
+        params.anisotropic_weights,
+        params.per_image_intrinsics,
     )
     distances = None
     if free and params.refine_sensor_from_rig:
@@ -213,7 +222,8 @@ def _refine(
     used = np.arange(len(net.uv))
     fixed_index = stations.index(solved.fixed_station)
     # Distortion is only refined here, from pycolmap's optimum: allow steps to convergence.
-    n_steps = max(params.weighted_steps, 20) if params.refine_distortion else params.weighted_steps
+    fitting = params.refine_distortion or params.per_image_intrinsics
+    n_steps = max(params.weighted_steps, 20) if fitting else params.weighted_steps
     steps = weighted_refinement(net, used, fixed_index, n_steps, distances)
     measured_uv = net.uv.copy()
     semi_major = observations["semi_major_px"].to_numpy(dtype=float)[model.obs["obs_index"]]
@@ -222,6 +232,7 @@ def _refine(
         ecc = network_eccentricity(net, semi_major, params.eccentricity_neighbours)
         net.uv = measured_uv - ecc.bias_px
         steps += weighted_refinement(net, used, fixed_index, max(n_steps, 3), distances)
+    centre_image_offsets(net)
     return _Refined(net, targets, stations, used, steps, ecc, distances)
 
 
@@ -453,6 +464,7 @@ def adjust(
         "rejection_bounded": solved.bounded,
         "calibration_uncertainty": _calibration_uncertainty(free, rig_covariance, params),
         "calibration_share_of_variance": cov.calibration_share,
+        "per_image_intrinsics": image_offset_summary(net),
         "seconds": seconds,
     }
     qa = qa_table(params, summary, net, residuals, bars_df, points3d, poses, points, rig, final_rig)

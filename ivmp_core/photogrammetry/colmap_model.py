@@ -32,7 +32,7 @@ from ivmp_core.photogrammetry.colmap_rig import (
     rigid_to_colmap,
     to_colmap_pixels,
 )
-from ivmp_core.photogrammetry.network import Network, observation_shapes
+from ivmp_core.photogrammetry.network import Network, image_intrinsics, observation_shapes
 
 POSE_COLUMNS = ("station_id", "qw", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
 
@@ -236,8 +236,12 @@ def to_network(
     free_intrinsics: tuple[tuple[str, ...], tuple[str, ...]] = ((), ()),
     refine_sensor: bool = False,
     anisotropic: bool = False,
+    image_terms: tuple[str, ...] = (),
 ) -> tuple[Network, list[str], list[int]]:
     """The model's current state as a `network.Network` (our pixel convention).
+
+    ``image_terms``: per-image intrinsics (`network.IMAGE_TERMS`) as unknowns, from 0 (COLMAP
+    holds one camera per sensor: the offsets live in the network only).
 
     ``anisotropic``: weight each observation by its full 2x2 centre covariance (the shape from
     `cov_uu_px2, cov_uv_px2, cov_vv_px2`, the scale from sigma_px) instead of sigma alone.
@@ -263,6 +267,9 @@ def to_network(
         int(i): frame_index[int(rec.image(int(i)).frame_id)]
         for i in obs["colmap_image_id"].unique()
     }
+    frame = np.array([frame_of_image[int(i)] for i in obs["colmap_image_id"]], dtype=np.int64)
+    camera = (obs["camera"].to_numpy() == "assistant").astype(np.int64)
+    offsets, free = image_intrinsics(frame, camera, len(stations), image_terms)
     net = Network(
         R=np.stack([p[:3, :3] for p in poses]),
         t=np.stack([p[:3, 3] for p in poses]),
@@ -271,14 +278,17 @@ def to_network(
         X=np.stack(
             [np.asarray(rec.point3D(model.point_of_target[t]).xyz, dtype=float) for t in targets]
         ),
-        frame=np.array([frame_of_image[int(i)] for i in obs["colmap_image_id"]], dtype=np.int64),
-        camera=(obs["camera"].to_numpy() == "assistant").astype(np.int64),
+        frame=frame,
+        camera=camera,
         point=np.array([point_index[t] for t in obs["target_id"]], dtype=np.int64),
         uv=obs[["u_px", "v_px"]].to_numpy(dtype=float),
         sigma=obs["sigma_px"].to_numpy(dtype=float),
         free_intrinsics=free_intrinsics,
         refine_sensor=refine_sensor,
         shape=_shapes(obs) if anisotropic else None,
+        image_terms=tuple(image_terms),
+        image_offsets=offsets if image_terms else None,
+        image_free=free if image_terms else None,
     )
     return net, targets, stations
 

@@ -93,6 +93,7 @@ def _column_labels(net: Network) -> list[tuple[object, ...]]:
     if net.refine_sensor:
         labels += [("sensor", k) for k in range(6)]
     labels += [("intrinsic", c, n) for c, names in enumerate(net.free_intrinsics) for n in names]
+    labels += [("image", i) for i in range(net.n_image_params)]
     labels += [("point", p, k) for p in range(len(net.X)) for k in range(3)]
     return labels
 

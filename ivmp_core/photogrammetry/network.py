@@ -8,27 +8,34 @@ so the network is mirrored here as plain arrays:
 - frames: ``rig_from_world`` (F, 3, 3) rotations and (F, 3) translations, mm;
 - ``assistant_from_main`` (4, 4) (the rig's only sensor offset; rig frame = main camera);
 - intrinsics per camera (index 0 = main, 1 = assistant): fx, fy, cx, cy, k1, k2, p1, p2, k3;
-- points (P, 3) mm; observations: frame, camera, point indices, u, v, sigma (px, our convention).
+- points (P, 3) mm; observations: frame, camera, point indices, u, v, sigma (px, our convention);
+- optionally per-image intrinsics (`IMAGE_TERMS`, `adjust.per_image_intrinsics`): offsets of each
+  station's image in each camera from its camera's values (a hand-held camera's focus or
+  principal point that moves between exposures).
 
 Parameter order in the Jacobian's columns: 6 per frame (left-multiplied rotation vector, rad,
 then translation, mm: ``rig_from_world <- (exp(dtheta), dt) * rig_from_world``), then 6 for
 the assistant's pose in the rig if refined (same left perturbation), then the free intrinsics
-per camera (`INTRINSIC_NAMES` order), then 3 per point (mm). Residual rows are
+per camera (`INTRINSIC_NAMES` order), then the per-image offsets of the free images (row-major
+(frame, camera), `image_terms` order within an image), then 3 per point (mm). Residual rows are
 ``(u_obs - u_pred) / sigma, (v_obs - v_pred) / sigma`` per observation, so ``J^T J`` is the
 weighted normal matrix with unit a-priori variance.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
+from ivmp_core.errors import InputError
 from ivmp_core.geometry.kinematics import rotation_from_rotvec
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+# Per-image intrinsics: "f" adds one offset to fx and fy (the principal distance), "cx", "cy".
+IMAGE_TERMS = ("f", "cx", "cy")
 
 
 @dataclass
@@ -50,6 +57,14 @@ class Network:
     # (n, 2, 2) or None: whitening of each observation's error shape beyond its sigma
     # (`observation_shapes`); None = isotropic, sigma alone.
     shape: np.ndarray | None = None
+    # Per-image intrinsics (`IMAGE_TERMS` subset): ``image_offsets`` (F, 2, len(image_terms)) px
+    # added to the camera's values for each station's image in each camera; ``image_free``
+    # (F, 2) bool: the images whose offsets are unknowns (observed ones except one reference
+    # image per camera, held at 0, so that a camera's value and its images' common offset are
+    # not one degree of freedom twice; `centre_image_offsets` moves their mean into the camera).
+    image_terms: tuple[str, ...] = ()
+    image_offsets: np.ndarray | None = None
+    image_free: np.ndarray | None = None
     _fixed: tuple[int, ...] = field(default=(), repr=False)
 
     @property
@@ -66,8 +81,66 @@ class Network:
         return self.sensor_col0 + (6 if self.refine_sensor else 0)
 
     @property
-    def point_col0(self) -> int:
+    def image_col0(self) -> int:
         return self.intrinsic_col0 + sum(len(f) for f in self.free_intrinsics)
+
+    @property
+    def n_image_params(self) -> int:
+        if not self.image_terms or self.image_free is None:
+            return 0
+        return int(self.image_free.sum()) * len(self.image_terms)
+
+    @property
+    def point_col0(self) -> int:
+        return self.image_col0 + self.n_image_params
+
+
+def image_intrinsics(
+    frame: np.ndarray, camera: np.ndarray, n_frames: int, terms: tuple[str, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Zero ``image_offsets`` (F, 2, k) and ``image_free`` (F, 2) for observations at
+    ``frame``, ``camera`` (n,): every observed image free except, per camera, the one with the
+    most observations (the reference, held)."""
+    bad = [t for t in terms if t not in IMAGE_TERMS]
+    if bad or len(set(terms)) != len(terms):
+        raise InputError(f"per-image intrinsics {list(terms)}: each one of {list(IMAGE_TERMS)}")
+    counts = np.zeros((n_frames, 2), dtype=np.int64)
+    np.add.at(counts, (frame, camera), 1)
+    free = counts > 0
+    for c in range(2):
+        if free[:, c].any():
+            free[int(np.argmax(counts[:, c])), c] = False
+    return np.zeros((n_frames, 2, len(terms))), free
+
+
+def _effective_intrinsics(net: Network) -> np.ndarray:
+    """(n, 9) intrinsics of each observation's image (the camera's plus its image's offsets)."""
+    k = net.intrinsics[net.camera]
+    if not net.image_terms or net.image_offsets is None:
+        return k
+    k = k.copy()
+    off = net.image_offsets[net.frame, net.camera]
+    for j, name in enumerate(net.image_terms):
+        for col in (0, 1) if name == "f" else (INTRINSIC_NAMES.index(name),):
+            k[:, col] += off[:, j]
+    return k
+
+
+def centre_image_offsets(net: Network) -> None:
+    """Move the mean offset of each camera's observed images into the camera (in place): the
+    same model, with a camera's value the mean of its images'."""
+    if not net.image_terms or net.image_offsets is None or net.image_free is None:
+        return
+    observed = np.zeros(net.image_free.shape, dtype=bool)
+    observed[net.frame, net.camera] = True
+    for c in range(2):
+        if not observed[:, c].any():
+            continue
+        mean = net.image_offsets[observed[:, c], c].mean(axis=0)
+        net.image_offsets[:, c] -= mean
+        for j, name in enumerate(net.image_terms):
+            for col in (0, 1) if name == "f" else (INTRINSIC_NAMES.index(name),):
+                net.intrinsics[c, col] += mean[j]
 
 
 def _skew_rows(v: np.ndarray) -> np.ndarray:
@@ -92,7 +165,7 @@ def camera_points(net: Network) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _project(net: Network, pc: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    k = net.intrinsics[net.camera]
+    k = _effective_intrinsics(net)
     fx, fy, cx, cy, k1, k2, p1, p2, k3 = k.T
     x, y = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
     r2 = x * x + y * y
@@ -119,20 +192,14 @@ def jacobian(net: Network, rows: np.ndarray | None = None) -> tuple[sp.csr_matri
     Row 2i is u, 2i+1 is v of the i-th included observation.
     """
     sel = np.arange(len(net.uv)) if rows is None else np.asarray(rows, dtype=int)
-    sub = Network(
-        net.R,
-        net.t,
-        net.assistant_from_main,
-        net.intrinsics,
-        net.X,
-        net.frame[sel],
-        net.camera[sel],
-        net.point[sel],
-        net.uv[sel],
-        net.sigma[sel],
-        net.free_intrinsics,
-        net.refine_sensor,
-        None if net.shape is None else net.shape[sel],
+    sub = replace(
+        net,
+        frame=net.frame[sel],
+        camera=net.camera[sel],
+        point=net.point[sel],
+        uv=net.uv[sel],
+        sigma=net.sigma[sel],
+        shape=None if net.shape is None else net.shape[sel],
     )
     pr, pc, rs = camera_points(sub)
     uv, q = _project(sub, pc)
@@ -179,6 +246,8 @@ def jacobian(net: Network, rows: np.ndarray | None = None) -> tuple[sp.csr_matri
             vals = np.stack([du, dv], 1)[:, :, None] * (on / sub.sigma)[:, None, None]
             blocks.append((vals, np.full((len(z), 1), col)))
             col += 1
+    if net.n_image_params:
+        blocks.append(_image_block(net, sub, basis))
     d_world = np.einsum("nij,njk->nik", d_rig, net.R[sub.frame])
     blocks.append((d_world, net.point_col0 + 3 * sub.point[:, None] + np.arange(3)))
     n = len(z)
@@ -196,6 +265,24 @@ def jacobian(net: Network, rows: np.ndarray | None = None) -> tuple[sp.csr_matri
     )
     res = whitened(sub, (sub.uv - uv) / sub.sigma[:, None]).reshape(-1)
     return jac, res
+
+
+def _image_block(
+    net: Network, sub: Network, basis: dict[str, tuple[np.ndarray, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobian values (n, 2, k) and columns (n, k) of the per-image offsets of ``sub``'s
+    observations (a held image's observations get zeros)."""
+    assert net.image_free is not None
+    k = len(net.image_terms)
+    rank = np.cumsum(net.image_free.reshape(-1)) - 1
+    free = net.image_free[sub.frame, sub.camera]
+    first = net.image_col0 + k * rank[2 * sub.frame + sub.camera]
+    cols = np.where(free, first, net.image_col0)[:, None] + np.arange(k)
+    vals = []
+    for name in net.image_terms:
+        du, dv = basis[name] if name != "f" else (basis["fx"][0], basis["fy"][1])
+        vals.append(np.stack([du, dv], 1) * (free / sub.sigma)[:, None])
+    return np.stack(vals, 2), cols
 
 
 def whitened(net: Network, r: np.ndarray) -> np.ndarray:
@@ -243,6 +330,11 @@ def apply_step(net: Network, delta: np.ndarray) -> None:
         for name in names:
             net.intrinsics[cam, INTRINSIC_NAMES.index(name)] += delta[col]
             col += 1
+    if net.n_image_params:
+        assert net.image_offsets is not None and net.image_free is not None
+        net.image_offsets[net.image_free] += delta[col : net.point_col0].reshape(
+            -1, len(net.image_terms)
+        )
     net.X += delta[net.point_col0 :].reshape(-1, 3)
 
 

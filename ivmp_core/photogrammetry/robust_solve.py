@@ -30,6 +30,7 @@ from ivmp_core.photogrammetry.colmap_model import (
 from ivmp_core.photogrammetry.colmap_rig import CAMERA_IDS, rig_from_colmap
 from ivmp_core.photogrammetry.network import (
     Network,
+    centre_image_offsets,
     residuals_px,
     weighted_refinement,
     whitened,
@@ -142,18 +143,27 @@ def _reject(
 
 def _fit_distortion(
     model: ColmapModel, rig: Rig, params: AdjustParams, free: tuple[str, ...], station: int
-) -> None:
-    """Self-calibration: fit the distortion (pycolmap holds it) before residuals are judged.
+) -> Network:
+    """Self-calibration: fit the distortion (pycolmap holds it) and the per-image intrinsics
+    before residuals are judged; returns the fitted network (its per-image offsets are in it
+    only: COLMAP has one camera per sensor).
 
     Started without a calibration, the distortion is zero, and a real lens's displaces the
     image corners by many pixels: judged so, rejection would shed the correct observations
     at the image edges (10 % of them on the quick demo) instead of the outliers."""
     cur = model_rig(model, rig, params)
     net, targets, stations = to_network(
-        model, cur, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
+        model,
+        cur,
+        (free, free),
+        params.refine_sensor_from_rig,
+        params.anisotropic_weights,
+        params.per_image_intrinsics,
     )
     weighted_refinement(net, np.arange(len(net.uv)), stations.index(station), 20)
+    centre_image_offsets(net)
     apply_network(model, net, targets, stations)
+    return net
 
 
 @dataclass
@@ -210,12 +220,20 @@ def solve_rejecting(
             }
         fixed_station, fixed_frame = _fixed_frame(model, params)
         _solve(model, params, fixed_frame, loss_px)
-        if params.refine_distortion:
-            _fit_distortion(model, rig, params, free, fixed_station)
+        fitted = None
+        if params.refine_distortion or params.per_image_intrinsics:
+            fitted = _fit_distortion(model, rig, params, free, fixed_station)
         cur_rig = model_rig(model, rig, params)
-        net, _, _ = to_network(
-            model, cur_rig, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
-        )
+        if params.per_image_intrinsics and fitted is not None:
+            net = fitted  # judged with its images' own intrinsics
+        else:
+            net, _, _ = to_network(
+                model,
+                cur_rig,
+                (free, free),
+                params.refine_sensor_from_rig,
+                params.anisotropic_weights,
+            )
         if round_no > params.max_rejection_rounds or bounded is not None:
             break
         new, _ = _reject(net, model.obs, params.reject_k, round_no)

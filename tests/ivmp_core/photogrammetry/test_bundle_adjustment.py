@@ -264,3 +264,61 @@ def test_self_calibration_from_zero_distortion_rejects_no_good_observation(case:
     assert r.summary["bars_observed_in_adjustment"] == 2
     assert r.scale_bars["detail"].str.contains("no independent check").all()
     assert np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0)).max() < 0.01
+
+
+def _focus_breathing(case: Case, seed: int, rms_px: float) -> tuple[pd.DataFrame, dict]:
+    """Noisy observations of images whose principal distance moves by its own offset each
+    (N(0, rms_px) per image, both cameras): u - cx scales by (f + df) / f. Returns them and
+    the offsets by (station, camera)."""
+    obs = noisy(case, 2, NOISE_PX)
+    rng = np.random.default_rng(seed)
+    img = case.images.set_index("image_id")
+    offsets = {k: rng.normal(0.0, rms_px) for k in img.index}
+    df = obs["image_id"].map(offsets).to_numpy()
+    cams = img.loc[obs["image_id"], "camera"].to_numpy()
+    for cam in CAMERAS:
+        on = cams == cam
+        c = case.rig.intrinsics(cam)
+        centre, f = np.array([c.cx_px, c.cy_px]), np.array([c.fx_px, c.fy_px])
+        shift = df[on, None] * (case.truth_uv[on] - centre) / f
+        obs.loc[on, ["u_px", "v_px"]] = obs.loc[on, ["u_px", "v_px"]].to_numpy() + shift
+    return obs, offsets
+
+
+def test_per_image_focal_length_models_focus_breathing(case: Case) -> None:
+    obs, offsets = _focus_breathing(case, 5, 0.3)
+    still, _ = _focus_breathing(case, 5, 0.0)
+    poses, pts = initial(case, seed=1)
+    kw = dict(refine_focal_length=True, refine_principal_point=True, refine_distortion=True)
+    plain = AdjustParams(**kw)  # type: ignore[arg-type]
+    per_image = AdjustParams(**kw, per_image_intrinsics=("f",))  # type: ignore[arg-type]
+    args = (case.images, case.rig, poses, case.tracks, pts, case.bars)
+    r_plain = adjust(obs, *args, plain)
+    r = adjust(obs, *args, per_image)
+    r_still = adjust(still, *args, per_image)
+    # 0.3 px of breathing is 20 sigma at the image edge: one focal length per camera cannot
+    # take it (poses absorb part, sigma0 2, points 0.12 mm off, sigmas 2-4x too small), one
+    # per image does: sigma0 back to 1 and the same points as without any breathing.
+    assert r_plain.summary["sigma0"] > 1.6, r_plain.summary["sigma0"]
+    assert r.summary["sigma0"] == pytest.approx(1.0, abs=0.15)
+    assert r.summary["n_rejected"] <= 0.005 * len(case.tracks)
+    xyz = ["x_mm", "y_mm", "z_mm"]
+    assert np.abs(r.points3d[xyz].to_numpy() - r_still.points3d[xyz].to_numpy()).max() < 1e-3
+    rmse = np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0))
+    assert rmse.max() < 0.05, rmse
+    # the offsets are unknowns of the covariance: the sigmas stay honest
+    sig = np.sqrt((r.points3d[["sx_mm", "sy_mm", "sz_mm"]] ** 2).mean()).to_numpy()
+    assert ((sig / rmse > 0.7) & (sig / rmse < 1.7)).all(), sig / rmse
+    img = case.images.set_index("image_id")
+    s = r.summary["per_image_intrinsics"]
+    for cam in CAMERAS:
+        true = np.array([v for k, v in offsets.items() if img.at[k, "camera"] == cam])
+        true_rms = float(np.sqrt(np.mean((true - true.mean()) ** 2)))
+        assert s[cam]["f"]["rms_px"] == pytest.approx(true_rms, rel=0.25)
+
+
+def test_per_image_intrinsics_need_their_camera_value_free(case: Case) -> None:
+    with pytest.raises(InputError, match="refine_focal_length"):
+        _run(case, per_image_intrinsics=("f",))
+    with pytest.raises(InputError, match="refine_principal_point"):
+        _run(case, refine_focal_length=True, per_image_intrinsics=("cx",))
