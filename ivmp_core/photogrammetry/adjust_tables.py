@@ -94,6 +94,49 @@ def image_offset_summary(net: Network) -> dict[str, Any] | None:
     return out
 
 
+def surface_min_rays(
+    qa: pd.DataFrame, points3d: pd.DataFrame, on_surface: np.ndarray, params: AdjustParams
+) -> pd.DataFrame:
+    """``qa`` with the min-rays gate counted over the surface targets only, and the targets off
+    the surface (a raised fixture, left out of the flatness) in a row of their own that says
+    their fewest rays and does not fail the run: a 2-ray fixture target is weakly determined,
+    but it measures nothing the result uses.
+
+    ``on_surface``: (N,) bool in ``points3d`` row order (`surface_membership.select_surface`)."""
+    on = np.asarray(on_surface, dtype=bool)
+    n_obs = points3d["n_obs"].to_numpy()
+    rows = qa.to_dict("records")
+    at = next((i for i, r in enumerate(rows) if r["gate"] == "min_rays_per_point"), len(rows))
+    rows = rows[:at] + rows[at + 1 :]
+    gate = params.min_rays_gate
+    least = int(n_obs[on].min()) if on.any() else 0
+    new = [
+        dict(
+            gate="min_rays_per_point",
+            value=float(least),
+            limit=float(gate),
+            unit="rays",
+            passed=least >= gate,
+            detail="fewest observations of a target on the surface (limit is a minimum)",
+        )
+    ]
+    if (~on).any():
+        off = points3d.loc[~on, ["target_id", "n_obs"]].sort_values("n_obs")
+        weak = off[off["n_obs"] < gate]["target_id"].astype(str).tolist()
+        new.append(
+            dict(
+                gate="min_rays_off_surface",
+                value=float(off["n_obs"].iloc[0]),
+                limit=float(gate),
+                unit="rays",
+                passed=True,
+                detail=f"{len(off)} target(s) off the surface, not in the flatness, not gated"
+                + (f"; below {gate} rays: {', '.join(weak)}" if weak else ""),
+            )
+        )
+    return pd.DataFrame(rows[:at] + new + rows[at:], columns=list(QA_COLUMNS))
+
+
 def residual_table(
     net: Network,
     model_obs: pd.DataFrame,

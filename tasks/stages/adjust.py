@@ -25,6 +25,7 @@ import numpy as np
 from ivmp_core.flatness.surface_membership import SurfaceSelectionParams, select_surface
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.adjust_params import AdjustParams
+from ivmp_core.photogrammetry.adjust_tables import surface_min_rays
 from ivmp_core.photogrammetry.bundle_adjustment import adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
@@ -47,8 +48,11 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # (surface_selection.json); v7: summary records redundancy and whether a covariance was
 # computed (adjust.compute_covariance = false writes none); v8: self-calibration fits the
 # distortion before each rejection round (`robust_solve._fit_distortion`), and observes the
-# scale bars in its weighted steps and covariance (`sparse_covariance.condition_on_distances`).
-SPEC = StageSpec("adjust", 8)
+# scale bars in its weighted steps and covariance (`sparse_covariance.condition_on_distances`);
+# v9: adjust.per_image_intrinsics (per-image principal distance / point as unknowns; the
+# summary's per_image_intrinsics gives their offsets); the min-rays gate counts the surface
+# targets, the off-surface ones get a row of their own (min_rays_off_surface, not gated).
+SPEC = StageSpec("adjust", 9)
 
 
 class AdjustStageParams(Params):
@@ -114,6 +118,7 @@ def _compute(
             + "; ".join(f"{t}: {r}" for t, r in sorted(selection.reasons.items())[:5]),
             file=sys.stderr,
         )
+    qa = surface_min_rays(result.qa, result.points3d, selection.on_surface, params.adjust)
     writer.write_table(POINTS3D, points[POINTS3D.column_names])
     if result.covariance is not None:
         ids = list(points["target_id"])
@@ -123,17 +128,17 @@ def _compute(
     writer.write_table(RESIDUALS, result.residuals)
     writer.write_table(REJECTED_OBSERVATIONS, result.rejected)
     writer.write_table(ADJUSTED_POSES, result.poses)
-    writer.write_table(QA, result.qa)
+    writer.write_table(QA, qa)
     summary = _json_safe(dict(result.summary))
     summary["rig_used"] = json.loads(result.rig.model_dump_json())
     summary["n_points"] = int(len(points))
-    summary["qa_passed"] = bool(result.qa["passed"].all()) if len(result.qa) else True
+    summary["qa_passed"] = bool(qa["passed"].all()) if len(qa) else True
     writer.write_json("adjust_summary.json", summary)
     model_dir = writer.file("colmap/.keep").parent
     result.model.write(str(model_dir))
     (model_dir / ".keep").unlink(missing_ok=True)
     # A failed gate is a result the report shows, not a crash; say it where the user looks.
-    for gate in result.qa[~result.qa["passed"]].to_dict(orient="records"):
+    for gate in qa[~qa["passed"]].to_dict(orient="records"):
         detail = f" - {gate['detail']}" if gate["detail"] else ""
         print(
             f"adjust: QA gate {gate['gate']} failed: {gate['value']:.4g} {gate['unit']} "
