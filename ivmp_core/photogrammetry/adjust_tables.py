@@ -62,38 +62,6 @@ def check_rig_fits_images(rig: Rig, images: pd.DataFrame) -> None:
                 )
 
 
-def check_image_terms(params: AdjustParams) -> None:
-    """Per-image intrinsics are offsets from a camera value the adjustment refines too."""
-    terms = params.per_image_intrinsics
-    if len(set(terms)) != len(terms):
-        raise InputError(f"adjust.per_image_intrinsics {list(terms)} names a term twice")
-    if "f" in terms and not params.refine_focal_length:
-        raise InputError("adjust.per_image_intrinsics 'f' needs adjust.refine_focal_length")
-    if {"cx", "cy"} & set(terms) and not params.refine_principal_point:
-        raise InputError("adjust.per_image_intrinsics 'cx'/'cy' need adjust.refine_principal_point")
-
-
-def image_offset_summary(net: Network) -> dict[str, Any] | None:
-    """Per camera and term, the images' offsets from the camera's value (px): RMS, max |.|,
-    the number of images; None without per-image intrinsics."""
-    if not net.image_terms or net.image_offsets is None:
-        return None
-    observed = np.zeros(net.image_offsets.shape[:2], dtype=bool)
-    observed[net.frame, net.camera] = True
-    out: dict[str, Any] = {"terms": list(net.image_terms)}
-    for c, cam in enumerate(CAMERAS):
-        off = net.image_offsets[observed[:, c], c]
-        out[cam] = {
-            name: {
-                "n_images": int(len(off)),
-                "rms_px": float(np.sqrt(np.mean(off[:, j] ** 2))) if len(off) else None,
-                "max_abs_px": float(np.abs(off[:, j]).max()) if len(off) else None,
-            }
-            for j, name in enumerate(net.image_terms)
-        }
-    return out
-
-
 def surface_min_rays(
     qa: pd.DataFrame, points3d: pd.DataFrame, on_surface: np.ndarray, params: AdjustParams
 ) -> pd.DataFrame:

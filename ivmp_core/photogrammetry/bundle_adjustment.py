@@ -39,9 +39,7 @@ from ivmp_core.errors import InputError
 from ivmp_core.geometry.camera_model import Rig
 from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from ivmp_core.photogrammetry.adjust_tables import (
-    check_image_terms,
     check_rig_fits_images,
-    image_offset_summary,
     qa_table,
     rejected_table,
     residual_table,
@@ -54,9 +52,13 @@ from ivmp_core.photogrammetry.colmap_model import (
 from ivmp_core.photogrammetry.covariance import network_sigma0
 from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
+from ivmp_core.photogrammetry.image_intrinsics import (
+    centre_image_offsets,
+    check_image_terms,
+    image_offset_summary,
+)
 from ivmp_core.photogrammetry.network import (
     Network,
-    centre_image_offsets,
     weighted_refinement,
 )
 from ivmp_core.photogrammetry.network_eccentricity import Eccentricity, network_eccentricity

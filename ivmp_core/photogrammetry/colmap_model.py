@@ -32,7 +32,8 @@ from ivmp_core.photogrammetry.colmap_rig import (
     rigid_to_colmap,
     to_colmap_pixels,
 )
-from ivmp_core.photogrammetry.network import Network, image_intrinsics, observation_shapes
+from ivmp_core.photogrammetry.image_intrinsics import image_intrinsics
+from ivmp_core.photogrammetry.network import Network, observation_shapes
 
 POSE_COLUMNS = ("station_id", "qw", "qx", "qy", "qz", "tx_mm", "ty_mm", "tz_mm")
 

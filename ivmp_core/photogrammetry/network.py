@@ -30,7 +30,6 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
-from ivmp_core.errors import InputError
 from ivmp_core.geometry.kinematics import rotation_from_rotvec
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
@@ -95,24 +94,6 @@ class Network:
         return self.image_col0 + self.n_image_params
 
 
-def image_intrinsics(
-    frame: np.ndarray, camera: np.ndarray, n_frames: int, terms: tuple[str, ...]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Zero ``image_offsets`` (F, 2, k) and ``image_free`` (F, 2) for observations at
-    ``frame``, ``camera`` (n,): every observed image free except, per camera, the one with the
-    most observations (the reference, held)."""
-    bad = [t for t in terms if t not in IMAGE_TERMS]
-    if bad or len(set(terms)) != len(terms):
-        raise InputError(f"per-image intrinsics {list(terms)}: each one of {list(IMAGE_TERMS)}")
-    counts = np.zeros((n_frames, 2), dtype=np.int64)
-    np.add.at(counts, (frame, camera), 1)
-    free = counts > 0
-    for c in range(2):
-        if free[:, c].any():
-            free[int(np.argmax(counts[:, c])), c] = False
-    return np.zeros((n_frames, 2, len(terms))), free
-
-
 def _effective_intrinsics(net: Network) -> np.ndarray:
     """(n, 9) intrinsics of each observation's image (the camera's plus its image's offsets)."""
     k = net.intrinsics[net.camera]
@@ -124,23 +105,6 @@ def _effective_intrinsics(net: Network) -> np.ndarray:
         for col in (0, 1) if name == "f" else (INTRINSIC_NAMES.index(name),):
             k[:, col] += off[:, j]
     return k
-
-
-def centre_image_offsets(net: Network) -> None:
-    """Move the mean offset of each camera's observed images into the camera (in place): the
-    same model, with a camera's value the mean of its images'."""
-    if not net.image_terms or net.image_offsets is None or net.image_free is None:
-        return
-    observed = np.zeros(net.image_free.shape, dtype=bool)
-    observed[net.frame, net.camera] = True
-    for c in range(2):
-        if not observed[:, c].any():
-            continue
-        mean = net.image_offsets[observed[:, c], c].mean(axis=0)
-        net.image_offsets[:, c] -= mean
-        for j, name in enumerate(net.image_terms):
-            for col in (0, 1) if name == "f" else (INTRINSIC_NAMES.index(name),):
-                net.intrinsics[c, col] += mean[j]
 
 
 def _skew_rows(v: np.ndarray) -> np.ndarray:

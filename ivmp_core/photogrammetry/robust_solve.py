@@ -28,9 +28,9 @@ from ivmp_core.photogrammetry.colmap_model import (
     to_network,
 )
 from ivmp_core.photogrammetry.colmap_rig import CAMERA_IDS, rig_from_colmap
+from ivmp_core.photogrammetry.image_intrinsics import centre_image_offsets
 from ivmp_core.photogrammetry.network import (
     Network,
-    centre_image_offsets,
     residuals_px,
     weighted_refinement,
     whitened,
