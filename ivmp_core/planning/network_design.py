@@ -299,11 +299,12 @@ def predicted_u_mm(fig: FigureUncertainty) -> float:
     """The flatness u a measurement would have, from the Monte Carlo on the noise-free design.
 
     The flatness stage's u combines the draws' spread with the bias correction's uncertainty,
-    0.3 x the bias, which it estimates as b_mc / (sqrt 2 - 1) because its draws add a second
-    dose of noise on top of noisy points. Drawn about the noise-free design, the draws carry
-    one dose, so their mean excess ``mc_bias_mm`` is the measurement's bias itself: dividing it
-    by sqrt 2 - 1 again (as the stage's summary does) overstated the prediction 1.3x at quick
-    resolution (rendered demos, 20 seeds: predicted 0.045 against a spread of 0.033 mm).
+    U_BIAS_FRACTION x the bias, which it estimates as BIAS_SCALE x b_mc because its draws add a
+    second dose of noise on top of noisy points. Drawn about the noise-free design, the draws
+    carry one dose, so their mean excess ``mc_bias_mm`` is the measurement's bias itself:
+    scaling it again (as the stage's summary does; then by 1 / (sqrt 2 - 1)) overstated the
+    prediction 1.3x at quick resolution (rendered demos, 20 seeds: predicted 0.045 against a
+    spread of 0.033 mm).
     """
     u_bias = U_BIAS_FRACTION * max(fig.mc_bias_mm, 0.0)
     return float(np.hypot(fig.u_mc_mm, u_bias))
