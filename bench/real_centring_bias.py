@@ -1,0 +1,252 @@
+"""Is the real run's per-image residual field a centring bias of extraction (the flash's gradient)?
+
+    .venv/bin/python bench/real_centring_bias.py --run RUN_ID   (IVMP_STORE: the store)
+
+Per used observation of the run's final adjustment, from the stored grey image (the acquire
+stage's copy) around the stored ellipse (centre u, v, semi-major a):
+
+- the background's illumination gradient: a plane fitted (least squares, one 3-MAD clip) to
+  the annulus 1.35 a - 1.85 a (inside a coded ring's inner radius 2 a), in DN per px;
+- the dot's own brightness asymmetry: a plane fitted to the dot's interior (r < 0.6 a).
+
+Why the predictors are not the raw gradients: the edge points are gradient maxima (Devernay,
+`subpixel_edges`), which a constant added gradient does not move; what moves them is a
+brightness that scales across the edge (a flash's hot spot lights dot and panel alike): with a
+relative slope L'/L across an edge of blur sigma_b the gradient maximum shifts by about
+sigma_b^2 L'/L, the same way on both sides of the dot. So each gradient g (DN/px) becomes a
+displacement predictor p = g / level * w^2 (px), with w the stored edge width (px) and level the
+contrast (background: the annulus' fitted level; dot: the dot's contrast). A positive slope
+moves the centre toward the brighter side.
+
+Printed: the regression of the residual vector (stored du, dv, px; the adjustment's, so the
+part of a bias the adjustment absorbed is not in it) on each predictor and on all four jointly
+(each predictor and its 90-degree rotation), per camera: slope, its sigma clustered by image
+(neighbouring residuals correlate, an iid sigma would be too small), the fraction of residual
+variance explained; the neighbouring residuals' correlation (30-120 px, residual / sigma) before
+and after removing the fit; and, the fair test, the run's network re-adjusted with the joint
+predictors as unknowns (per camera, `real_residual_field.adjust_with`): sigma0 and correlation
+against the run's model re-adjusted without them. Nothing tuned: radii, predictors and the list
+were fixed before the first run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+from real_network import _adjusted_model, stage_dirs  # noqa: E402
+from real_residual_field import adjust_with  # noqa: E402
+
+from ivmp_core.photogrammetry.colmap_model import to_network  # noqa: E402
+from ivmp_core.photogrammetry.network import INTRINSIC_NAMES, Network  # noqa: E402
+
+PREDICTORS = ("background", "dot")
+
+
+def _plane(img: np.ndarray, u: float, v: float, r_lo: float, r_hi: float) -> tuple[float, ...]:
+    """(level DN, gu, gv DN/px, n pixels) of a plane fitted to pixels r_lo <= r < r_hi."""
+    h, w = img.shape
+    x0, x1 = max(int(u - r_hi) - 1, 0), min(int(u + r_hi) + 2, w)
+    y0, y1 = max(int(v - r_hi) - 1, 0), min(int(v + r_hi) + 2, h)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    dx, dy = xx - u, yy - v
+    r = np.hypot(dx, dy)
+    sel = (r >= r_lo) & (r < r_hi)
+    if sel.sum() < 8:
+        return (np.nan, np.nan, np.nan, 0)
+    z = img[y0:y1, x0:x1][sel].astype(np.float64)
+    a = np.stack([np.ones(sel.sum()), dx[sel], dy[sel]], 1)
+    keep = np.ones(len(z), dtype=bool)
+    for _ in range(2):
+        coef = np.linalg.lstsq(a[keep], z[keep], rcond=None)[0]
+        e = z - a @ coef
+        mad = 1.4826 * np.median(np.abs(e[keep] - np.median(e[keep])))
+        keep = np.abs(e) <= 3 * max(mad, 0.5)
+    return (float(coef[0]), float(coef[1]), float(coef[2]), int(keep.sum()))
+
+
+def gradients(dirs: dict[str, Path], rows: pd.DataFrame) -> pd.DataFrame:
+    """Per row of ``rows`` (observations joined to residuals): the two planes and predictors."""
+    images = pd.read_parquet(dirs["acquire"] / "images.parquet").set_index("image_id")
+    out = []
+    for image_id, grp in rows.groupby("image_id", sort=False):
+        img = cv2.imread(str(dirs["acquire"] / images.loc[image_id, "path"]), cv2.IMREAD_UNCHANGED)
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        for idx, o in grp.iterrows():
+            a = float(o["semi_major_px"])
+            bg = _plane(img, o["u_px"], o["v_px"], 1.35 * a, 1.85 * a)
+            dot = _plane(img, o["u_px"], o["v_px"], 0.0, 0.6 * a)
+            out.append((idx, *bg[:3], *dot[1:3]))
+        print(f"  gradients: {image_id}", file=sys.stderr, flush=True)
+    g = pd.DataFrame(out, columns=["idx", "bg_level", "bg_gu", "bg_gv", "dot_gu", "dot_gv"])
+    g = g.set_index("idx").reindex(rows.index)
+    w2 = rows["edge_width_px"].to_numpy() ** 2
+    bg_level = np.maximum(g["bg_level"].to_numpy(), 1.0)
+    contrast = np.maximum(rows["contrast"].to_numpy(), 1.0)
+    g["p_background_u"] = g["bg_gu"] / bg_level * w2
+    g["p_background_v"] = g["bg_gv"] / bg_level * w2
+    g["p_dot_u"] = g["dot_gu"] / contrast * w2
+    g["p_dot_v"] = g["dot_gv"] / contrast * w2
+    return g
+
+
+def _design(g: pd.DataFrame, names: tuple[str, ...]) -> np.ndarray:
+    """(n, 2, 2 len(names)) px: each predictor and its 90-degree rotation."""
+    cols = []
+    for name in names:
+        pu, pv = g[f"p_{name}_u"].to_numpy(), g[f"p_{name}_v"].to_numpy()
+        cols += [np.stack([pu, pv], 1), np.stack([-pv, pu], 1)]
+    return np.nan_to_num(np.stack(cols, 2))
+
+
+def regress(r: np.ndarray, x: np.ndarray, cluster: np.ndarray) -> dict:
+    """Least squares r (n, 2) = x (n, 2, k) beta; sigma of beta clustered by ``cluster``."""
+    a = np.concatenate([x[:, 0, :], x[:, 1, :]], 0)
+    b = np.concatenate([r[:, 0], r[:, 1]])
+    cl = np.concatenate([cluster, cluster])
+    nm = a.T @ a
+    beta = np.linalg.solve(nm, a.T @ b)
+    e = b - a @ beta
+    inv = np.linalg.inv(nm)
+    meat = np.zeros_like(nm)
+    for c in np.unique(cl):
+        s = a[cl == c].T @ e[cl == c]
+        meat += np.outer(s, s)
+    cov = inv @ meat @ inv
+    fit = (a @ beta).reshape(2, -1).T
+    return {
+        "beta": beta,
+        "sigma": np.sqrt(np.diag(cov)),
+        "explained": 1.0 - float((e**2).sum() / (b**2).sum()),
+        "fit": fit,
+    }
+
+
+def neighbour_correlation(
+    image: np.ndarray, uv: np.ndarray, w: np.ndarray, lo: float = 30.0, hi: float = 120.0
+) -> float:
+    """Mean over same-image pairs ``lo``-``hi`` px apart of w_i . w_j, over the mean |w|^2."""
+    num, cnt = 0.0, 0
+    for i in np.unique(image):
+        sel = np.flatnonzero(image == i)
+        d = np.linalg.norm(uv[sel, None] - uv[None, sel], axis=2)
+        a, b = np.nonzero(np.triu((d >= lo) & (d <= hi), 1))
+        num += float((w[sel][a] * w[sel][b]).sum())
+        cnt += len(a)
+    return num / max(cnt, 1) / float(np.mean((w**2).sum(1)))
+
+
+def _gradient_term(x_net: np.ndarray):
+    """A `real_residual_field` term: the predictors' columns per camera as unknowns."""
+
+    def term(net: Network, x: np.ndarray, y: np.ndarray):
+        k = x_net.shape[2]
+        cols = k * net.camera[:, None] + np.arange(k)
+        return x_net, cols, 2 * k, np.zeros((0, 2 * k))
+
+    return term
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--steps", type=int, default=8)
+    args = ap.parse_args()
+    store = Path(os.environ.get("IVMP_STORE", ROOT / "artifacts"))
+    dirs = stage_dirs(store, args.run)
+    res = pd.read_parquet(dirs["adjust"] / "residuals.parquet")
+    res = res[res["used"]].set_index("obs_index")
+    obs = pd.read_parquet(dirs["extract"] / "observations.parquet")
+    rows = obs.iloc[res.index.to_numpy()].copy()
+    rows.index = res.index
+    rows = rows.join(res[["du_px", "dv_px"]])
+    images = pd.read_parquet(dirs["acquire"] / "images.parquet").set_index("image_id")
+    rows["camera"] = images.loc[rows["image_id"], "camera"].to_numpy()
+    g = gradients(dirs, rows)
+    r = rows[["du_px", "dv_px"]].to_numpy()
+    uv = rows[["u_px", "v_px"]].to_numpy()
+    sig = rows["sigma_px"].to_numpy()
+    image = pd.factorize(rows["image_id"])[0]
+    print(f"run {args.run}: {len(rows)} used observations in {image.max() + 1} images")
+    gb = np.hypot(g["bg_gu"], g["bg_gv"])
+    gd = np.hypot(g["dot_gu"], g["dot_gv"])
+    print(
+        "| quantity | median | 90 % | max |\n|---|---|---|---|\n"
+        + "\n".join(
+            f"| {lab} | {np.nanmedian(q):.3f} | {np.nanpercentile(q, 90):.3f} | "
+            f"{np.nanmax(q):.3f} |"
+            for lab, q in (
+                ("background gradient DN/px", gb),
+                ("dot interior gradient DN/px", gd),
+                ("|p background| px", np.hypot(g["p_background_u"], g["p_background_v"])),
+                ("|p dot| px", np.hypot(g["p_dot_u"], g["p_dot_v"])),
+                ("|residual| px", np.hypot(r[:, 0], r[:, 1])),
+            )
+        )
+    )
+    print(
+        "\n| predictor | camera | n | slope along (sigma, clustered) | slope across (sigma) | "
+        "variance explained | corr. before | corr. after |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for names in (("background",), ("dot",), PREDICTORS):
+        x = _design(g, names)
+        for cam in ("main", "assistant", "both"):
+            sel = np.ones(len(r), bool) if cam == "both" else (rows["camera"] == cam).to_numpy()
+            fit = regress(r[sel], x[sel], image[sel])
+            w0 = r[sel] / sig[sel, None]
+            w1 = (r[sel] - fit["fit"]) / sig[sel, None]
+            c0 = neighbour_correlation(image[sel], uv[sel], w0)
+            c1 = neighbour_correlation(image[sel], uv[sel], w1)
+            b, s = fit["beta"], fit["sigma"]
+            along = ", ".join(f"{b[2 * i]:+.3f} ({s[2 * i]:.3f})" for i in range(len(names)))
+            across = ", ".join(
+                f"{b[2 * i + 1]:+.3f} ({s[2 * i + 1]:.3f})" for i in range(len(names))
+            )
+            print(
+                f"| {' + '.join(names)} | {cam} | {sel.sum()} | {along} | {across} | "
+                f"{100 * fit['explained']:.1f} % | {c0:.2f} | {c1:.2f} |",
+                flush=True,
+            )
+    # The fair test: the predictors as unknowns of the adjustment itself.
+    model, rig, _ = _adjusted_model(dirs)
+    base, _, _ = to_network(model, rig, (INTRINSIC_NAMES, INTRINSIC_NAMES), True, True)
+    order = model.obs["obs_index"].to_numpy()
+    x_net = _design(g.loc[order], PREDICTORS)
+    fixed = int(np.argmax(np.bincount(base.frame)))
+    print("\n| re-adjusted network | extra parameters | sigma0 | neighbour corr. 30-120 px |")
+    print("|---|---|---|---|")
+    for label, term in (
+        ("run's model", None),
+        ("+ gradient predictors per camera", _gradient_term(x_net)),
+    ):
+        net = replace(
+            base,
+            R=base.R.copy(),
+            t=base.t.copy(),
+            X=base.X.copy(),
+            intrinsics=base.intrinsics.copy(),
+            assistant_from_main=base.assistant_from_main.copy(),
+        )
+        fit = adjust_with(net, fixed, term, args.steps)
+        print(f"| {label} | {fit['extra']} | {fit['sigma0']:.3f} | {fit['corr']:.2f} |", flush=True)
+        if term is not None:
+            print("coefficients (main, then assistant):", np.round(fit["theta"], 3).tolist())
+    summary = json.loads((dirs["adjust"] / "adjust_summary.json").read_text())
+    print(f"the run's own sigma0 {summary['sigma0']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
