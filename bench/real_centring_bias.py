@@ -49,9 +49,10 @@ from real_network import _adjusted_model, stage_dirs  # noqa: E402
 from real_residual_field import adjust_with  # noqa: E402
 
 from ivmp_core.photogrammetry.colmap_model import to_network  # noqa: E402
-from ivmp_core.photogrammetry.network import INTRINSIC_NAMES, Network  # noqa: E402
+from ivmp_core.photogrammetry.network import INTRINSIC_NAMES, Network, camera_points  # noqa: E402
 
 PREDICTORS = ("background", "dot")
+VIEWING = ("tilt", "centre")
 
 
 def _plane(img: np.ndarray, u: float, v: float, r_lo: float, r_hi: float) -> tuple[float, ...]:
@@ -99,7 +100,54 @@ def gradients(dirs: dict[str, Path], rows: pd.DataFrame) -> pd.DataFrame:
     g["p_background_v"] = g["bg_gv"] / bg_level * w2
     g["p_dot_u"] = g["dot_gu"] / contrast * w2
     g["p_dot_v"] = g["dot_gv"] / contrast * w2
+    # The raw gradients too (DN/px), should the scaling above be the wrong physics.
+    for name, pre in (("background_raw", "bg"), ("dot_raw", "dot")):
+        g[f"p_{name}_u"], g[f"p_{name}_v"] = g[f"{pre}_gu"], g[f"{pre}_gv"]
     return g
+
+
+def viewing(net: Network, on_surface: np.ndarray) -> pd.DataFrame:
+    """Per network observation: the target's obliquity and two direction predictors (px).
+
+    The targets' normal is the plane through the surface targets (``on_surface`` per network
+    point), turned toward the cameras; the raised fixture's targets take it too. theta: the
+    angle between the viewing ray and that normal. ``p_tilt``: a sin(theta) times the image
+    direction in which the normal leans (a thick target's wall, a retro lobe off the axis: the
+    stored semi-major a stands for the target's px per mm); ``p_centre``: a sin(theta) times
+    the unit vector toward the principal point.
+    """
+    x = net.X[on_surface]
+    c = x.mean(0)
+    normal = np.linalg.svd(x - c)[2][2]
+    _, pc, sensor = camera_points(net)
+    nc = np.einsum("nij,nj->ni", sensor, np.einsum("nij,j->ni", net.R[net.frame], normal))
+    d = pc / np.linalg.norm(pc, axis=1, keepdims=True)
+    if np.median((nc * d).sum(1)) > 0:
+        nc = -nc
+    cos = np.clip(-(nc * d).sum(1), -1.0, 1.0)
+    sin = np.sqrt(1.0 - cos**2)
+    k = net.intrinsics[net.camera]
+    tip = pc + nc
+    img = np.stack(
+        [
+            k[:, 0] * (tip[:, 0] / tip[:, 2] - pc[:, 0] / pc[:, 2]),
+            k[:, 1] * (tip[:, 1] / tip[:, 2] - pc[:, 1] / pc[:, 2]),
+        ],
+        1,
+    )
+    img /= np.maximum(np.linalg.norm(img, axis=1, keepdims=True), 1e-12)
+    to_pp = k[:, 2:4] - net.uv
+    to_pp /= np.maximum(np.linalg.norm(to_pp, axis=1, keepdims=True), 1e-12)
+    return pd.DataFrame(
+        {
+            "theta_deg": np.degrees(np.arccos(cos)),
+            "sin": sin,
+            "tilt_u": img[:, 0],
+            "tilt_v": img[:, 1],
+            "pp_u": to_pp[:, 0],
+            "pp_v": to_pp[:, 1],
+        }
+    )
 
 
 def _design(g: pd.DataFrame, names: tuple[str, ...]) -> np.ndarray:
@@ -159,49 +207,17 @@ def _gradient_term(x_net: np.ndarray):
     return term
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", required=True)
-    ap.add_argument("--steps", type=int, default=8)
-    args = ap.parse_args()
-    store = Path(os.environ.get("IVMP_STORE", ROOT / "artifacts"))
-    dirs = stage_dirs(store, args.run)
-    res = pd.read_parquet(dirs["adjust"] / "residuals.parquet")
-    res = res[res["used"]].set_index("obs_index")
-    obs = pd.read_parquet(dirs["extract"] / "observations.parquet")
-    rows = obs.iloc[res.index.to_numpy()].copy()
-    rows.index = res.index
-    rows = rows.join(res[["du_px", "dv_px"]])
-    images = pd.read_parquet(dirs["acquire"] / "images.parquet").set_index("image_id")
-    rows["camera"] = images.loc[rows["image_id"], "camera"].to_numpy()
-    g = gradients(dirs, rows)
+def _table(g: pd.DataFrame, rows: pd.DataFrame, sets: tuple[tuple[str, ...], ...]) -> None:
     r = rows[["du_px", "dv_px"]].to_numpy()
     uv = rows[["u_px", "v_px"]].to_numpy()
     sig = rows["sigma_px"].to_numpy()
     image = pd.factorize(rows["image_id"])[0]
-    print(f"run {args.run}: {len(rows)} used observations in {image.max() + 1} images")
-    gb = np.hypot(g["bg_gu"], g["bg_gv"])
-    gd = np.hypot(g["dot_gu"], g["dot_gv"])
-    print(
-        "| quantity | median | 90 % | max |\n|---|---|---|---|\n"
-        + "\n".join(
-            f"| {lab} | {np.nanmedian(q):.3f} | {np.nanpercentile(q, 90):.3f} | "
-            f"{np.nanmax(q):.3f} |"
-            for lab, q in (
-                ("background gradient DN/px", gb),
-                ("dot interior gradient DN/px", gd),
-                ("|p background| px", np.hypot(g["p_background_u"], g["p_background_v"])),
-                ("|p dot| px", np.hypot(g["p_dot_u"], g["p_dot_v"])),
-                ("|residual| px", np.hypot(r[:, 0], r[:, 1])),
-            )
-        )
-    )
     print(
         "\n| predictor | camera | n | slope along (sigma, clustered) | slope across (sigma) | "
         "variance explained | corr. before | corr. after |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    for names in (("background",), ("dot",), PREDICTORS):
+    for names in sets:
         x = _design(g, names)
         for cam in ("main", "assistant", "both"):
             sel = np.ones(len(r), bool) if cam == "both" else (rows["camera"] == cam).to_numpy()
@@ -211,27 +227,91 @@ def main() -> None:
             c0 = neighbour_correlation(image[sel], uv[sel], w0)
             c1 = neighbour_correlation(image[sel], uv[sel], w1)
             b, s = fit["beta"], fit["sigma"]
-            along = ", ".join(f"{b[2 * i]:+.3f} ({s[2 * i]:.3f})" for i in range(len(names)))
+            along = ", ".join(f"{b[2 * i]:+.3g} ({s[2 * i]:.2g})" for i in range(len(names)))
             across = ", ".join(
-                f"{b[2 * i + 1]:+.3f} ({s[2 * i + 1]:.3f})" for i in range(len(names))
+                f"{b[2 * i + 1]:+.3g} ({s[2 * i + 1]:.2g})" for i in range(len(names))
             )
             print(
                 f"| {' + '.join(names)} | {cam} | {sel.sum()} | {along} | {across} | "
                 f"{100 * fit['explained']:.1f} % | {c0:.2f} | {c1:.2f} |",
                 flush=True,
             )
-    # The fair test: the predictors as unknowns of the adjustment itself.
+
+
+def _quantiles(rows: pd.DataFrame, g: pd.DataFrame) -> None:
+    r = rows[["du_px", "dv_px"]].to_numpy()
+    print("| quantity | median | 90 % | max |\n|---|---|---|---|")
+    for lab, q in (
+        ("background gradient DN/px", np.hypot(g["bg_gu"], g["bg_gv"])),
+        ("dot interior gradient DN/px", np.hypot(g["dot_gu"], g["dot_gv"])),
+        ("|p background| px", np.hypot(g["p_background_u"], g["p_background_v"])),
+        ("|p dot| px", np.hypot(g["p_dot_u"], g["p_dot_v"])),
+        ("obliquity theta deg", g["theta_deg"]),
+        ("|p tilt| px", np.hypot(g["p_tilt_u"], g["p_tilt_v"])),
+        ("|residual| px", np.hypot(r[:, 0], r[:, 1])),
+    ):
+        q = np.asarray(q, dtype=float)
+        print(
+            f"| {lab} | {np.nanmedian(q):.3f} | {np.nanpercentile(q, 90):.3f} | "
+            f"{np.nanmax(q):.3f} |"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--steps", type=int, default=8)
+    args = ap.parse_args()
+    store = Path(os.environ.get("IVMP_STORE", ROOT / "artifacts"))
+    dirs = stage_dirs(store, args.run)
     model, rig, _ = _adjusted_model(dirs)
-    base, _, _ = to_network(model, rig, (INTRINSIC_NAMES, INTRINSIC_NAMES), True, True)
+    base, labels, _ = to_network(model, rig, (INTRINSIC_NAMES, INTRINSIC_NAMES), True, True)
+    # Everything in the network's observation order.
     order = model.obs["obs_index"].to_numpy()
-    x_net = _design(g.loc[order], PREDICTORS)
+    res = pd.read_parquet(dirs["adjust"] / "residuals.parquet").set_index("obs_index")
+    obs = pd.read_parquet(dirs["extract"] / "observations.parquet")
+    rows = obs.iloc[order].copy()
+    rows.index = pd.RangeIndex(len(rows))
+    rows[["du_px", "dv_px"]] = res.loc[order, ["du_px", "dv_px"]].to_numpy()
+    images = pd.read_parquet(dirs["acquire"] / "images.parquet").set_index("image_id")
+    rows["camera"] = images.loc[rows["image_id"], "camera"].to_numpy()
+    g = gradients(dirs, rows)
+    points = pd.read_parquet(dirs["adjust"] / "points3d.parquet").set_index("target_id")
+    on_surface = points.loc[[str(t) for t in labels], "on_surface"].to_numpy(dtype=bool)
+    view = viewing(base, on_surface)
+    a = rows["semi_major_px"].to_numpy()
+    g["theta_deg"] = view["theta_deg"].to_numpy()
+    for name in ("tilt", "pp"):
+        for ax in ("u", "v"):
+            g[f"p_{'centre' if name == 'pp' else name}_{ax}"] = (
+                a * view["sin"].to_numpy() * view[f"{name}_{ax}"].to_numpy()
+            )
+    print(f"run {args.run}: {len(rows)} used observations in {rows['image_id'].nunique()} images")
+    _quantiles(rows, g)
+    _table(
+        g,
+        rows,
+        (
+            ("background",),
+            ("dot",),
+            ("background_raw",),
+            ("dot_raw",),
+            PREDICTORS,
+            ("tilt",),
+            ("centre",),
+            VIEWING,
+        ),
+    )
+    # The fair test: the predictors as unknowns of the adjustment itself.
     fixed = int(np.argmax(np.bincount(base.frame)))
     print("\n| re-adjusted network | extra parameters | sigma0 | neighbour corr. 30-120 px |")
     print("|---|---|---|---|")
-    for label, term in (
+    for label, names in (
         ("run's model", None),
-        ("+ gradient predictors per camera", _gradient_term(x_net)),
+        ("+ gradient predictors (background, dot) per camera", PREDICTORS),
+        ("+ viewing predictors (tilt, centre) per camera", VIEWING),
     ):
+        term = None if names is None else _gradient_term(_design(g, names))
         net = replace(
             base,
             R=base.R.copy(),
@@ -243,7 +323,7 @@ def main() -> None:
         fit = adjust_with(net, fixed, term, args.steps)
         print(f"| {label} | {fit['extra']} | {fit['sigma0']:.3f} | {fit['corr']:.2f} |", flush=True)
         if term is not None:
-            print("coefficients (main, then assistant):", np.round(fit["theta"], 3).tolist())
+            print(f"  coefficients (main, then assistant): {np.round(fit['theta'], 3).tolist()}")
     summary = json.loads((dirs["adjust"] / "adjust_summary.json").read_text())
     print(f"the run's own sigma0 {summary['sigma0']:.3f}")
 
