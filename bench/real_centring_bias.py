@@ -46,10 +46,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from real_network import _adjusted_model, stage_dirs  # noqa: E402
-from real_residual_field import adjust_with  # noqa: E402
+from real_residual_field import _field, adjust_with  # noqa: E402
 
 from ivmp_core.photogrammetry.colmap_model import to_network  # noqa: E402
-from ivmp_core.photogrammetry.network import INTRINSIC_NAMES, Network, camera_points  # noqa: E402
+from ivmp_core.photogrammetry.network import (  # noqa: E402
+    INTRINSIC_NAMES,
+    Network,
+    camera_points,
+    residuals_px,
+)
 
 PREDICTORS = ("background", "dot")
 VIEWING = ("tilt", "centre")
@@ -77,6 +82,24 @@ def _plane(img: np.ndarray, u: float, v: float, r_lo: float, r_hi: float) -> tup
     return (float(coef[0]), float(coef[1]), float(coef[2]), int(keep.sum()))
 
 
+def centroid_offset(
+    img: np.ndarray, u: float, v: float, r_hi: float, plane: tuple[float, ...]
+) -> tuple[float, float]:
+    """(du, dv) px of the dot's grey-level centroid (above the background ``plane``, within
+    r_hi of (u, v)) from (u, v): an area-based centre, blind to where the edges are."""
+    h, w = img.shape
+    x0, x1 = max(int(u - r_hi) - 1, 0), min(int(u + r_hi) + 2, w)
+    y0, y1 = max(int(v - r_hi) - 1, 0), min(int(v + r_hi) + 2, h)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    dx, dy = xx - u, yy - v
+    bg = plane[0] + plane[1] * dx + plane[2] * dy
+    wgt = np.clip(img[y0:y1, x0:x1] - bg, 0.0, None) * (np.hypot(dx, dy) < r_hi)
+    tot = wgt.sum()
+    if not np.isfinite(tot) or tot <= 0:
+        return (np.nan, np.nan)
+    return (float((wgt * dx).sum() / tot), float((wgt * dy).sum() / tot))
+
+
 def gradients(dirs: dict[str, Path], rows: pd.DataFrame) -> pd.DataFrame:
     """Per row of ``rows`` (observations joined to residuals): the two planes and predictors."""
     images = pd.read_parquet(dirs["acquire"] / "images.parquet").set_index("image_id")
@@ -89,9 +112,12 @@ def gradients(dirs: dict[str, Path], rows: pd.DataFrame) -> pd.DataFrame:
             a = float(o["semi_major_px"])
             bg = _plane(img, o["u_px"], o["v_px"], 1.35 * a, 1.85 * a)
             dot = _plane(img, o["u_px"], o["v_px"], 0.0, 0.6 * a)
-            out.append((idx, *bg[:3], *dot[1:3]))
+            cen = centroid_offset(img, o["u_px"], o["v_px"], 1.3 * a, bg)
+            out.append((idx, *bg[:3], *dot[1:3], *cen))
         print(f"  gradients: {image_id}", file=sys.stderr, flush=True)
-    g = pd.DataFrame(out, columns=["idx", "bg_level", "bg_gu", "bg_gv", "dot_gu", "dot_gv"])
+    g = pd.DataFrame(
+        out, columns=["idx", "bg_level", "bg_gu", "bg_gv", "dot_gu", "dot_gv", "cen_du", "cen_dv"]
+    )
     g = g.set_index("idx").reindex(rows.index)
     w2 = rows["edge_width_px"].to_numpy() ** 2
     bg_level = np.maximum(g["bg_level"].to_numpy(), 1.0)
@@ -183,17 +209,27 @@ def regress(r: np.ndarray, x: np.ndarray, cluster: np.ndarray) -> dict:
 
 
 def neighbour_correlation(
-    image: np.ndarray, uv: np.ndarray, w: np.ndarray, lo: float = 30.0, hi: float = 120.0
+    image: np.ndarray,
+    uv: np.ndarray,
+    w: np.ndarray,
+    lo: float = 30.0,
+    hi: float = 120.0,
+    normalise: bool = True,
+    other: np.ndarray | None = None,
 ) -> float:
-    """Mean over same-image pairs ``lo``-``hi`` px apart of w_i . w_j, over the mean |w|^2."""
+    """Mean over same-image pairs ``lo``-``hi`` px apart of w_i . w_j, over the mean |w|^2
+    (``normalise``; else the mean itself: the field's covariance in w's units squared). With
+    ``other`` (n, 2): the cross term (w_i . other_j + other_i . w_j) / 2 instead, unnormalised."""
+    o = w if other is None else other
     num, cnt = 0.0, 0
     for i in np.unique(image):
         sel = np.flatnonzero(image == i)
         d = np.linalg.norm(uv[sel, None] - uv[None, sel], axis=2)
         a, b = np.nonzero(np.triu((d >= lo) & (d <= hi), 1))
-        num += float((w[sel][a] * w[sel][b]).sum())
+        num += 0.5 * float((w[sel][a] * o[sel][b] + o[sel][a] * w[sel][b]).sum())
         cnt += len(a)
-    return num / max(cnt, 1) / float(np.mean((w**2).sum(1)))
+    cov = num / max(cnt, 1)
+    return cov / float(np.mean((w**2).sum(1))) if normalise and other is None else cov
 
 
 def _gradient_term(x_net: np.ndarray):
@@ -257,6 +293,33 @@ def _quantiles(rows: pd.DataFrame, g: pd.DataFrame) -> None:
         )
 
 
+def station_pairs(rows: pd.DataFrame, station: np.ndarray, target: np.ndarray) -> None:
+    """Do the two images exposed together share their field? The same target's residual
+    (residual / sigma) in the main and the assistant image of one station, their correlation,
+    against the same pairs with the assistant taken from another station."""
+    w = rows[["du_px", "dv_px"]].to_numpy() / rows[["sigma_px"]].to_numpy()
+    df = pd.DataFrame({"s": station, "t": target, "cam": rows["camera"].to_numpy()})
+    df[["wu", "wv"]] = w
+    m = df[df["cam"] == "main"].set_index(["s", "t"])
+    a = df[df["cam"] == "assistant"].set_index(["s", "t"])
+    both = m.merge(a, left_index=True, right_index=True, suffixes=("_m", "_a"))
+
+    def corr(x: pd.DataFrame) -> tuple[float, float]:
+        return tuple(float(np.corrcoef(x[f"w{ax}_m"], x[f"w{ax}_a"])[0, 1]) for ax in ("u", "v"))
+
+    same = corr(both)
+    shifted = both.reset_index()
+    st = np.sort(shifted["s"].unique())
+    nxt = dict(zip(st, np.roll(st, 1), strict=True))
+    other = a.rename(index=nxt, level=0)
+    moved = m.merge(other, left_index=True, right_index=True, suffixes=("_m", "_a"))
+    print(
+        f"\nmain vs assistant, same target: same station corr u / v {same[0]:.2f} / "
+        f"{same[1]:.2f} ({len(both)} pairs); assistant of the next station "
+        f"{corr(moved)[0]:.2f} / {corr(moved)[1]:.2f} ({len(moved)} pairs)"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True)
@@ -281,6 +344,7 @@ def main() -> None:
     view = viewing(base, on_surface)
     a = rows["semi_major_px"].to_numpy()
     g["theta_deg"] = view["theta_deg"].to_numpy()
+    g["p_centroid_u"], g["p_centroid_v"] = g["cen_du"], g["cen_dv"]
     for name in ("tilt", "pp"):
         for ax in ("u", "v"):
             g[f"p_{'centre' if name == 'pp' else name}_{ax}"] = (
@@ -300,20 +364,36 @@ def main() -> None:
             ("tilt",),
             ("centre",),
             VIEWING,
+            ("centroid",),
         ),
     )
+    cen = np.nan_to_num(g[["cen_du", "cen_dv"]].to_numpy())
+    sig = rows["sigma_px"].to_numpy()
+    image = pd.factorize(rows["image_id"])[0]
+    print(
+        f"centroid - ellipse centre: RMS u / v {np.sqrt(np.mean(cen**2, 0)).round(4).tolist()} px, "
+        f"its own neighbour corr. {neighbour_correlation(image, rows[['u_px', 'v_px']].to_numpy(), cen / sig[:, None]):.2f}"
+    )
+    station = images.loc[rows["image_id"], "station_id"].to_numpy()
+    station_pairs(rows, station, rows.index.map(lambda i: labels[base.point[i]]).to_numpy())
     # The fair test: the predictors as unknowns of the adjustment itself.
     fixed = int(np.argmax(np.bincount(base.frame)))
-    print("\n| re-adjusted network | extra parameters | sigma0 | neighbour corr. 30-120 px |")
-    print("|---|---|---|---|")
+    errors = {}
+    print(
+        "\n| re-adjusted network | extra parameters | sigma0 | RMS du / dv px | "
+        "neighbour corr. 30-120 px | neighbour covariance 1e-4 px^2 |"
+    )
+    print("|---|---|---|---|---|---|")
     for label, names in (
         ("run's model", None),
         ("+ gradient predictors (background, dot) per camera", PREDICTORS),
         ("+ viewing predictors (tilt, centre) per camera", VIEWING),
+        ("run's model, centres = grey-level centroids", "centroid"),
     ):
-        term = None if names is None else _gradient_term(_design(g, names))
+        term = None if names in (None, "centroid") else _gradient_term(_design(g, names))
         net = replace(
             base,
+            uv=base.uv + cen if names == "centroid" else base.uv,
             R=base.R.copy(),
             t=base.t.copy(),
             X=base.X.copy(),
@@ -321,9 +401,24 @@ def main() -> None:
             assistant_from_main=base.assistant_from_main.copy(),
         )
         fit = adjust_with(net, fixed, term, args.steps)
-        print(f"| {label} | {fit['extra']} | {fit['sigma0']:.3f} | {fit['corr']:.2f} |", flush=True)
-        if term is not None:
+        e = residuals_px(net) - _field(net, term, fit["theta"])
+        cov = neighbour_correlation(image, net.uv, e, normalise=False)
+        errors[names] = e
+        print(
+            f"| {label} | {fit['extra']} | {fit['sigma0']:.3f} | {fit['rms_uv'][0]:.4f} / "
+            f"{fit['rms_uv'][1]:.4f} | {fit['corr']:.2f} | {1e4 * cov:.2f} |",
+            flush=True,
+        )
+        if term is not None and names != "centroid":
             print(f"  coefficients (main, then assistant): {np.round(fit['theta'], 3).tolist()}")
+    cross = neighbour_correlation(
+        image, rows[["u_px", "v_px"]].to_numpy(), errors[None], other=errors["centroid"]
+    )
+    print(
+        "the ellipse run's residual at one target . the centroid run's at its neighbours "
+        f"(30-120 px): {1e4 * cross:.2f} 1e-4 px^2 (the same field if it equals both "
+        "covariances, none if 0)"
+    )
     summary = json.loads((dirs["adjust"] / "adjust_summary.json").read_text())
     print(f"the run's own sigma0 {summary['sigma0']:.3f}")
 
