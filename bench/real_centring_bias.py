@@ -25,8 +25,18 @@ part of a bias the adjustment absorbed is not in it) on each predictor and on al
 variance explained; the neighbouring residuals' correlation (30-120 px, residual / sigma) before
 and after removing the fit; and, the fair test, the run's network re-adjusted with the joint
 predictors as unknowns (per camera, `real_residual_field.adjust_with`): sigma0 and correlation
-against the run's model re-adjusted without them. Nothing tuned: radii, predictors and the list
-were fixed before the first run.
+against the run's model re-adjusted without them.
+
+The viewing-angle candidate (a real retro target has thickness and a retro lobe; the rendered
+ones have neither), same table: the obliquity theta between the ray and the surface's normal,
+p_tilt = a sin(theta) along the image direction the normal leans, p_centre = a sin(theta)
+toward the principal point. And a second centring principle: the dot's grey-level centroid
+above the annulus plane (area-based, blind to the edges), its difference from the ellipse
+centre as a predictor and the whole network re-adjusted with the centroids as observations:
+if the field is a centring artefact it changes with the principle; the cross term of the two
+runs' residual fields (30-120 px neighbours) says how much of it they share. Last, the same
+target's residuals in the two images of one station (exposed together) against the next
+station's. Nothing tuned: radii, predictors and the list were fixed before the first run.
 """
 
 from __future__ import annotations
