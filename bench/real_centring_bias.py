@@ -34,8 +34,10 @@ toward the principal point. And a second centring principle: the dot's grey-leve
 above the annulus plane (area-based, blind to the edges), its difference from the ellipse
 centre as a predictor and the whole network re-adjusted with the centroids as observations:
 if the field is a centring artefact it changes with the principle; the cross term of the two
-runs' residual fields (30-120 px neighbours) says how much of it they share. Last, the same
-target's residuals in the two images of one station (exposed together) against the next
+runs' residual fields (30-120 px neighbours) says how much of it they share. A coded target's
+ring: the centroid of its sectors' light (annulus 1.5-3.3 a) as a predictor (0 for uncoded
+dots), should the ring's asymmetry pull the centre. Per class of dot (coded, uncoded, small,
+faint, on a steep gradient) RMS(residual / sigma). Last, the same target's residuals in the two images of one station (exposed together) against the next
 station's. Nothing tuned: radii, predictors and the list were fixed before the first run.
 """
 
@@ -48,142 +50,21 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
+from real_dot_surroundings import gradients, viewing  # noqa: E402
 from real_network import _adjusted_model, stage_dirs  # noqa: E402
 from real_residual_field import _field, adjust_with  # noqa: E402
 
 from ivmp_core.photogrammetry.colmap_model import to_network  # noqa: E402
-from ivmp_core.photogrammetry.network import (  # noqa: E402
-    INTRINSIC_NAMES,
-    Network,
-    camera_points,
-    residuals_px,
-)
+from ivmp_core.photogrammetry.network import INTRINSIC_NAMES, Network, residuals_px  # noqa: E402
 
 PREDICTORS = ("background", "dot")
 VIEWING = ("tilt", "centre")
-
-
-def _plane(img: np.ndarray, u: float, v: float, r_lo: float, r_hi: float) -> tuple[float, ...]:
-    """(level DN, gu, gv DN/px, n pixels) of a plane fitted to pixels r_lo <= r < r_hi."""
-    h, w = img.shape
-    x0, x1 = max(int(u - r_hi) - 1, 0), min(int(u + r_hi) + 2, w)
-    y0, y1 = max(int(v - r_hi) - 1, 0), min(int(v + r_hi) + 2, h)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    dx, dy = xx - u, yy - v
-    r = np.hypot(dx, dy)
-    sel = (r >= r_lo) & (r < r_hi)
-    if sel.sum() < 8:
-        return (np.nan, np.nan, np.nan, 0)
-    z = img[y0:y1, x0:x1][sel].astype(np.float64)
-    a = np.stack([np.ones(sel.sum()), dx[sel], dy[sel]], 1)
-    keep = np.ones(len(z), dtype=bool)
-    for _ in range(2):
-        coef = np.linalg.lstsq(a[keep], z[keep], rcond=None)[0]
-        e = z - a @ coef
-        mad = 1.4826 * np.median(np.abs(e[keep] - np.median(e[keep])))
-        keep = np.abs(e) <= 3 * max(mad, 0.5)
-    return (float(coef[0]), float(coef[1]), float(coef[2]), int(keep.sum()))
-
-
-def centroid_offset(
-    img: np.ndarray, u: float, v: float, r_hi: float, plane: tuple[float, ...]
-) -> tuple[float, float]:
-    """(du, dv) px of the dot's grey-level centroid (above the background ``plane``, within
-    r_hi of (u, v)) from (u, v): an area-based centre, blind to where the edges are."""
-    h, w = img.shape
-    x0, x1 = max(int(u - r_hi) - 1, 0), min(int(u + r_hi) + 2, w)
-    y0, y1 = max(int(v - r_hi) - 1, 0), min(int(v + r_hi) + 2, h)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    dx, dy = xx - u, yy - v
-    bg = plane[0] + plane[1] * dx + plane[2] * dy
-    wgt = np.clip(img[y0:y1, x0:x1] - bg, 0.0, None) * (np.hypot(dx, dy) < r_hi)
-    tot = wgt.sum()
-    if not np.isfinite(tot) or tot <= 0:
-        return (np.nan, np.nan)
-    return (float((wgt * dx).sum() / tot), float((wgt * dy).sum() / tot))
-
-
-def gradients(dirs: dict[str, Path], rows: pd.DataFrame) -> pd.DataFrame:
-    """Per row of ``rows`` (observations joined to residuals): the two planes and predictors."""
-    images = pd.read_parquet(dirs["acquire"] / "images.parquet").set_index("image_id")
-    out = []
-    for image_id, grp in rows.groupby("image_id", sort=False):
-        img = cv2.imread(str(dirs["acquire"] / images.loc[image_id, "path"]), cv2.IMREAD_UNCHANGED)
-        if img.ndim == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        for idx, o in grp.iterrows():
-            a = float(o["semi_major_px"])
-            bg = _plane(img, o["u_px"], o["v_px"], 1.35 * a, 1.85 * a)
-            dot = _plane(img, o["u_px"], o["v_px"], 0.0, 0.6 * a)
-            cen = centroid_offset(img, o["u_px"], o["v_px"], 1.3 * a, bg)
-            out.append((idx, *bg[:3], *dot[1:3], *cen))
-        print(f"  gradients: {image_id}", file=sys.stderr, flush=True)
-    g = pd.DataFrame(
-        out, columns=["idx", "bg_level", "bg_gu", "bg_gv", "dot_gu", "dot_gv", "cen_du", "cen_dv"]
-    )
-    g = g.set_index("idx").reindex(rows.index)
-    w2 = rows["edge_width_px"].to_numpy() ** 2
-    bg_level = np.maximum(g["bg_level"].to_numpy(), 1.0)
-    contrast = np.maximum(rows["contrast"].to_numpy(), 1.0)
-    g["p_background_u"] = g["bg_gu"] / bg_level * w2
-    g["p_background_v"] = g["bg_gv"] / bg_level * w2
-    g["p_dot_u"] = g["dot_gu"] / contrast * w2
-    g["p_dot_v"] = g["dot_gv"] / contrast * w2
-    # The raw gradients too (DN/px), should the scaling above be the wrong physics.
-    for name, pre in (("background_raw", "bg"), ("dot_raw", "dot")):
-        g[f"p_{name}_u"], g[f"p_{name}_v"] = g[f"{pre}_gu"], g[f"{pre}_gv"]
-    return g
-
-
-def viewing(net: Network, on_surface: np.ndarray) -> pd.DataFrame:
-    """Per network observation: the target's obliquity and two direction predictors (px).
-
-    The targets' normal is the plane through the surface targets (``on_surface`` per network
-    point), turned toward the cameras; the raised fixture's targets take it too. theta: the
-    angle between the viewing ray and that normal. ``p_tilt``: a sin(theta) times the image
-    direction in which the normal leans (a thick target's wall, a retro lobe off the axis: the
-    stored semi-major a stands for the target's px per mm); ``p_centre``: a sin(theta) times
-    the unit vector toward the principal point.
-    """
-    x = net.X[on_surface]
-    c = x.mean(0)
-    normal = np.linalg.svd(x - c)[2][2]
-    _, pc, sensor = camera_points(net)
-    nc = np.einsum("nij,nj->ni", sensor, np.einsum("nij,j->ni", net.R[net.frame], normal))
-    d = pc / np.linalg.norm(pc, axis=1, keepdims=True)
-    if np.median((nc * d).sum(1)) > 0:
-        nc = -nc
-    cos = np.clip(-(nc * d).sum(1), -1.0, 1.0)
-    sin = np.sqrt(1.0 - cos**2)
-    k = net.intrinsics[net.camera]
-    tip = pc + nc
-    img = np.stack(
-        [
-            k[:, 0] * (tip[:, 0] / tip[:, 2] - pc[:, 0] / pc[:, 2]),
-            k[:, 1] * (tip[:, 1] / tip[:, 2] - pc[:, 1] / pc[:, 2]),
-        ],
-        1,
-    )
-    img /= np.maximum(np.linalg.norm(img, axis=1, keepdims=True), 1e-12)
-    to_pp = k[:, 2:4] - net.uv
-    to_pp /= np.maximum(np.linalg.norm(to_pp, axis=1, keepdims=True), 1e-12)
-    return pd.DataFrame(
-        {
-            "theta_deg": np.degrees(np.arccos(cos)),
-            "sin": sin,
-            "tilt_u": img[:, 0],
-            "tilt_v": img[:, 1],
-            "pp_u": to_pp[:, 0],
-            "pp_v": to_pp[:, 1],
-        }
-    )
 
 
 def _design(g: pd.DataFrame, names: tuple[str, ...]) -> np.ndarray:
@@ -330,6 +211,40 @@ def station_pairs(rows: pd.DataFrame, station: np.ndarray, target: np.ndarray) -
     )
 
 
+def classes(rows: pd.DataFrame, g: pd.DataFrame) -> None:
+    """RMS(residual / sigma) and the neighbour correlation per class of observation: is the
+    noise model wrong for some kind of dot (hot-spot donuts, saturated, coded, small, faint)?"""
+    w = rows[["du_px", "dv_px"]].to_numpy() / rows[["sigma_px"]].to_numpy()
+    a = rows["semi_major_px"].to_numpy()
+    c = rows["contrast"].to_numpy()
+    gd = np.hypot(g["dot_gu"], g["dot_gv"]).to_numpy()
+    sets = {
+        "all": np.ones(len(rows), bool),
+        "coded (ring)": rows["has_ring"].to_numpy(bool),
+        "uncoded": ~rows["has_ring"].to_numpy(bool),
+        "donut (hot spot)": rows["is_donut"].to_numpy(bool),
+        "saturated": rows["saturated"].to_numpy(bool),
+        "semi-major below its median": a < np.median(a),
+        "semi-major above its median": a >= np.median(a),
+        "contrast below its median": c < np.median(c),
+        "contrast above its median": c >= np.median(c),
+        "dot gradient in its top 10 %": gd >= np.nanpercentile(gd, 90),
+    }
+    print("\n| class | n | RMS(res/sigma) u / v | median sigma px | RMS residual px |")
+    print("|---|---|---|---|---|")
+    r = rows[["du_px", "dv_px"]].to_numpy()
+    for label, sel in sets.items():
+        if not sel.any():
+            print(f"| {label} | 0 | | | |")
+            continue
+        q = np.sqrt(np.mean(w[sel] ** 2, 0))
+        print(
+            f"| {label} | {sel.sum()} | {q[0]:.2f} / {q[1]:.2f} | "
+            f"{np.median(rows['sigma_px'].to_numpy()[sel]):.4f} | "
+            f"{np.sqrt(np.mean(r[sel] ** 2)):.4f} |"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True)
@@ -355,6 +270,7 @@ def main() -> None:
     a = rows["semi_major_px"].to_numpy()
     g["theta_deg"] = view["theta_deg"].to_numpy()
     g["p_centroid_u"], g["p_centroid_v"] = g["cen_du"], g["cen_dv"]
+    g["p_ring_u"], g["p_ring_v"] = g["ring_du"], g["ring_dv"]
     for name in ("tilt", "pp"):
         for ax in ("u", "v"):
             g[f"p_{'centre' if name == 'pp' else name}_{ax}"] = (
@@ -362,6 +278,7 @@ def main() -> None:
             )
     print(f"run {args.run}: {len(rows)} used observations in {rows['image_id'].nunique()} images")
     _quantiles(rows, g)
+    classes(rows, g)
     _table(
         g,
         rows,
@@ -375,6 +292,7 @@ def main() -> None:
             ("centre",),
             VIEWING,
             ("centroid",),
+            ("ring",),
         ),
     )
     cen = np.nan_to_num(g[["cen_du", "cen_dv"]].to_numpy())
