@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 
-sys.path[:0] = [str(Path(__file__).resolve().parents[2] / "bench")]
+from ivmp_core.photogrammetry.network import Network
+from tests.conftest import bench_module
 
-from real_dot_surroundings import centroid_offset, fit_plane, ring_offset, viewing  # noqa: E402
-
-from ivmp_core.photogrammetry.network import Network  # noqa: E402
+_mod = bench_module("real_dot_surroundings")
+centroid_offset = _mod.centroid_offset
+fit_plane = _mod.fit_plane
+ring_offset = _mod.ring_offset
+viewing = _mod.viewing
 
 
 def test_fit_plane_recovers_a_known_gradient_around_a_bright_dot() -> None:

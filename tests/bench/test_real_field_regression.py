@@ -1,15 +1,14 @@
-"""The diagnosis' statistics on known truth: the clustered regression, the neighbour correlation."""
+"""The diagnosis statistics on known truth: the clustered regression, the neighbour correlation."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 
-sys.path[:0] = [str(Path(__file__).resolve().parents[2] / "bench")]
+from tests.conftest import bench_module
 
-from real_centring_bias import neighbour_correlation, regress  # noqa: E402
+_mod = bench_module("real_field_regression")
+neighbour_correlation = _mod.neighbour_correlation
+regress = _mod.regress
 
 
 def test_regress_recovers_a_planted_slope_with_an_honest_clustered_sigma() -> None:
