@@ -184,18 +184,24 @@ def classes(rows: pd.DataFrame, g: pd.DataFrame) -> None:
         "contrast above its median": c >= np.median(c),
         "dot gradient in its top 10 %": gd >= np.nanpercentile(gd, 90),
     }
-    print("\n| class | n | RMS(res/sigma) u / v | median sigma px | RMS residual px |")
-    print("|---|---|---|---|---|")
+    print(
+        "\n| class | n | RMS(res/sigma) u / v | median sigma px | RMS residual px | "
+        "neighbour covariance 1e-4 px^2 |"
+    )
+    print("|---|---|---|---|---|---|")
+    image = pd.factorize(rows["image_id"])[0]
+    uv = rows[["u_px", "v_px"]].to_numpy()
     r = rows[["du_px", "dv_px"]].to_numpy()
     for label, sel in sets.items():
         if not sel.any():
-            print(f"| {label} | 0 | | | |")
+            print(f"| {label} | 0 | | | | |")
             continue
         q = np.sqrt(np.mean(w[sel] ** 2, 0))
         print(
             f"| {label} | {sel.sum()} | {q[0]:.2f} / {q[1]:.2f} | "
             f"{np.median(rows['sigma_px'].to_numpy()[sel]):.4f} | "
-            f"{np.sqrt(np.mean(r[sel] ** 2)):.4f} |"
+            f"{np.sqrt(np.mean(r[sel] ** 2)):.4f} | "
+            f"{1e4 * neighbour_correlation(image[sel], uv[sel], r[sel], normalise=False):.2f} |"
         )
 
 
