@@ -59,18 +59,25 @@ def test_reduced_rejects_an_undetermined_frame(network: tuple) -> None:
         reduced_network_covariance(net, np.sort(few), panel, False)
 
 
-def test_design_is_unchanged_by_the_fast_ranking() -> None:
-    """A small design (0.0035 mm on the default scene: one move) with this stop's faster code
-    gives the baseline's design, u and campaign (fe54843, run with one BLAS thread as the plan
-    stage runs it): the ranking's fast covariance changes nothing, and the Monte Carlo runs on
-    the same dense covariance. (With OpenBLAS's own threads the baseline's 0.0032 mm design
-    gave u 0.0031311 against 0.0031482 on one thread: the 200-draw Monte Carlo's eigen-factor
-    turns round-off into other draws; the plan stage therefore holds BLAS to one thread.)"""
+def test_design_is_unchanged_by_the_fast_ranking(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A small design (0.0035 mm on the default scene) ranked on the fast (pose-eliminated)
+    covariance gives the same moves, u and campaign as ranked on the dense one: the fast form
+    changes nothing, and the Monte Carlo runs on the same dense covariance. (One BLAS thread, as
+    the plan stage runs it.)"""
+    import ivmp_core.planning.design_search as search
+
     scene = build_scene(SceneParams())
     rig = default_rig()
     args = (ViewParams(), PlateParams(), CampaignKinematics(), PredictionParams())
+    target = PlanParams(target_flatness_u_mm=0.0035)
     with threadpool_limits(limits=1, user_api="blas"):
-        design = design_plan(scene, rig, PlanParams(target_flatness_u_mm=0.0035), *args)
-    assert design.params.design_moves == ("rolled_attitude",)
-    assert design.flatness_u_mm == pytest.approx(0.0033573047426514358, rel=1e-9)
-    assert design.campaign_s == pytest.approx(443.6257599087539, rel=1e-12)
+        fast = design_plan(scene, rig, target, *args)
+        dense_form = search.panel_covariance
+        monkeypatch.setattr(
+            search, "panel_covariance", lambda *a, **k: dense_form(*a, **{**k, "fast": False})
+        )
+        dense = design_plan(scene, rig, target, *args)
+    assert fast.params.design_moves == dense.params.design_moves
+    assert len(fast.params.design_moves) >= 1  # the default plan does not meet 0.0035 mm
+    assert fast.flatness_u_mm == pytest.approx(dense.flatness_u_mm, rel=1e-9)
+    assert fast.campaign_s == pytest.approx(dense.campaign_s, rel=1e-12)

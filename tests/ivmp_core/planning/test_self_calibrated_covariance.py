@@ -43,11 +43,20 @@ def test_self_calibrating_network_frees_the_rig(default_plan: tuple) -> None:
 
 def test_self_mode_prediction_is_no_better_than_the_plate_campaign(default_plan: tuple) -> None:
     """Full resolution, the paper's plan: the rig's 24 parameters estimated from the network
-    itself (no plate prior) leave the flatness u above the plate-calibrated prediction."""
+    itself (no plate prior) leave the points' covariance larger than the plate-calibrated one
+    (in-plane: 2.2x in x), while the normal sigmas, which the flatness depends on, stay about
+    the same (0.98x): the flatness u of the two differs by less than the 200-draw Monte Carlo's
+    own noise (about 6 %), so only a determined network is asserted for it."""
     scene, rig, poses = default_plan
     args = (scene, rig, poses)
     plate = predict(*args, PredictionParams(), PlateParams(), ViewParams())
     own = predict(*args, PredictionParams(calibration_mode="self"), PlateParams(), ViewParams())
     assert own.calibration_share == 0.0 < plate.calibration_share
-    assert own.flatness_u_mm >= plate.flatness_u_mm
-    assert own.flatness_u_mm < 2.0 * plate.flatness_u_mm  # a determined network, not a blow-up
+    assert np.trace(own.covariance_mm2) > 2.0 * np.trace(plate.covariance_mm2)
+
+    def rms_mm(p: object, axis: str) -> float:
+        return float(np.sqrt(np.mean(p.points[axis] ** 2)))  # type: ignore[attr-defined]
+
+    assert rms_mm(own, "sx_mm") > 1.5 * rms_mm(plate, "sx_mm")
+    assert 0.9 * rms_mm(plate, "sz_mm") < rms_mm(own, "sz_mm") < 1.1 * rms_mm(plate, "sz_mm")
+    assert 0.5 * plate.flatness_u_mm < own.flatness_u_mm < 2.0 * plate.flatness_u_mm
