@@ -38,6 +38,12 @@ class AdjustParams(Params):
     fixed_station: int | None = Field(default=None, ge=0)
     min_rays: int = Field(default=2, ge=2, le=100)
     compute_covariance: bool = True
+    # With no bar or known distance the network's scale is undetermined and would drift with
+    # the run's parameters: the adjusted network is then scaled so that the refined rig
+    # baseline has this length (None: the input rig's), so that the relative values of
+    # scale-free runs of one rig share one unit. The adjust stage passes the self-calibration's
+    # nominal baseline (calibrate.nominal.baseline_mm).
+    scale_free_baseline_mm: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
     eccentricity_passes: int = Field(default=2, ge=0, le=10)
     """Correct the image points for perspective eccentricity (`eccentricity`) and step the
     weighted adjustment again, this many times; 0 = adjust the ellipse centres as measured."""

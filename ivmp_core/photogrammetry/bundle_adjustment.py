@@ -244,9 +244,12 @@ def _scale_by_bars(
     point_of: dict[str, int],
     n_img: dict[str, int],
     params: AdjustParams,
+    rig_t_mm: np.ndarray,
 ) -> _Scale:
     """With the rig's relative pose refined, the bars' certificates set the scale (a similarity
-    about the origin, applied to `net` in place); otherwise the calibrated baseline does."""
+    about the origin, applied to `net` in place); otherwise the calibrated baseline does. With
+    neither, the refined baseline is set to `params.scale_free_baseline_mm` (else the input
+    rig's `rig_t_mm` length): a stated unit instead of whatever the solver drifted to."""
     end_ids = {t for b in bars for t in (b.target_id_a, b.target_id_b)}  # bars and distances
     if not params.refine_sensor_from_rig:
         return _Scale(1.0, 0.0, "calibrated baseline", False)
@@ -257,7 +260,13 @@ def _scale_by_bars(
         note = "scale bars (rig relative pose refined)"
         scaled = True
     except InputError:
-        note = "NONE: no bar measured; baseline refined, scale undetermined"
+        gauge = params.scale_free_baseline_mm or float(np.linalg.norm(rig_t_mm))
+        refined = float(np.linalg.norm(net.assistant_from_main[:3, 3]))
+        scale = gauge / refined if refined > 0.0 else 1.0
+        note = (
+            "NONE: no bar measured; baseline refined, scale undetermined (lengths in units that"
+            f" make the rig baseline {gauge:g})"
+        )
     net.X *= scale
     net.t *= scale
     net.assistant_from_main[:3, 3] *= scale
@@ -407,7 +416,7 @@ def adjust(
     end_ids = {t for b in bars for t in (b.target_id_a, b.target_id_b)}  # bars and distances
     n_img = {str(k): int(v) for k, v in model.obs["target_id"].value_counts().items()}
     point_of = {t: i for i, t in enumerate(targets)}
-    scaling = _scale_by_bars(net, bars, point_of, n_img, params)
+    scaling = _scale_by_bars(net, bars, point_of, n_img, params, np.asarray(rig.t_mm))
     panel = np.array([i for i, t in enumerate(targets) if t not in bar_ids], dtype=int)
     if len(panel) < 3:
         raise InputError(f"only {len(panel)} panel targets were adjusted; need >= 3")

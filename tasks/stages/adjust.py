@@ -28,6 +28,7 @@ from ivmp_core.photogrammetry.adjust_params import AdjustParams
 from ivmp_core.photogrammetry.adjust_tables import surface_min_rays
 from ivmp_core.photogrammetry.bundle_adjustment import adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
+from tasks.self_calibration import self_calibration_of
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
 from tasks.storage.covariance_table import blocks_to_table, factored_to_table
 from tasks.storage.schemas import (
@@ -52,7 +53,8 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # v9: adjust.per_image_intrinsics (per-image principal distance / point as unknowns; the
 # summary's per_image_intrinsics gives their offsets); the min-rays gate counts the surface
 # targets, the off-surface ones get a row of their own (min_rays_off_surface, not gated).
-SPEC = StageSpec("adjust", 9)
+# 10: with no bar or distance, the refined baseline is set to the nominal one (a stated unit).
+SPEC = StageSpec("adjust", 10)
 
 
 class AdjustStageParams(Params):
@@ -85,6 +87,11 @@ def _compute(
     writer: StageWriter, params: AdjustStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     given = adjust_inputs(store, inputs)
+    adjust_params = params.adjust
+    own = self_calibration_of(inputs["calibrate"].dir)
+    if own is not None and adjust_params.scale_free_baseline_mm is None:
+        # Without bars the unit is the self-calibration's nominal baseline (calibrate.nominal).
+        adjust_params = adjust_params.model_copy(update={"scale_free_baseline_mm": own.baseline_mm})
     result = adjust(
         given.observations,
         given.images,
@@ -93,7 +100,7 @@ def _compute(
         given.tracks,
         given.recon_points,
         params.scale_bars,
-        params.adjust,
+        adjust_params,
         given.rig_covariance,
     )
     points = result.points3d.assign(panel=None)

@@ -148,6 +148,30 @@ def test_unknown_scale_is_said_and_known_distances_fix_it(tmp_path: Path) -> Non
 
     summary, ref = run(())
     assert summary["scale"] == "unknown"
+    # The unit is stated, not drifted: the refined baseline keeps the input rig's length (here
+    # the plate calibration's), whatever the solver's other parameters, or takes a given one.
+    from tasks.storage.stage_outputs import adjust_inputs
+
+    def baseline(s: dict) -> float:
+        return float(np.linalg.norm(s["rig_used"]["t_mm"]))
+
+    nominal = float(np.linalg.norm(adjust_inputs(up.store, refs).rig.t_mm))
+    assert baseline(summary) == pytest.approx(nominal, rel=1e-9)
+    assert "units that make the rig baseline" in summary["scale_source"]
+    free = AdjustParams(refine_sensor_from_rig=True, loss="cauchy", reject_k=4.0)
+    other, _ = run(())
+    assert baseline(other) == pytest.approx(nominal, rel=1e-9)
+    free = AdjustParams(refine_sensor_from_rig=True, scale_free_baseline_mm=500.0)
+    half, half_ref = run(())
+    assert baseline(half) == pytest.approx(500.0, rel=1e-9)
+    p_full = up.store.read_table(ref, POINTS3D).set_index("target_id")[["x_mm", "y_mm", "z_mm"]]
+    p_half = up.store.read_table(half_ref, POINTS3D).set_index("target_id")[
+        ["x_mm", "y_mm", "z_mm"]
+    ]
+    spread = float(np.linalg.norm(p_full - p_full.mean(), axis=1).mean())
+    spread_half = float(np.linalg.norm(p_half - p_half.mean(), axis=1).mean())
+    assert spread_half / spread == pytest.approx(500.0 / nominal, rel=1e-6)
+    free = AdjustParams(refine_sensor_from_rig=True)
     qa = up.store.read_table(ref, QA)
     gate = qa[qa["gate"] == "scale"]
     assert (
