@@ -23,14 +23,16 @@ def run(args: argparse.Namespace) -> int:
     from flows.plan_design import plan_stage_params
     from tasks.stages import plan
 
-    params = plan_stage_params(args)
-    result, reasons, pred, ct = plan.plan_and_predict(params)
+    with plan.one_blas_thread():  # nothing else runs in this process (see one_blas_thread)
+        params = plan_stage_params(args)
+        result, reasons, pred, ct = plan.plan_and_predict(params)
     out = plan.summary(result, pred, ct, params)
     if args.json:
         print(json.dumps(out, default=float))
         return 0
     print(
         f"{out['n_stations']} stations, {out['n_images']} images, {out['plate_views']} plate views"
+        f" (calibration: {out['calibration_mode']})"
     )
     if "predicted_flatness_u_mm" in out:
         mode = out["predicted_weakest_mode"]
@@ -41,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
             f"{worst['sz_mm']:.4f} mm at x={worst['x_mm']:.0f} y={worst['y_mm']:.0f} mm "
             f"(prediction {out['prediction_seconds']:.1f} s)"
         )
+        if "prediction_note" in out:
+            print(out["prediction_note"])
     else:
         print(out.get("prediction_note", "no prediction"))
     parts = ", ".join(f"{k} {v:.0f} s" for k, v in out["campaign_breakdown_s"].items())

@@ -18,6 +18,12 @@ class AdjustParams(Params):
     refine_focal_length: bool = False  # self-calibration per camera: fx, fy
     refine_principal_point: bool = False  # cx, cy
     refine_distortion: bool = False  # k1, k2, p1, p2, k3 (in the weighted steps, see below)
+    # Per-image intrinsics: each image's offset from its camera's value ("f": fx and fy
+    # together, the principal distance; "cx", "cy"), unknowns of the weighted steps, of the
+    # rejection's judgement and of the covariance. For a hand-held camera whose focus (and
+    # so its principal distance) moves between exposures; each needs its camera's value free
+    # (refine_focal_length for "f", refine_principal_point for "cx", "cy").
+    per_image_intrinsics: tuple[Literal["f", "cx", "cy"], ...] = ()
     loss: Literal["huber", "cauchy", "soft_l1", "trivial"] = "huber"
     loss_scale_sigmas: float = Field(default=3.0, gt=0.0, le=1000.0, allow_inf_nan=False)
     reject_k: float = Field(default=5.0, ge=2.0, le=100.0, allow_inf_nan=False)
@@ -32,6 +38,12 @@ class AdjustParams(Params):
     fixed_station: int | None = Field(default=None, ge=0)
     min_rays: int = Field(default=2, ge=2, le=100)
     compute_covariance: bool = True
+    # With no bar or known distance the network's scale is undetermined and would drift with
+    # the run's parameters: the adjusted network is then scaled so that the refined rig
+    # baseline has this length (None: the input rig's), so that the relative values of
+    # scale-free runs of one rig share one unit. The adjust stage passes the self-calibration's
+    # nominal baseline (calibrate.nominal.baseline_mm).
+    scale_free_baseline_mm: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
     eccentricity_passes: int = Field(default=2, ge=0, le=10)
     """Correct the image points for perspective eccentricity (`eccentricity`) and step the
     weighted adjustment again, this many times; 0 = adjust the ellipse centres as measured."""

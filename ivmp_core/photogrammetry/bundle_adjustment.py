@@ -52,6 +52,11 @@ from ivmp_core.photogrammetry.colmap_model import (
 from ivmp_core.photogrammetry.covariance import network_sigma0
 from ivmp_core.photogrammetry.datum import DATUM_DESCRIPTION, antenna_from_world
 from ivmp_core.photogrammetry.factored_covariance import FactoredCovariance
+from ivmp_core.photogrammetry.image_intrinsics import (
+    centre_image_offsets,
+    check_image_terms,
+    image_offset_summary,
+)
 from ivmp_core.photogrammetry.network import (
     Network,
     weighted_refinement,
@@ -184,6 +189,7 @@ def _check_inputs(
 ) -> None:
     check_bar_specs(bars)
     check_rig_fits_images(rig, images)
+    check_image_terms(params)
     if params.sigma0_min >= params.sigma0_max:
         raise InputError("adjust: sigma0_min must be below sigma0_max")
     if len(tracks) < 6:
@@ -204,7 +210,12 @@ def _refine(
     mode the images hardly see and the bars (one along x, one along y) measure."""
     model = solved.model
     net, targets, stations = to_network(
-        model, solved.rig, (free, free), params.refine_sensor_from_rig, params.anisotropic_weights
+        model,
+        solved.rig,
+        (free, free),
+        params.refine_sensor_from_rig,
+        params.anisotropic_weights,
+        params.per_image_intrinsics,
     )
     distances = None
     if free and params.refine_sensor_from_rig:
@@ -213,7 +224,8 @@ def _refine(
     used = np.arange(len(net.uv))
     fixed_index = stations.index(solved.fixed_station)
     # Distortion is only refined here, from pycolmap's optimum: allow steps to convergence.
-    n_steps = max(params.weighted_steps, 20) if params.refine_distortion else params.weighted_steps
+    fitting = params.refine_distortion or params.per_image_intrinsics
+    n_steps = max(params.weighted_steps, 20) if fitting else params.weighted_steps
     steps = weighted_refinement(net, used, fixed_index, n_steps, distances)
     measured_uv = net.uv.copy()
     semi_major = observations["semi_major_px"].to_numpy(dtype=float)[model.obs["obs_index"]]
@@ -222,6 +234,7 @@ def _refine(
         ecc = network_eccentricity(net, semi_major, params.eccentricity_neighbours)
         net.uv = measured_uv - ecc.bias_px
         steps += weighted_refinement(net, used, fixed_index, max(n_steps, 3), distances)
+    centre_image_offsets(net)
     return _Refined(net, targets, stations, used, steps, ecc, distances)
 
 
@@ -231,9 +244,12 @@ def _scale_by_bars(
     point_of: dict[str, int],
     n_img: dict[str, int],
     params: AdjustParams,
+    rig_t_mm: np.ndarray,
 ) -> _Scale:
     """With the rig's relative pose refined, the bars' certificates set the scale (a similarity
-    about the origin, applied to `net` in place); otherwise the calibrated baseline does."""
+    about the origin, applied to `net` in place); otherwise the calibrated baseline does. With
+    neither, the refined baseline is set to `params.scale_free_baseline_mm` (else the input
+    rig's `rig_t_mm` length): a stated unit instead of whatever the solver drifted to."""
     end_ids = {t for b in bars for t in (b.target_id_a, b.target_id_b)}  # bars and distances
     if not params.refine_sensor_from_rig:
         return _Scale(1.0, 0.0, "calibrated baseline", False)
@@ -244,7 +260,13 @@ def _scale_by_bars(
         note = "scale bars (rig relative pose refined)"
         scaled = True
     except InputError:
-        note = "NONE: no bar measured; baseline refined, scale undetermined"
+        gauge = params.scale_free_baseline_mm or float(np.linalg.norm(rig_t_mm))
+        refined = float(np.linalg.norm(net.assistant_from_main[:3, 3]))
+        scale = gauge / refined if refined > 0.0 else 1.0
+        note = (
+            "NONE: no bar measured; baseline refined, scale undetermined (lengths in units that"
+            f" make the rig baseline {gauge:g})"
+        )
     net.X *= scale
     net.t *= scale
     net.assistant_from_main[:3, 3] *= scale
@@ -394,7 +416,7 @@ def adjust(
     end_ids = {t for b in bars for t in (b.target_id_a, b.target_id_b)}  # bars and distances
     n_img = {str(k): int(v) for k, v in model.obs["target_id"].value_counts().items()}
     point_of = {t: i for i, t in enumerate(targets)}
-    scaling = _scale_by_bars(net, bars, point_of, n_img, params)
+    scaling = _scale_by_bars(net, bars, point_of, n_img, params, np.asarray(rig.t_mm))
     panel = np.array([i for i, t in enumerate(targets) if t not in bar_ids], dtype=int)
     if len(panel) < 3:
         raise InputError(f"only {len(panel)} panel targets were adjusted; need >= 3")
@@ -453,6 +475,7 @@ def adjust(
         "rejection_bounded": solved.bounded,
         "calibration_uncertainty": _calibration_uncertainty(free, rig_covariance, params),
         "calibration_share_of_variance": cov.calibration_share,
+        "per_image_intrinsics": image_offset_summary(net),
         "seconds": seconds,
     }
     qa = qa_table(params, summary, net, residuals, bars_df, points3d, poses, points, rig, final_rig)

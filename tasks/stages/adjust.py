@@ -25,8 +25,10 @@ import numpy as np
 from ivmp_core.flatness.surface_membership import SurfaceSelectionParams, select_surface
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.adjust_params import AdjustParams
+from ivmp_core.photogrammetry.adjust_tables import surface_min_rays
 from ivmp_core.photogrammetry.bundle_adjustment import adjust
 from ivmp_core.photogrammetry.scale_bars import ScaleBarSpec
+from tasks.self_calibration import self_calibration_of
 from tasks.stage import StageResult, StageSpec, run_stage_naming_errors
 from tasks.storage.covariance_table import blocks_to_table, factored_to_table
 from tasks.storage.schemas import (
@@ -47,8 +49,12 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # (surface_selection.json); v7: summary records redundancy and whether a covariance was
 # computed (adjust.compute_covariance = false writes none); v8: self-calibration fits the
 # distortion before each rejection round (`robust_solve._fit_distortion`), and observes the
-# scale bars in its weighted steps and covariance (`sparse_covariance.condition_on_distances`).
-SPEC = StageSpec("adjust", 8)
+# scale bars in its weighted steps and covariance (`sparse_covariance.condition_on_distances`);
+# v9: adjust.per_image_intrinsics (per-image principal distance / point as unknowns; the
+# summary's per_image_intrinsics gives their offsets); the min-rays gate counts the surface
+# targets, the off-surface ones get a row of their own (min_rays_off_surface, not gated).
+# 10: with no bar or distance, the refined baseline is set to the nominal one (a stated unit).
+SPEC = StageSpec("adjust", 10)
 
 
 class AdjustStageParams(Params):
@@ -81,6 +87,11 @@ def _compute(
     writer: StageWriter, params: AdjustStageParams, inputs: dict[str, StageRef], store: Store
 ) -> None:
     given = adjust_inputs(store, inputs)
+    adjust_params = params.adjust
+    own = self_calibration_of(inputs["calibrate"].dir)
+    if own is not None and adjust_params.scale_free_baseline_mm is None:
+        # Without bars the unit is the self-calibration's nominal baseline (calibrate.nominal).
+        adjust_params = adjust_params.model_copy(update={"scale_free_baseline_mm": own.baseline_mm})
     result = adjust(
         given.observations,
         given.images,
@@ -89,7 +100,7 @@ def _compute(
         given.tracks,
         given.recon_points,
         params.scale_bars,
-        params.adjust,
+        adjust_params,
         given.rig_covariance,
     )
     points = result.points3d.assign(panel=None)
@@ -114,6 +125,7 @@ def _compute(
             + "; ".join(f"{t}: {r}" for t, r in sorted(selection.reasons.items())[:5]),
             file=sys.stderr,
         )
+    qa = surface_min_rays(result.qa, result.points3d, selection.on_surface, params.adjust)
     writer.write_table(POINTS3D, points[POINTS3D.column_names])
     if result.covariance is not None:
         ids = list(points["target_id"])
@@ -123,17 +135,17 @@ def _compute(
     writer.write_table(RESIDUALS, result.residuals)
     writer.write_table(REJECTED_OBSERVATIONS, result.rejected)
     writer.write_table(ADJUSTED_POSES, result.poses)
-    writer.write_table(QA, result.qa)
+    writer.write_table(QA, qa)
     summary = _json_safe(dict(result.summary))
     summary["rig_used"] = json.loads(result.rig.model_dump_json())
     summary["n_points"] = int(len(points))
-    summary["qa_passed"] = bool(result.qa["passed"].all()) if len(result.qa) else True
+    summary["qa_passed"] = bool(qa["passed"].all()) if len(qa) else True
     writer.write_json("adjust_summary.json", summary)
     model_dir = writer.file("colmap/.keep").parent
     result.model.write(str(model_dir))
     (model_dir / ".keep").unlink(missing_ok=True)
     # A failed gate is a result the report shows, not a crash; say it where the user looks.
-    for gate in result.qa[~result.qa["passed"]].to_dict(orient="records"):
+    for gate in qa[~qa["passed"]].to_dict(orient="records"):
         detail = f" - {gate['detail']}" if gate["detail"] else ""
         print(
             f"adjust: QA gate {gate['gate']} failed: {gate['value']:.4g} {gate['unit']} "

@@ -30,7 +30,15 @@ from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import COVERAGE, PLAN_IMAGES, PREDICTED_POINTS, STATIONS
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("plan", 4)  # 4: the prediction fitted to rendered runs (sigma, plate, MC bias)
+SPEC = StageSpec("plan", 5)  # 4: the prediction fitted to rendered runs (sigma, plate, MC bias)
+# 5: the prediction follows calibrate.mode (self-calibration: no plate prior, no plate views)
+
+
+SELF_NOTE = (
+    "the prediction assumes self-calibration (no plate campaign): the self-calibrating "
+    "adjustment's own covariance, whose sigmas were 0.66-0.68x the errors in y and z on "
+    "rendered quick demos (bench/self_calibration.py --seeds 301-305): not validated"
+)
 
 
 def kinematics_from(devices: DevicesConfig) -> CampaignKinematics:
@@ -79,26 +87,49 @@ def check_plate_views(views: ViewParams) -> None:
         )
 
 
+def one_blas_thread() -> Any:
+    """A context with BLAS on one thread (process-wide, so only where nothing else runs: the
+    design, made before a run starts, and `ivmp plan`). The prediction is many dense solves of
+    a few hundred unknowns (eigh, inv); OpenBLAS's threads gain nothing at that size on 2 cores
+    and, when the machine is busy, spin: an eigh of the 0.002 mm design's covariance took 70x
+    the CPU of one thread (bench/design_speed.py). Results differ by float round-off only."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def plate_views_of(params: PlanStageParams) -> int:
+    """The plate views the campaign takes: none when the rig calibrates itself."""
+    return 0 if params.predict.calibration_mode == "self" else int(params.views.n_views)
+
+
 def design_config(params: PlanStageParams) -> Design:
     """The design to ``params.plan.target_flatness_u_mm`` (see `design_search`)."""
-    check_plate_views(params.views)
-    return design_plan(
-        build_scene(params.scene),
-        params.rig,
-        params.plan,
-        params.views,
-        params.plate,
-        params.kinematics,
-        params.predict,
-        progress=lambda line: print(line, file=sys.stderr, flush=True),
-    )
+    if plate_views_of(params):
+        check_plate_views(params.views)
+    with one_blas_thread():
+        return design_plan(
+            build_scene(params.scene),
+            params.rig,
+            params.plan,
+            params.views,
+            params.plate,
+            params.kinematics,
+            params.predict,
+            progress=lambda line: print(line, file=sys.stderr, flush=True),
+        )
 
 
 def plan_and_predict(
     params: PlanStageParams,
 ) -> tuple[Plan, list[str], Prediction | str | None, Any]:
-    """The plan (design moves replayed), why each station is in it, its prediction, its time."""
-    check_plate_views(params.views)
+    """The plan (design moves replayed), why each station is in it, its prediction, its time.
+
+    BLAS threads as the caller has them: inside a run the calibration runs beside this stage
+    in the same process, and a process-wide limit would change its round-off (`ivmp plan`,
+    which runs nothing else, calls this under `one_blas_thread`)."""
+    if plate_views_of(params):
+        check_plate_views(params.views)
     scene = build_scene(params.scene)
     plan, views, reasons = replay_design(scene, params.rig, params.plan, params.views)
     pred: Prediction | str | None = None
@@ -111,7 +142,8 @@ def plan_and_predict(
             if params.plan.target_flatness_u_mm is not None:
                 raise
             pred = f"no prediction: {exc}"  # e.g. the quick camera's dots are below 4 px
-    return plan, reasons, pred, campaign_time(plan.stations, params.kinematics, views.n_views)
+    views_taken = plate_views_of(params.model_copy(update={"views": views}))
+    return plan, reasons, pred, campaign_time(plan.stations, params.kinematics, views_taken)
 
 
 def summary(plan: Plan, pred: Prediction | str | None, ct: Any, params: PlanStageParams) -> dict:
@@ -127,7 +159,9 @@ def summary(plan: Plan, pred: Prediction | str | None, ct: Any, params: PlanStag
         # What the simulated clock measures (`campaign_s`): the stations, the plate campaign apart.
         "predicted_acquisition_s": ct.total_s - ct.breakdown["calibrating"],
         "campaign_breakdown_s": ct.breakdown,
-        "plate_views": int(params.views.n_views),
+        "plate_views": plate_views_of(params),
+        # Which calibration the prediction assumes: the plate campaign's, or self-calibration.
+        "calibration_mode": params.predict.calibration_mode,
         "design_moves": list(params.plan.design_moves),
     }
     if params.plan.target_flatness_u_mm is not None:
@@ -135,6 +169,8 @@ def summary(plan: Plan, pred: Prediction | str | None, ct: Any, params: PlanStag
     if isinstance(pred, str):
         out["prediction_note"] = pred
     elif pred is not None:
+        if params.predict.calibration_mode == "self":
+            out["prediction_note"] = SELF_NOTE
         out.update(
             predicted_flatness_u_mm=pred.flatness_u_mm,
             predicted_observations=pred.n_observations,
