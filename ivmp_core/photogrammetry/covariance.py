@@ -169,16 +169,24 @@ def datum_basis(X: np.ndarray, scale: bool) -> np.ndarray:
     return np.stack(cols, 1)
 
 
+def sigma0_of(res: np.ndarray, n_unknowns: int, scale_free: bool) -> tuple[float, int]:
+    """(sigma0 a posteriori, redundancy) from the weighted residuals and the unknowns' count,
+    with the datum defect of a free network (6, or 7 when the scale is free)."""
+    redundancy = len(res) - n_unknowns + (7 if scale_free else 6)
+    if redundancy <= 0:
+        raise InputError(
+            f"{len(res) // 2} observations cannot determine {n_unknowns} unknowns (no redundancy):"
+            " too few observations are left (too few targets seen, or too many rejected: see"
+            " adjust.reject_k and adjust.max_reject_fraction)"
+        )
+    return float(np.sqrt(res @ res / redundancy)), int(redundancy)
+
+
 def network_sigma0(net: Network, used: np.ndarray, scale_free: bool) -> tuple[float, int]:
     """(sigma0 a posteriori, redundancy) of the adjusted network without its covariance (the
     same figures `network_covariance` reports; for adjust.compute_covariance = false)."""
     jac, res = jacobian(net, used)
-    redundancy = len(res) - jac.shape[1] + (7 if scale_free else 6)
-    if redundancy <= 0:
-        raise InputError(
-            f"{len(res) // 2} observations cannot determine {jac.shape[1]} unknowns (no redundancy)"
-        )
-    return float(np.sqrt(res @ res / redundancy)), int(redundancy)
+    return sigma0_of(res, jac.shape[1], scale_free)
 
 
 def network_covariance(
@@ -201,15 +209,8 @@ def network_covariance(
     jac, res = jacobian(net, used)
     n_mat = (jac.T @ jac).toarray()
     m = n_mat.shape[0]
+    sigma0, redundancy = sigma0_of(res, m, scale_free)
     defect = 7 if scale_free else 6
-    redundancy = len(res) - m + defect
-    if redundancy <= 0:
-        raise InputError(
-            f"{len(res) // 2} observations cannot determine {m} unknowns (no redundancy): too "
-            "few observations are left (too few targets seen, or too many rejected: see "
-            "adjust.reject_k and adjust.max_reject_fraction)"
-        )
-    sigma0 = float(np.sqrt(res @ res / redundancy))
     diag = np.diag(n_mat).copy()
     if (diag <= 0).any():
         raise InputError(f"{int((diag <= 0).sum())} unknowns are not observed at all")

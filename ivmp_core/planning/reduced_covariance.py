@@ -25,7 +25,12 @@ import numpy as np
 import scipy.sparse as sp
 
 from ivmp_core.errors import InputError
-from ivmp_core.photogrammetry.covariance import NetworkCovariance, consider_normals, datum_basis
+from ivmp_core.photogrammetry.covariance import (
+    NetworkCovariance,
+    consider_normals,
+    datum_basis,
+    sigma0_of,
+)
 from ivmp_core.photogrammetry.network import Network, jacobian
 
 _UNDETERMINED = (
@@ -57,13 +62,8 @@ def reduced_network_covariance(
     """`network_covariance`'s result (same arguments, same fields) by pose elimination."""
     jac, res = jacobian(net, used)
     m = jac.shape[1]
+    sigma0, redundancy = sigma0_of(res, m, scale_free)
     defect = 7 if scale_free else 6
-    redundancy = len(res) - m + defect
-    if redundancy <= 0:
-        raise InputError(
-            f"{len(res) // 2} observations cannot determine {m} unknowns (no redundancy)"
-        )
-    sigma0 = float(np.sqrt(res @ res / redundancy))
     n_f = len(net.R)
     mf = 6 * n_f
     jac = jac.tocsc()
