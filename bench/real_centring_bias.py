@@ -43,9 +43,7 @@ station's. Nothing tuned: radii, predictors and the list were fixed before the f
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -58,7 +56,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from real_dot_surroundings import gradients, viewing  # noqa: E402
 from real_field_regression import neighbour_correlation, regress  # noqa: E402
-from real_network import _adjusted_model, stage_dirs  # noqa: E402
+from real_network import stored_run_args  # noqa: E402
 from real_residual_field import _field, adjust_with  # noqa: E402
 
 from ivmp_core.photogrammetry.colmap_model import to_network  # noqa: E402
@@ -206,13 +204,7 @@ def classes(rows: pd.DataFrame, g: pd.DataFrame) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", required=True)
-    ap.add_argument("--steps", type=int, default=8)
-    args = ap.parse_args()
-    store = Path(os.environ.get("IVMP_STORE", ROOT / "artifacts"))
-    dirs = stage_dirs(store, args.run)
-    model, rig, _ = _adjusted_model(dirs)
+    args, dirs, model, rig = stored_run_args(__doc__, steps=8)
     base, labels, _ = to_network(model, rig, (INTRINSIC_NAMES, INTRINSIC_NAMES), True, True)
     # Everything in the network's observation order.
     order = model.obs["obs_index"].to_numpy()

@@ -175,6 +175,22 @@ def stage_dirs(store: Path, run_id: str) -> dict[str, Path]:
     return {k: Path(v["dir"]) for k, v in record["stages"].items()}
 
 
+def stored_run_args(doc: str, steps: int) -> tuple[Any, dict[str, Path], Any, Any]:
+    """The `--run RUN [--steps N]` command line of the real-run benches: (args, the run's stage
+    directories in $IVMP_STORE (default ./artifacts), its final adjustment's model and rig)."""
+    import argparse
+    import os
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--steps", type=int, default=steps)
+    args = ap.parse_args()
+    store = Path(os.environ.get("IVMP_STORE", Path(__file__).resolve().parents[1] / "artifacts"))
+    dirs = stage_dirs(store, args.run)
+    model, rig, _ = _adjusted_model(dirs)
+    return args, dirs, model, rig
+
+
 def _adjusted_model(dirs: dict[str, Path]) -> tuple[Any, Any, pd.DataFrame]:
     """(ColmapModel of the final adjustment's used observations, eccentricity-corrected, its
     rig, the used residual rows) from a stored run."""

@@ -25,9 +25,7 @@ Nothing here was tuned: the candidate list was fixed before the first run of thi
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 import sys
 from collections.abc import Callable
 from dataclasses import replace
@@ -40,7 +38,7 @@ from scipy.sparse.linalg import spsolve
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
-from real_network import _adjusted_model, stage_dirs  # noqa: E402
+from real_network import stored_run_args  # noqa: E402
 
 from ivmp_core.photogrammetry.colmap_model import to_network  # noqa: E402
 from ivmp_core.photogrammetry.network import (  # noqa: E402
@@ -277,13 +275,7 @@ def print_run(dirs: dict[str, Path], summary: dict) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", required=True)
-    ap.add_argument("--steps", type=int, default=12)
-    args = ap.parse_args()
-    store = Path(os.environ.get("IVMP_STORE", ROOT / "artifacts"))
-    dirs = stage_dirs(store, args.run)
-    model, rig, _ = _adjusted_model(dirs)
+    args, dirs, model, rig = stored_run_args(__doc__, steps=12)
     free = INTRINSIC_NAMES
     base, _, stations = to_network(model, rig, (free, free), True, True)
     counts = np.bincount(base.frame)
