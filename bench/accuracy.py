@@ -82,15 +82,25 @@ class Truth:
     flatness_mm: float
 
 
-def simulate(scene_p: SceneParams, seed: int, pose_errors: bool, centres: str = "image") -> Truth:
+def simulate(
+    scene_p: SceneParams,
+    seed: int,
+    pose_errors: bool,
+    centres: str = "image",
+    stations: pd.DataFrame | None = None,
+    rig: Rig | None = None,
+) -> Truth:
     """The scene observed from its planned stations (perturbed by positioning errors);
-    ``centres``: `ObservationNoise.centres` ("projected": no perspective eccentricity)."""
+    ``centres``: `ObservationNoise.centres` ("projected": no perspective eccentricity);
+    ``stations``: a STATIONS table (default: the paper's plan); ``rig``: the true rig
+    (default: `default_rig`)."""
     scene = build_scene(scene_p)
-    rig = default_rig()
-    plan = plan_stations(scene, rig, PlanParams())
+    rig = rig or default_rig()
+    if stations is None:
+        stations = plan_stations(scene, rig, PlanParams()).stations
     rng = np.random.default_rng(1000 + seed)
     poses = {}
-    for _, row in plan.stations.iterrows():
+    for _, row in stations.iterrows():
         w = planned_pose(row)
         if pose_errors:
             d = np.eye(4)
@@ -132,22 +142,29 @@ def noisy(t: Truth, seed: int) -> pd.DataFrame:
     return obs
 
 
-def calibration(rig: Rig, seed: int | None) -> tuple[Rig, np.ndarray | None]:
+def calibration(
+    rig: Rig,
+    seed: int | None,
+    views: Any = None,
+    plate: Any = None,
+    noise_px: float = CAL_NOISE_PX,
+) -> tuple[Rig, np.ndarray | None]:
     """The rig a plate campaign gives and its (24, 24) covariance (None: the true rig,
     "calibrated exactly", no covariance).
 
     Observation level, like the rest of this bench: the calibrate stage's plate presentations
     (`plate_views`, 16 views of the 13 x 9 dot plate at 2.2-3.2 m), the dot centres projected with
     the true cameras plus `CAL_NOISE_PX` noise, then `calibrate_rig_from_views` as the stage runs
-    it (OpenCV mono + stereo, k3 estimated)."""
+    it (OpenCV mono + stereo, k3 estimated). ``views`` / ``plate``: another campaign (its
+    `ViewParams`, whose seed is replaced by ``seed``, and `PlateParams`); ``noise_px``: the dot
+    centres' noise."""
     if seed is None:
         return rig, None
     from ivmp_core.simulation.calibration_views import PlateParams, ViewParams
     from ivmp_core.simulation.plate_observations import calibrate_projected_plates
 
-    cal, _ = calibrate_projected_plates(
-        rig, PlateParams(), ViewParams(seed=seed), seed, CAL_NOISE_PX
-    )
+    views = (views or ViewParams()).model_copy(update={"seed": seed})
+    cal, _ = calibrate_projected_plates(rig, plate or PlateParams(), views, seed, noise_px)
     cams = {}
     for cam, c in (("main", cal.main), ("assistant", cal.assistant)):
         k = c.camera_matrix

@@ -60,8 +60,7 @@ def simulated_clock_s(stations: pd.DataFrame) -> float:
 
 
 def clock_table(target_u_mm: float) -> None:
-    from flows.plan_command import plan_stage_params
-
+    from flows.plan_design import plan_stage_params
     from tasks.stages.plan import plan_and_predict
 
     print("\npredicted vs simulated clock (acquisition, s; ratio = predicted / simulated)\n")

@@ -16,10 +16,11 @@ the table gives the binomial probability of the observed count or fewer under 95
 
 Usage: .venv/bin/python bench/coverage_rendered.py [--seeds 31-50] [--full] [--store DIR]
        [--port 4291] [--set KEY=VALUE ...]
-       .venv/bin/python bench/coverage_rendered.py --rescore --store DIR [--full] [--port P]
+       .venv/bin/python bench/coverage_rendered.py --rescore [adjust] --store DIR [--full] [--port P]
        .venv/bin/python bench/coverage_rendered.py [--full] --summarise LOG [LOG ...]
 (the --rescore form reruns the flatness and report stages of the demo runs already stored in
-DIR with the current code: a change of the interval's model scored without rendering again; the
+DIR with the current code: a change of the interval's model scored without rendering again;
+`--rescore adjust` reruns from the adjust stage, for a change of the adjustment; the
 --summarise form prints the table of the seed lines of earlier runs, e.g. one seed range split
 over several processes with their own --store and --port)
 Quick mode takes ~1 min per seed on an idle 2-core machine (longer when shared); --full is
@@ -101,10 +102,13 @@ def stored_demo_runs(store: Path) -> dict[int, str]:
     return runs
 
 
-def rescore_seed(seed: int, run_id: str, env: dict[str, str], sets: list[str]) -> dict[str, object]:
-    """Rerun a stored demo run's flatness and report stages with the current code, and score
-    it: the interval's model can be changed and checked without rendering again."""
-    cmd = [sys.executable, "-m", "flows.cli", "rerun", run_id, "--from", "flatness", "--json"]
+def rescore_seed(
+    seed: int, run_id: str, env: dict[str, str], sets: list[str], stage: str = "flatness"
+) -> dict[str, object]:
+    """Rerun a stored demo run from ``stage`` (flatness or adjust) with the current code, and
+    score it: the interval's model or the adjustment can be changed and checked without
+    rendering again."""
+    cmd = [sys.executable, "-m", "flows.cli", "rerun", run_id, "--from", stage, "--json"]
     for s in sets:
         cmd += ["--set", s]
     return scored_run(seed, cmd, env)
@@ -166,8 +170,10 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument(
         "--rescore",
-        action="store_true",
-        help="rerun the flatness and report of the demo runs already in --store (current code)",
+        nargs="?",
+        const="flatness",
+        choices=["flatness", "adjust"],
+        help="rerun the demo runs already in --store from this stage (default flatness; current code)",
     )
     ap.add_argument(
         "--summarise",
@@ -197,11 +203,11 @@ def main() -> int:
     stored = stored_demo_runs(root / "store") if args.rescore else {}
     seeds = sorted(stored) if args.rescore else _seeds(args.seeds)
     if args.rescore:
-        print(f"rescoring {len(stored)} stored runs (flatness and report rerun)", flush=True)
+        print(f"rescoring {len(stored)} stored runs (rerun from {args.rescore})", flush=True)
     try:
         for seed in seeds:
             if args.rescore:
-                r = rescore_seed(seed, stored[seed], env, args.set)
+                r = rescore_seed(seed, stored[seed], env, args.set, args.rescore)
             else:
                 r = run_seed(seed, args.full, env, args.set)
             rows.append(r)

@@ -228,10 +228,23 @@ def _refine(
     n_steps = max(params.weighted_steps, 20) if fitting else params.weighted_steps
     steps = weighted_refinement(net, used, fixed_index, n_steps, distances)
     measured_uv = net.uv.copy()
-    semi_major = observations["semi_major_px"].to_numpy(dtype=float)[model.obs["obs_index"]]
+    rows = model.obs["obs_index"]
+    semi_major = observations["semi_major_px"].to_numpy(dtype=float)[rows]
+    semi_minor = observations["semi_minor_px"].to_numpy(dtype=float)[rows]
+    edge_width = (
+        observations["edge_width_px"].to_numpy(dtype=float)[rows]
+        if "edge_width_px" in observations
+        else None
+    )
     ecc = None
     for _ in range(params.eccentricity_passes):
-        ecc = network_eccentricity(net, semi_major, params.eccentricity_neighbours)
+        ecc = network_eccentricity(
+            net,
+            semi_major,
+            params.eccentricity_neighbours,
+            semi_minor_px=semi_minor,
+            edge_width_px=edge_width,
+        )
         net.uv = measured_uv - ecc.bias_px
         steps += weighted_refinement(net, used, fixed_index, max(n_steps, 3), distances)
     centre_image_offsets(net)

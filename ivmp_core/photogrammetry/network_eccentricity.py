@@ -13,7 +13,14 @@ prediction needs is known:
   `max_plane_rms_fraction` of its radius: an edge, a stand-off target) gets no correction,
   and is counted;
 - its radius: measured, not assumed -- the median over its images of the measured semi-major
-  axis over the one a 1 mm radius target would have there;
+  axis over the one a 1 mm radius target would have there. Both sides as an ellipse fit sees
+  them: the measured axis with the blur's inward shift of a curved edge added back
+  (`blur_corrected_axes_px`: 5-6 % on a foreshortened 4 px dot), the unit one through the
+  lens's distortion (`distorted_images_px`: 4-5 % smaller 700 px off-centre under the quick
+  lens). Left out, both shrank the radius by 2-6 % with the dot's size and place in the image,
+  so the correction (~ radius^2) missed 4-12 % of every bias; that remainder, a few
+  thousandths of a pixel, bent a self-calibrated network along the panel by 25 um (rendered
+  quick demo, bench/eccentricity_radius.py);
 - the lens: intrinsics with distortion per camera (`centre_bias_px(..., dist)`).
 
 The bias is then subtracted from the *measured* points and the adjustment steps again
@@ -28,7 +35,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ivmp_core.photogrammetry.network import Network, camera_points
-from ivmp_core.targets.centre_bias import centre_bias_px, ellipse_axes_px
+from ivmp_core.targets.centre_bias import (
+    blur_corrected_axes_px,
+    centre_bias_px,
+    distorted_images_px,
+)
 
 
 @dataclass(frozen=True)
@@ -71,12 +82,16 @@ def network_eccentricity(
     semi_major_px: np.ndarray,
     neighbours: int = 8,
     max_plane_rms_fraction: float = 0.02,
+    semi_minor_px: np.ndarray | None = None,
+    edge_width_px: np.ndarray | None = None,
 ) -> Eccentricity:
     """Predict the eccentricity of every observation of ``net`` (see the module docstring).
 
     Args:
         net: the adjusted network (its ``uv`` are not used).
         semi_major_px: (n,) measured semi-major axis of each observation's ellipse, px.
+        semi_minor_px, edge_width_px: (n,) its semi-minor axis and edge width, px: the blur
+            correction of the measured axis (None: none).
         neighbours, max_plane_rms_fraction: the local-plane normal (module docstring).
     """
     normal, planar = local_normals(net.X, neighbours, max_plane_rms_fraction)
@@ -91,8 +106,11 @@ def network_eccentricity(
         k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         cams.append((on, k, np.asarray(dist)))
         if len(on):
-            unit[on] = ellipse_axes_px(k, pc[on], nc[on], 1.0)[:, 0]
-    ratio = np.asarray(semi_major_px, dtype=np.float64) / unit
+            unit[on] = distorted_images_px(k, np.asarray(dist), pc[on], nc[on], 1.0)[1][:, 0]
+    major = np.asarray(semi_major_px, dtype=np.float64)
+    if semi_minor_px is not None:
+        major = blur_corrected_axes_px(major, semi_minor_px, edge_width_px)[:, 0]
+    ratio = major / unit
     radius = np.full(len(net.X), np.nan)
     order = np.argsort(net.point, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(net.point[order]) != 0])

@@ -18,11 +18,12 @@ import numpy as np
 import pandas as pd
 
 from ivmp_core.errors import InputError
-from ivmp_core.geometry.camera_model import CAMERAS, Rig
+from ivmp_core.geometry.camera_model import CAMERAS, CameraIntrinsics, Rig
 from ivmp_core.geometry.kinematics import invert
 from ivmp_core.params import Params
 from ivmp_core.simulation.render import ellipse_truth
 from ivmp_core.simulation.scene import Scene
+from ivmp_core.targets.centre_bias import distorted_images_px
 
 
 class ObservationNoise(Params):
@@ -56,6 +57,26 @@ class SimulatedObservations:
 def image_id_for(station_id: int, camera: str) -> str:
     """The acquisition's image naming (`tasks/stages/acquire.py`): ``s012_main``."""
     return f"s{station_id:03d}_{camera}"
+
+
+def _measured_axes(
+    scene: Scene, camera: CameraIntrinsics, cam_from_world: np.ndarray, target_ids: np.ndarray
+) -> np.ndarray:
+    """(n, 2) semi-axes px of the targets' distorted images, as an ideal ellipse fit sees them."""
+    index = {int(t): i for i, t in enumerate(scene.target_id.tolist())}
+    rows = np.array([index[int(t)] for t in target_ids], dtype=np.int64)
+    if not len(rows):
+        return np.zeros((0, 2))
+    r, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    _, axes = distorted_images_px(
+        camera.matrix,
+        camera.dist,
+        scene.centre_mm[rows] @ r.T + t,
+        scene.normal[rows] @ r.T,
+        scene.radius_mm[rows],
+        n_vertices=256,
+    )
+    return axes
 
 
 def simulate_observations(
@@ -95,7 +116,8 @@ def simulate_observations(
                     "height_px": int(intr.height_px),
                 }
             )
-            geo = ellipse_truth(scene, intr, rig.cam_from_rig(cam) @ rig_from_world)
+            cam_from_world = rig.cam_from_rig(cam) @ rig_from_world
+            geo = ellipse_truth(scene, intr, cam_from_world)
             b = noise.border_px
             with np.errstate(invalid="ignore"):
                 seen = (
@@ -109,6 +131,9 @@ def simulate_observations(
                 )
             g = geo[seen.to_numpy()]
             n = len(g)
+            # An ellipse fit measures the dot's distorted image, not its pinhole ellipse (4-5 %
+            # smaller along the radius 700 px off-centre under the quick lens).
+            axes = _measured_axes(scene, intr, cam_from_world, g["target_id"].to_numpy())
             duv = rng.normal(0.0, noise.noise_px, size=(n, 2))
             col_u, col_v = ("uc_px", "vc_px") if noise.centres == "image" else ("u_px", "v_px")
             code = np.array([code_of[int(t)] for t in g["target_id"]], dtype=np.int64)
@@ -118,8 +143,8 @@ def simulate_observations(
                         "image_id": image_id,
                         "u_px": g[col_u].to_numpy() + duv[:, 0],
                         "v_px": g[col_v].to_numpy() + duv[:, 1],
-                        "semi_major_px": g["major_px"].to_numpy(),
-                        "semi_minor_px": g["minor_px"].to_numpy(),
+                        "semi_major_px": axes[:, 0],
+                        "semi_minor_px": axes[:, 1],
                         "angle_deg": np.mod(g["angle_deg"].to_numpy(), 180.0),
                         "code_id": pd.array(np.where(code > 0, code, 0), dtype="Int64"),
                         "sigma_px": noise.noise_px,
@@ -130,7 +155,8 @@ def simulate_observations(
                         "contrast": 100.0,
                         "snr": 50.0,
                         "residual_px": noise.noise_px,
-                        "edge_width_px": 1.0,
+                        # No blur: nothing for `blur_corrected_axes_px` to add back.
+                        "edge_width_px": 0.0,
                         "peak_ratio": 1.0,
                         "n_edge_points": np.int64(64),
                         "polarity": "light",

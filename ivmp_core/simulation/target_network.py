@@ -53,10 +53,10 @@ def simulate(seed: int = 0, n_images: int = 24, grid: int = 7, sigma_mm: float =
             [np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)]
         )
         poses.append(_look_at(centre, rng.normal(0, 50, 3) * [1, 1, 0], (k % 4) * np.pi / 2))
-    poses = np.array(poses)
+    stacked = np.array(poses)
     cam = true_camera()
     img, pid, xy = [], [], []
-    for i, pose in enumerate(poses):
+    for i, pose in enumerate(stacked):
         pr = project(cam, np.repeat(pose[None], len(pts), 0), pts)
         inside = (np.abs(pr.xy_mm[:, 0]) < 17.5) & (np.abs(pr.xy_mm[:, 1]) < 11.5) & (pr.depth > 0)
         for q in np.flatnonzero(inside):
@@ -74,4 +74,4 @@ def simulate(seed: int = 0, n_images: int = 24, grid: int = 7, sigma_mm: float =
         distance_mm=np.array([np.linalg.norm(pts[b] - pts[a]) + rng.normal(0, 0.01)]),
         distance_sigma_mm=np.array([0.01]),
     )
-    return data, cam, poses, pts
+    return data, cam, stacked, pts

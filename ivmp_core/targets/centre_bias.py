@@ -7,7 +7,7 @@ maps to H diag(1, 1, -1/R^2) H^T, and the ellipse centre is that dual conic appl
 at infinity (0, 0, 1). The projected centre is K X0. Their difference is the bias; subtracting it
 from a measured ellipse centre gives the projected centre, which is what the bundle adjustment
 models. With the lens's distortion given, `centre_bias_px` takes the area centroid of the
-distorted image instead (`distorted_centroids_px`): distortion's curvature over the target adds
+distorted image instead (`distorted_images_px`): distortion's curvature over the target adds
 a shift that grows with the target's image size.
 
 For IVMP (f = 24 mm / 5.5 um = 4364 px, 2.5 m standoff, target plane tilted 45 deg to the
@@ -116,22 +116,29 @@ def projected_centres_px(camera_matrix: np.ndarray, centres_cam_mm: np.ndarray) 
     return p[:, :2] / p[:, 2:3]
 
 
-def distorted_centroids_px(
+def distorted_images_px(
     camera_matrix: np.ndarray,
     dist: np.ndarray | tuple[float, ...],
     centres_cam_mm: np.ndarray,
     normals_cam: np.ndarray,
     radius_mm: float | np.ndarray,
     n_vertices: int = 64,
-) -> np.ndarray:
-    """Area centroids (N, 2) px of the images of circles through a lens with Brown distortion.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Area centroids (N, 2) px and semi-axes (N, 2) px (major first) of the images of circles
+    through a lens with Brown distortion.
 
     The circle's rim is sampled at ``n_vertices`` points, projected and distorted, and the
-    polygon's area centroid taken (shoelace formula). Distortion bends the ellipse: its
-    curvature over the target moves the centroid by about ``k1 a^2 x`` (normalised units, a =
-    image radius), 0.005 px towards the centre at 3000 px from it for a 50 px dot under
-    IVMP's k1 = -0.045 -- a size-dependent shift a calibration with large plate dots would
-    otherwise absorb into its intrinsics and hand to the smaller panel targets.
+    polygon's area moments taken (Green's theorem). The axes are those of the ellipse with the
+    same second central moments (a uniform ellipse's are a^2 / 4 and b^2 / 4).
+
+    - Centroid: distortion bends the ellipse; its curvature over the target moves the centroid
+      by about ``k1 a^2 x`` (normalised units, a = image radius), 0.005 px towards the centre
+      at 3000 px from it for a 50 px dot under IVMP's k1 = -0.045 -- a size-dependent shift a
+      calibration with large plate dots would otherwise absorb into its intrinsics and hand to
+      the smaller panel targets.
+    - Axes: away from the image centre distortion scales a dot by its local derivative: under
+      the quick lens (k1 = -0.045) a dot 700 px from the centre images 4-5 % smaller along the
+      radius than its pinhole ellipse (`ellipse_axes_px`), which is what an ellipse fit measures.
     """
     k, x, n, r = _check(camera_matrix, centres_cam_mm, normals_cam, radius_mm)
     e1, e2 = _plane_bases(n)
@@ -141,14 +148,51 @@ def distorted_centroids_px(
         + np.sin(theta)[None, :, None] * e2[:, None, :]
     )
     xy = distort((rim[..., :2] / rim[..., 2:3]).reshape(-1, 2), dist).reshape(len(x), -1, 2)
-    uv = xy * np.array([k[0, 0], k[1, 1]]) + k[:2, 2]
-    u, v = uv[..., 0], uv[..., 1]
+    u, v = xy[..., 0] * k[0, 0] + k[0, 2], xy[..., 1] * k[1, 1] + k[1, 2]
+    u0, v0 = u.mean(axis=1, keepdims=True), v.mean(axis=1, keepdims=True)
+    u, v = u - u0, v - v0  # moments about a nearby origin: no cancellation
     u1, v1 = np.roll(u, -1, axis=1), np.roll(v, -1, axis=1)
     cross = u * v1 - u1 * v
     area = cross.sum(axis=1) / 2.0
     cu = ((u + u1) * cross).sum(axis=1) / (6.0 * area)
     cv = ((v + v1) * cross).sum(axis=1) / (6.0 * area)
-    return np.stack([cu, cv], axis=1)
+    iuu = ((u * u + u * u1 + u1 * u1) * cross).sum(axis=1) / (12.0 * area) - cu * cu
+    ivv = ((v * v + v * v1 + v1 * v1) * cross).sum(axis=1) / (12.0 * area) - cv * cv
+    iuv = ((u * v1 + 2.0 * u * v + 2.0 * u1 * v1 + u1 * v) * cross).sum(axis=1) / (
+        24.0 * area
+    ) - cu * cv
+    mom = np.stack([np.stack([iuu, iuv], -1), np.stack([iuv, ivv], -1)], -2)
+    eig = np.linalg.eigvalsh(mom)[:, ::-1]  # descending: major first
+    # An n-gon inscribed in a circle has sqrt((2 + cos(2 pi / n)) / 3) of its equivalent radius
+    # (0.9992 for 64 vertices); the affine part of the imaging keeps that ratio.
+    inscribed = np.sqrt((2.0 + np.cos(2.0 * np.pi / n_vertices)) / 3.0)
+    centroids = np.stack([cu + u0[:, 0], cv + v0[:, 0]], axis=1)
+    return centroids, 2.0 * np.sqrt(np.maximum(eig, 0.0)) / inscribed
+
+
+def blur_corrected_axes_px(
+    semi_major_px: np.ndarray, semi_minor_px: np.ndarray, edge_width_px: np.ndarray | None
+) -> np.ndarray:
+    """Semi-axes (N, 2) px of dots whose edges were fitted on a blurred image, the blur's
+    inward shift of a curved edge added back.
+
+    The steepest-gradient contour of a disc blurred by a Gaussian of sigma lies inside its
+    outline by sigma^2 / (2 rho), rho the outline's radius of curvature: at the ends of an
+    ellipse's major axis rho = b^2 / a, at the ends of its minor axis rho = a^2 / b. So a fit
+    measures a - sigma^2 a / (2 b^2) and b - sigma^2 b / (2 a^2): a foreshortened 4 px dot
+    with a 2 px edge comes out 5-6 % short along its major axis. sigma is extraction's edge
+    width / sqrt(2 pi) (the width of a Gaussian edge, `targets.measurement`). Rows without a
+    usable edge width (NaN, <= 0, or a blur as wide as the dot) are returned unchanged.
+    """
+    a = np.asarray(semi_major_px, dtype=np.float64)
+    b = np.asarray(semi_minor_px, dtype=np.float64)
+    if edge_width_px is None:
+        return np.stack([a, b], axis=1)
+    s2 = (np.asarray(edge_width_px, dtype=np.float64) / np.sqrt(2.0 * np.pi)) ** 2
+    ok = np.isfinite(s2) & (s2 > 0) & (b > 0) & (s2 < b * b)
+    s2 = np.where(ok, s2, 0.0)
+    aa, bb = np.where(a > 0, a, 1.0), np.where(b > 0, b, 1.0)
+    return np.stack([a + s2 * a / (2.0 * bb * bb), b + s2 * b / (2.0 * aa * aa)], axis=1)
 
 
 def centre_bias_px(
@@ -163,7 +207,7 @@ def centre_bias_px(
     Without ``dist`` (a pinhole camera) the image centre is the ellipse's centre (exact
     conic, perspective eccentricity only). With ``dist`` (k1, k2, p1, p2, k3: the measured
     centres are distorted pixels) it is the area centroid of the distorted image
-    (`distorted_centroids_px`), which an ellipse fit to the dot's edges follows to within a
+    (`distorted_images_px`), which an ellipse fit to the dot's edges follows to within a
     few thousandths of a pixel, and the projected centre is distorted too.
     """
     if dist is None:
@@ -172,7 +216,7 @@ def centre_bias_px(
         )
     k = np.asarray(camera_matrix, dtype=np.float64)
     d = np.asarray(dist, dtype=np.float64)
-    image = distorted_centroids_px(k, d, centres_cam_mm, normals_cam, radius_mm)
+    image = distorted_images_px(k, d, centres_cam_mm, normals_cam, radius_mm)[0]
     x = np.atleast_2d(np.asarray(centres_cam_mm, dtype=np.float64))
     centre = distort(x[:, :2] / x[:, 2:3], d) * np.array([k[0, 0], k[1, 1]]) + k[:2, 2]
     return image - centre

@@ -54,7 +54,9 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # summary's per_image_intrinsics gives their offsets); the min-rays gate counts the surface
 # targets, the off-surface ones get a row of their own (min_rays_off_surface, not gated).
 # 10: with no bar or distance, the refined baseline is set to the nominal one (a stated unit).
-SPEC = StageSpec("adjust", 10)
+# 11: the eccentricity's target radius from blur-corrected measured axes over distorted unit
+# axes (`network_eccentricity`), no longer 2-6 % short.
+SPEC = StageSpec("adjust", 11)
 
 
 class AdjustStageParams(Params):

@@ -60,3 +60,24 @@ def test_correction_removes_the_systematic_error(case: Case) -> None:
     systematic = {k: np.sqrt((np.mean(v, axis=0) ** 2).mean(axis=0)) for k, v in runs.items()}
     assert systematic[2][0] < 0.5 * systematic[0][0], systematic
     assert np.all(np.sqrt((fixed**2).mean(axis=(0, 1))) <= np.sqrt((plain**2).mean(axis=(0, 1))))
+
+
+def test_radius_from_blurred_axes_is_corrected(case: Case) -> None:
+    """Axes measured on a blurred image (each shortened by the curved edge's blur shift for a
+    2.5 px edge width) give the targets' true 6 mm radius once the edge width is passed, and a
+    radius short by more than 1 % (a bias under-corrected by twice that) without it."""
+    poses, pts = initial(case, seed=1, pose_mm=0.0, point_mm=0.0, rot_deg=0.0)
+    model = build_model(case.rig, case.images, poses, case.tracks, pts, case.observations)
+    net, _, _ = to_network(model, case.rig)
+    rows = model.obs["obs_index"]
+    a = case.observations["semi_major_px"].to_numpy()[rows]
+    b = case.observations["semi_minor_px"].to_numpy()[rows]
+    width = np.full(len(a), 2.5)
+    s2 = (width / np.sqrt(2 * np.pi)) ** 2
+    a_seen, b_seen = a - s2 * a / (2 * b**2), b - s2 * b / (2 * a**2)
+    plain = network_eccentricity(net, a_seen)
+    fixed = network_eccentricity(net, a_seen, semi_minor_px=b_seen, edge_width_px=width)
+    assert np.nanmedian(plain.radius_mm) < 0.99 * 6.0
+    assert np.nanmedian(fixed.radius_mm) == pytest.approx(6.0, rel=0.005)
+    true = network_eccentricity(net, a)
+    assert np.abs(fixed.bias_px - true.bias_px).max() < 0.1 * np.abs(true.bias_px).max()

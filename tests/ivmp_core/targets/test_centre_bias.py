@@ -10,8 +10,10 @@ import pytest
 
 from ivmp_core.errors import InputError
 from ivmp_core.targets.centre_bias import (
+    blur_corrected_axes_px,
     centre_bias_px,
     correct_centre_bias,
+    distorted_images_px,
     ellipse_axes_px,
     ellipse_centres_px,
     projected_centres_px,
@@ -126,3 +128,79 @@ def test_distorted_centroid_matches_the_renderers_truth_and_grows_with_size() ->
         pinhole = centre_bias_px(cam.matrix, c, n, scene.radius_mm[idx])
         extra.append(np.median(np.linalg.norm(bias - pinhole, axis=1)))
     assert extra[1] > 4.0 * extra[0]  # (28 / 11)^2 = 6.5, less the first-order part
+
+
+def test_distorted_axes_are_the_pinhole_ones_without_distortion_and_shrink_off_centre() -> None:
+    """Without distortion the moment-equivalent axes of the rim polygon are the exact conic's
+    (`ellipse_axes_px`); with the quick lens's barrel distortion a dot far off-centre images
+    smaller, by the lens's local derivative (radially 1 + 3 k1 r^2, tangentially 1 + k1 r^2),
+    which a 4096-vertex rim confirms."""
+    k = np.array([[1091.0, 0.0, 821.5], [0.0, 1091.0, 547.5], [0.0, 0.0, 1.0]])
+    dist = (-0.045, 0.012, 0.0, 0.0, 0.0)
+    centres = np.array([[0.0, 0.0, 2500.0], [1000.0, 0.0, 2500.0], [900.0, 600.0, 2600.0]])
+    normals = np.array([[0.0, 0.5, -1.0], [0.0, 0.0, -1.0], [0.3, 0.2, -1.0]])
+    pinhole = ellipse_axes_px(k, centres, normals, 12.0)
+    flat = distorted_images_px(k, np.zeros(5), centres, normals, 12.0)[1]
+    assert np.allclose(flat, pinhole, rtol=1e-6)
+    got = distorted_images_px(k, dist, centres, normals, 12.0)[1]
+    fine = distorted_images_px(k, dist, centres, normals, 12.0, n_vertices=4096)[1]
+    assert np.allclose(got, fine, rtol=2e-5)
+    assert got[0] == pytest.approx(pinhole[0], rel=1e-5)  # on the axis: no change
+    # The facing dot 1000 mm off-axis (r^2 = 0.16): its radial axis (u) shrinks by
+    # 1 + 3 k1 r^2 (+ 5 k2 r^4) and its tangential one by 1 + k1 r^2 (+ k2 r^4).
+    r2 = 0.16
+    radial, tangential = (
+        1 + 3 * dist[0] * r2 + 5 * dist[1] * r2**2,
+        1 + dist[0] * r2 + dist[1] * r2**2,
+    )
+    assert got[1, 1] / pinhole[1, 1] == pytest.approx(radial, abs=2e-3)
+    assert got[1, 0] / pinhole[1, 0] == pytest.approx(tangential, abs=2e-3)
+
+
+def test_blur_corrected_axes_recover_a_blurred_dots_outline() -> None:
+    """Extraction's ellipse fit on blurred, foreshortened dots measures them short along the
+    major axis (2-9 % here); the curvature correction from its own edge width brings the major
+    axis of every dot of 4 px semi-minor or more within 1 % of its outline (the minor within
+    1.5 %), and improves every smaller one."""
+    from scipy.spatial import cKDTree
+    from target_scenes import SceneTarget, camera_matrix, render_scene
+
+    from ivmp_core.targets.detection import ExtractionParams, detect_targets
+
+    targets = []
+    for i, radius in enumerate([2.0, 2.5, 3.0, 4.0, 6.0]):
+        for j, tilt in enumerate([0.0, 35.0, 50.0]):
+            a = math.radians(tilt)
+            centre = np.array([-90.0 + 45.0 * i, -40.0 + 40.0 * j, 2500.0])
+            targets.append(SceneTarget(centre, np.array([0.0, math.sin(a), -math.cos(a)]), radius))
+    img, truth = render_scene(600, 400, targets, blur_sigma_px=1.0, noise_sigma=1.0)
+    found = detect_targets(img, ExtractionParams())
+    dist, k = cKDTree(found[["u_px", "v_px"]].to_numpy()).query(truth["ellipse_uv_px"])
+    ok = dist < 1.0
+    assert ok.sum() >= 13
+    m = found.iloc[k[ok]]
+    true = ellipse_axes_px(
+        camera_matrix(600, 400),
+        np.array([t.centre_cam_mm for t in targets]),
+        np.array([t.normal_cam for t in targets]),
+        np.array([t.radius_mm for t in targets]),
+    )[ok]
+    raw = m[["semi_major_px", "semi_minor_px"]].to_numpy() / true
+    fixed = (
+        blur_corrected_axes_px(
+            m["semi_major_px"].to_numpy(),
+            m["semi_minor_px"].to_numpy(),
+            m["edge_width_px"].to_numpy(),
+        )
+        / true
+    )
+    big = true[:, 1] >= 4.0
+    assert np.median(raw[big, 0]) < 0.985  # the bias exists
+    assert np.abs(fixed[big, 0] - 1.0).max() < 0.01  # the major axis: what the radius uses
+    assert np.abs(fixed[big, 1] - 1.0).max() < 0.015
+    assert (np.abs(fixed[~big, 0] - 1.0) < np.abs(raw[~big, 0] - 1.0)).all()
+    # No usable edge width: the axes come back unchanged.
+    same = blur_corrected_axes_px(
+        np.array([4.0, 5.0]), np.array([3.0, 4.0]), np.array([np.nan, 0.0])
+    )
+    assert np.array_equal(same, [[4.0, 3.0], [5.0, 4.0]])
