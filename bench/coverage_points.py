@@ -17,7 +17,8 @@ simulation check):
    plan's ``predicted_flatness_u_mm`` (the prediction before any image, issue 20) and the
    mean reported u (``flatness_u_mm``), as ratios (1: honest; < 1: understated).
 
-Runs that failed or have no simulation check are skipped and counted.
+Runs that failed or have no simulation check are skipped and counted. ``--from-stage adjust``
+scores the reruns that `coverage_rendered.py --rescore adjust` added instead of the originals.
 """
 
 from __future__ import annotations
@@ -92,10 +93,17 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", required=True, help="the --store DIR of coverage_rendered.py")
     ap.add_argument("--json", default=None, help="write the per-run rows here")
+    ap.add_argument(
+        "--from-stage",
+        default=None,
+        metavar="STAGE",
+        help="only the reruns from STAGE (`coverage_rendered.py --rescore adjust`); "
+        "default: only the original demo runs",
+    )
     args = ap.parse_args()
     root = Path(args.store)
     store = Store(root / "store" if (root / "store").is_dir() else root)
-    ids = store.list_runs()
+    ids = [i for i in store.list_runs() if store.read_run(i).get("from_stage") == args.from_stage]
     rows = [r for r in (run_row(store, i) for i in ids) if r is not None]
     print(f"{len(rows)} scored runs of {len(ids)} in {root}")
     if not rows:

@@ -59,7 +59,7 @@ def image_id_for(station_id: int, camera: str) -> str:
     return f"s{station_id:03d}_{camera}"
 
 
-def _measured_axes(
+def measured_axes_px(
     scene: Scene, camera: CameraIntrinsics, cam_from_world: np.ndarray, target_ids: np.ndarray
 ) -> np.ndarray:
     """(n, 2) semi-axes px of the targets' distorted images, as an ideal ellipse fit sees them."""
@@ -133,7 +133,7 @@ def simulate_observations(
             n = len(g)
             # An ellipse fit measures the dot's distorted image, not its pinhole ellipse (4-5 %
             # smaller along the radius 700 px off-centre under the quick lens).
-            axes = _measured_axes(scene, intr, cam_from_world, g["target_id"].to_numpy())
+            axes = measured_axes_px(scene, intr, cam_from_world, g["target_id"].to_numpy())
             duv = rng.normal(0.0, noise.noise_px, size=(n, 2))
             col_u, col_v = ("uc_px", "vc_px") if noise.centres == "image" else ("u_px", "v_px")
             code = np.array([code_of[int(t)] for t in g["target_id"]], dtype=np.int64)

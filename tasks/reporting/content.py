@@ -35,11 +35,13 @@ from tasks.storage.store import StageRef, Store
 NOT_VALIDATED: dict[str, str] = {}
 
 # A self-calibrated network (calibrate.mode = "self": intrinsics and relative pose adjusted)
-# reported sigmas smaller than its errors on rendered demos (bench/self_calibration.py).
+# reported sigmas smaller than its errors on rendered demos (bench/self_calibration.py). Adjust
+# v11's eccentricity radius made y and z honest (0.66 / 0.68 -> 0.93 / 1.09, seeds 312-319);
+# x, along the panel (the bars' scale), and the flatness u are still short.
 SELF_CALIBRATION_NOT_VALIDATED = (
-    "interval not validated for a self-calibrated rig: on 5 rendered quick demos (seeds"
-    " 301-305, issue 18) its sigmas were 0.66x the errors across the panel and 0.68x along"
-    " its normal, its flatness u 0.70x the flatness error"
+    "interval not validated for a self-calibrated rig: on 8 rendered quick demos (seeds"
+    " 312-319, issues 18 and 20) its sigmas were 0.65x the errors along the panel (0.93x"
+    " across it, 1.09x along its normal), its flatness u 0.78x the flatness error"
 )
 
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).

@@ -40,7 +40,8 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # 6: a self-calibrated rig's interval is not validated either (issue 18).
 # 7: the quick note gives seeds 91-110 (19 of 20; the estimate over-corrected, issue 21).
 # 8: quick-resolution intervals are validated (flatness v6's bias scale; issue 21).
-SPEC = StageSpec("report", 8)
+# 9: the self-calibrated rig's note gives adjust v11's figures (seeds 312-319).
+SPEC = StageSpec("report", 9)
 
 
 class ReportParams(Params):
