@@ -15,7 +15,7 @@ With 20 seeds a true 95 % coverage shows 17-20 covered (binomial probability of 
 the table gives the binomial probability of the observed count or fewer under 95 %.
 
 Usage: .venv/bin/python bench/coverage_rendered.py [--seeds 31-50] [--full] [--store DIR]
-       [--port 4291] [--set KEY=VALUE ...]
+       [--port 4291] [--set KEY=VALUE ...] [--scene configs/scenes/waves_6m.toml]
        .venv/bin/python bench/coverage_rendered.py --rescore [adjust] --store DIR [--full] [--port P]
        .venv/bin/python bench/coverage_rendered.py [--full] --summarise LOG [LOG ...]
 (the --rescore form reruns the flatness and report stages of the demo runs already stored in
@@ -55,9 +55,12 @@ def binomial_cdf(k: int, n: int, p: float = 0.95) -> float:
     return float(sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k + 1)))
 
 
-def run_seed(seed: int, full: bool, env: dict[str, str], sets: list[str]) -> dict[str, object]:
+def run_seed(
+    seed: int, full: bool, env: dict[str, str], sets: list[str], scene: str | None = None
+) -> dict[str, object]:
     cmd = [sys.executable, "-m", "flows.cli", "demo", "--seed", str(seed), "--json"]
     cmd += [] if full else ["--quick"]
+    cmd += ["--scene", str(Path(scene).resolve())] if scene else []
     for s in sets:
         cmd += ["--set", s]
     return scored_run(seed, cmd, env)
@@ -168,6 +171,7 @@ def main() -> int:
     ap.add_argument("--store", default=None, help="store root (default: a temporary folder)")
     ap.add_argument("--port", type=int, default=4291, help="port of this bench's Prefect server")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--scene", default=None, help="scene TOML of the demos (default: the default)")
     ap.add_argument(
         "--rescore",
         nargs="?",
@@ -209,7 +213,7 @@ def main() -> int:
             if args.rescore:
                 r = rescore_seed(seed, stored[seed], env, args.set, args.rescore)
             else:
-                r = run_seed(seed, args.full, env, args.set)
+                r = run_seed(seed, args.full, env, args.set, args.scene)
             rows.append(r)
             if "error" in r:
                 print(f"seed {seed}: FAILED {r['error']}", flush=True)
