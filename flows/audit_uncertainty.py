@@ -144,7 +144,7 @@ def uncertainty_problems(store: Store, run: dict[str, Any]) -> list[str]:
 def verdict_problems(store: Store, run: dict[str, Any]) -> list[str]:
     if "report" not in run.get("stages", {}):
         return []
-    from tasks.reporting.content import NOT_VALIDATED, decide, failed_gates, read_adjust_tables
+    from tasks.reporting.content import decide, failed_gates, read_adjust_tables, run_interval_note
     from tasks.stages.report import ReportStageParams
 
     ref = store.ref_from_run(run, "report")
@@ -164,7 +164,7 @@ def verdict_problems(store: Store, run: dict[str, Any]) -> list[str]:
     adjust: dict[str, Any] = {}
     if "adjust" in run.get("stages", {}):
         adjust, _ = read_adjust_tables(store, store.ref_from_run(run, "adjust"))
-    note = NOT_VALIDATED.get(params.camera_profile or "")
+    note = run_interval_note(store, run, params.camera_profile, params.panels)
     v = decide(summary, p.tolerance_mm, failed_gates(adjust), p.decision_rule, note)
     stored_v = report.get("verdict") or {}
     for field, value in (

@@ -44,6 +44,18 @@ SELF_CALIBRATION_NOT_VALIDATED = (
     " across it, 1.09x along its normal), its flatness u 0.78x the flatness error"
 )
 
+# A figure over several panels (a folded assembly: points3d.panel holds more than one panel):
+# on 10 rendered quick demos of configs/scenes/folded_panels.toml (seeds 411-420) the 95 %
+# interval covered the truth 7 times, u / RMS error 0.58, two misses below the truth (the side
+# that can pass a part wrongly), while the points' sigmas were honest (1.12 / 1.02 / 1.11):
+# bench/coverage_rendered.py --scene configs/scenes/folded_panels.toml. Full resolution: not
+# measured.
+MULTI_PANEL_NOT_VALIDATED = (
+    "interval not validated for a figure over several panels: on 10 rendered quick demos of"
+    " the folded four-panel scene (seeds 411-420, issue 20) it covered the truth 7 times of 10,"
+    " two misses below it, u 0.58x the RMS error"
+)
+
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).
 ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
 
@@ -183,13 +195,47 @@ def lineage(store: Store, inputs: dict[str, StageRef]) -> list[dict[str, Any]]:
     return list(seen.values())
 
 
-def interval_note_of(adjust_summary: dict[str, Any] | None, note: str | None) -> str | None:
+def interval_note_of(
+    adjust_summary: dict[str, Any] | None, note: str | None, points: pd.DataFrame | None = None
+) -> str | None:
     """Why the interval is not validated: `note` (the mode's), else a self-calibrated rig's
-    (its intrinsics and relative pose adjusted: `SELF_CALIBRATION_NOT_VALIDATED`), else None."""
+    (its intrinsics and relative pose adjusted: `SELF_CALIBRATION_NOT_VALIDATED`), else a
+    figure over several panels (`points`, the flatness's points, name more than one:
+    `MULTI_PANEL_NOT_VALIDATED`), else None."""
     adjusted = str((adjust_summary or {}).get("calibration_uncertainty", ""))
     if note is None and adjusted.startswith("adjusted"):
         return SELF_CALIBRATION_NOT_VALIDATED
+    if note is None and points is not None and "panel" in points:
+        if points["panel"].dropna().nunique() > 1:
+            return MULTI_PANEL_NOT_VALIDATED
     return note
+
+
+def mode_note(camera_profile: str | None, panels: int | None) -> str | None:
+    """The simulated mode's note: the camera profile's (`NOT_VALIDATED`), else a scene of
+    several panels (`MULTI_PANEL_NOT_VALIDATED`), else None."""
+    note = NOT_VALIDATED.get(camera_profile or "")
+    if note is None and (panels or 1) > 1:
+        return MULTI_PANEL_NOT_VALIDATED
+    return note
+
+
+def run_interval_note(
+    store: Store, run: dict[str, Any], camera_profile: str | None, panels: int | None
+) -> str | None:
+    """`interval_note_of` for a stored run, from what its report stage read: the mode, the
+    adjust stage's summary and the flatness's points (for audits)."""
+    present = [n for n in ("adjust", "network_adjust", "points") if n in run.get("stages", {})]
+    stages = {n: store.ref_from_run(run, n) for n in present}
+    note = mode_note(camera_profile, panels)
+    if not stages:
+        return note
+    adjust_summary = None
+    if "adjust" in stages:
+        summary_file = Path(stages["adjust"].dir) / "adjust_summary.json"
+        adjust_summary = json.loads(summary_file.read_text()) if summary_file.is_file() else None
+    points = surface_points(store.read_table(points_input(stages), POINTS3D))
+    return interval_note_of(adjust_summary, note, points)
 
 
 def simulation_check(
@@ -342,7 +388,9 @@ def collect(
             content.truth_check["simulation"] = json.loads(sim_file.read_text())
     _note_calibration_uncertainty(content)
     content.lineage = lineage(store, inputs)
-    interval_note = content.interval_note = interval_note_of(content.adjust_summary, interval_note)
+    interval_note = content.interval_note = interval_note_of(
+        content.adjust_summary, interval_note, points
+    )
     content.verdict = decide(
         summary, tolerance_mm, failed_gates(content.adjust), decision_rule, interval_note
     )

@@ -26,7 +26,7 @@ from tasks.parallel import compute_pool
 from tasks.reporting import design as report_design
 from tasks.reporting import figures as rf
 from tasks.reporting import selection as report_selection
-from tasks.reporting.content import NOT_VALIDATED, ReportContent, collect
+from tasks.reporting.content import ReportContent, collect, mode_note
 from tasks.reporting.html import render_page
 from tasks.reporting.thumbnails import thumbnails
 from tasks.reporting.verdict import headline_figure
@@ -40,7 +40,8 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # 6: a self-calibrated rig's interval is not validated either (issue 18).
 # 7: the quick note gives seeds 91-110 (19 of 20; the estimate over-corrected, issue 21).
 # 8: quick-resolution intervals are validated (flatness v6's bias scale; issue 21).
-# 9: the self-calibrated rig's note gives adjust v11's figures (seeds 312-319).
+# 9: the self-calibrated rig's note gives adjust v11's figures (seeds 312-319); a figure over
+# several panels is not validated (folded scene, quick: 7 of 10 covered).
 SPEC = StageSpec("report", 9)
 
 
@@ -65,14 +66,20 @@ class ReportStageParams(Params):
     run_id: str | None = None
     # The simulated camera profile of a demo ("quick" intervals are not validated).
     camera_profile: str | None = None
+    # The simulated scene's panel count (a figure over several panels is not validated).
+    panels: int | None = None
 
 
 def stage_params(config: Any, source: Mapping[str, Any]) -> ReportStageParams:
     """The Step parameter function: `config.report` plus the run id the flow puts in `source`."""
+    scene = getattr(config, "scene", None)
+    simulated = bool(getattr(config, "simulated", False))
+    panels = int(scene.antenna.panels) if simulated and scene is not None else None
     return ReportStageParams(
         report=config.report,
         run_id=source.get("run_id"),
         camera_profile=getattr(config, "camera_profile", None),
+        panels=panels,
     )
 
 
@@ -126,7 +133,7 @@ def _compute(
     p = params.report
     content = collect(
         store, inputs, p.title, p.tolerance_mm, params.run_id, p.decision_rule,
-        interval_note=NOT_VALIDATED.get(params.camera_profile or ""),
+        interval_note=mode_note(params.camera_profile, params.panels),
     )  # fmt: skip
     if "acquire" in inputs and "extract" in inputs and _replayed(store, inputs["acquire"]):
         content.thumbnails = thumbnails(

@@ -225,3 +225,35 @@ def test_a_self_calibrated_rig_leaves_the_interval_not_validated() -> None:
     summary["flatness_ci95_mm"] = [0.08, 0.12]
     verdict = decide(summary, 0.5, [], "iso14253-1", SELF_CALIBRATION_NOT_VALIDATED)
     assert verdict.status == "not-proven"
+
+
+def test_a_figure_over_several_panels_leaves_the_interval_not_validated() -> None:
+    """A folded assembly's figure (points from more than one panel) is not validated (7 of 10
+    covered on the folded scene's rendered quick demos); one panel, or no panel labels, is."""
+    import pandas as pd
+
+    from tasks.reporting.content import (
+        MULTI_PANEL_NOT_VALIDATED,
+        SELF_CALIBRATION_NOT_VALIDATED,
+        interval_note_of,
+    )
+
+    folded = pd.DataFrame({"panel": [0, 0, 1, 2, 3]})
+    assert interval_note_of(None, None, folded) == MULTI_PANEL_NOT_VALIDATED
+    assert interval_note_of(None, None, pd.DataFrame({"panel": [2, 2, 2]})) is None
+    assert interval_note_of(None, None, pd.DataFrame({"panel": [float("nan")] * 3})) is None
+    assert interval_note_of(None, None, pd.DataFrame({"x_mm": [0.0]})) is None
+    adjusted = {"calibration_uncertainty": "adjusted: the refined intrinsics and relative pose"}
+    assert interval_note_of(adjusted, None, folded) == SELF_CALIBRATION_NOT_VALIDATED
+    summary = {"flatness_mm": 0.1, "flatness_estimate_mm": 0.1, "flatness_u_mm": 0.01}
+    summary["flatness_ci95_mm"] = [0.08, 0.12]
+    verdict = decide(summary, 0.5, [], "iso14253-1", MULTI_PANEL_NOT_VALIDATED)
+    assert verdict.status == "not-proven"
+
+
+def test_the_mode_note_of_a_simulated_scene_of_several_panels() -> None:
+    from tasks.reporting.content import MULTI_PANEL_NOT_VALIDATED, mode_note
+
+    assert mode_note("full", 4) == MULTI_PANEL_NOT_VALIDATED
+    assert mode_note("quick", 4) == MULTI_PANEL_NOT_VALIDATED
+    assert mode_note("full", 1) is None and mode_note(None, None) is None
