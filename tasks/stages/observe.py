@@ -83,7 +83,9 @@ class ObservationCalibrateParams(Params):
     seed: int = 0
 
 
-ACQUIRE_SPEC = StageSpec("acquire", 101)  # versions apart from the rendering acquire's
+# Versions apart from the rendering acquire's. 102: the observations state the distorted dot's
+# semi-axes and edge width 0 (what an ideal ellipse fit of an unblurred dot measures; adjust v11).
+ACQUIRE_SPEC = StageSpec("acquire", 102)
 CALIBRATE_SPEC = StageSpec("calibrate", 101)
 
 
