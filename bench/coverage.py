@@ -25,7 +25,7 @@ well apart from the rest) and a nearly flat panel where noise dominates the shap
 compete for the extremes: the noise bias is largest and hardest to correct).
 
 Usage: .venv/bin/python bench/coverage.py [--reps 100] [--draws 1000] [--mode covariance|adjust]
-       [--regimes bow,waves,flat]
+       [--regimes bow,waves,flat,twist,random]
 (--draws defaults to the product's 1000.)
 With 100 repetitions a true 95 % coverage shows as 90-99 % (binomial 2-sigma band).
 """
@@ -63,6 +63,10 @@ REGIMES = (
     ("bow 0.5 mm", DeformationParams(kind="bow", amplitude_mm=0.5)),
     ("waves 0.2 mm", DeformationParams(kind="waves", amplitude_mm=0.2)),
     ("flat 0.02 mm (noise-dominated)", DeformationParams(kind="bow", amplitude_mm=0.02)),
+    # Separated extremes (a few corner or peak targets decide the zone; issue 20's folded and
+    # held-out scenes showed the bias correction over-correcting there).
+    ("twist 0.8 mm", DeformationParams(kind="twist", amplitude_mm=0.8)),
+    ("random 0.6 mm", DeformationParams(kind="random", amplitude_mm=0.6)),
 )
 
 

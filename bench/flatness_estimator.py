@@ -48,8 +48,12 @@ from tasks.storage.stage_outputs import surface_points  # noqa: E402
 from tasks.storage.store import Store  # noqa: E402
 
 
-def run_inputs(store: Store, run_id: str) -> tuple[np.ndarray, object, str] | None:
-    """(true points in the measured frame (n, 3), their stored covariance, scene label)."""
+def run_inputs(
+    store: Store, run_id: str, centre: str = "truth"
+) -> tuple[np.ndarray, object, str] | None:
+    """(points the synthetic measurements are drawn about (n, 3): the truth moved onto the
+    measured frame, or with ``centre='measured'`` the measured points themselves; their stored
+    covariance; scene label)."""
     run = store.read_run(run_id)
     try:
         ref = store.ref_from_run(run, "adjust")
@@ -62,7 +66,8 @@ def run_inputs(store: Store, run_id: str) -> tuple[np.ndarray, object, str] | No
     )
     if cov is None:
         return None
-    true = p3[["x_mm", "y_mm", "z_mm"]].to_numpy() - err
+    measured = p3[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    true = measured if centre == "measured" else measured - err
     scene = (run.get("config") or {}).get("scene", {})
     label = f"{scene.get('deformation', {}).get('kind', '?')} seed {scene.get('seed')}"
     return true, cov, label
@@ -112,6 +117,13 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3, help="score the first N demo runs")
     ap.add_argument("--reps", type=int, default=60, help="synthetic measurements per run")
     ap.add_argument("--draws", type=int, default=1000, help="Monte Carlo draws per measurement")
+    ap.add_argument(
+        "--centre",
+        choices=("truth", "measured"),
+        default="truth",
+        help="draw the synthetic measurements about the truth (default) or about the run's "
+        "measured points (what a check made without the truth would see)",
+    )
     ap.add_argument("--json", default=None, help="write the per-run figures here")
     args = ap.parse_args()
     root = Path(args.store)
@@ -119,7 +131,8 @@ def main() -> int:
     ids = [i for i in store.list_runs() if store.read_run(i).get("from_stage") is None]
     print(
         f"flatness estimator on the runs' own covariance: {args.reps} synthetic measurements "
-        f"per run, {args.draws} draws each, store {root}; product bias scale {BIAS_SCALE:.3f}"
+        f"per run, {args.draws} draws each, about the {args.centre} points, store {root}; "
+        f"product bias scale {BIAS_SCALE:.3f}"
     )
     print(
         "\n| run | scene | true mm | realised bias um | b_mc um | implied scale |"
@@ -131,7 +144,7 @@ def main() -> int:
     for run_id in ids:
         if len(out) >= args.runs:
             break
-        inputs = run_inputs(store, run_id)
+        inputs = run_inputs(store, run_id, args.centre)
         if inputs is None:
             continue
         t0 = time.perf_counter()
