@@ -10,20 +10,27 @@ deviation sigma (the draws see noise variance 2 sigma^2 against the measurement'
 
 * growth like sigma (fully competing extremes: the width of a max of noisy values) gives
   b_mc = (sqrt(2) - 1) bias, s = 1 / (sqrt(2) - 1) = 2.414 (`BIAS_SCALE_LINEAR`);
-* growth like sigma^2 or faster (partly separated extremes: a near-tie decided by the noise)
-  gives b_mc >= bias, s <= 1 (`BIAS_SCALE_QUADRATIC`).
+* growth like sigma^2 gives b_mc = bias, s = 1, and faster growth (separated extremes: a few
+  corner or peak targets decide the zone, and the second dose of noise mostly reorders
+  near-ties that the first had already decided) gives s < 1, down to 0 (`BIAS_SCALE_SEPARATED`).
 
-Real networks lie between the two, and which one is not known from one measurement, so s is
-taken as rectangular between them: s = 1.707 (`BIAS_SCALE`), with standard uncertainty
-(2.414 - 1) / (2 sqrt 3) b_mc = 0.24 bias. The corrected estimate is F - bias. Measured:
-s = 2.414, the former rule, over-corrected on every rendered set (estimate - true: -0.0155 mm
-on quick demos 91-110, -0.0016 mm on full-resolution 72-90; the realised bias was 0.62 and
-0.76 of the estimate), because the growth is faster than sigma where extremes are partly
-separated (bench/coverage.py: 4-39 %) and because the covariance's sigmas are conservative
-(1.15-1.19 in z: the draws' noise is larger than the measurement's). The plain bootstrap
-correction, s = 1, leaves ~60 % of the bias in on a noise-dominated panel (bench/coverage.py).
-The correction carries a standard uncertainty u_bias = 0.325 bias (`U_BIAS_FRACTION`): the
-scale's 0.24 and the estimate's own variation from one measurement to the next, 0.18-0.24 of
+Real networks lie between the two ends, and which one is not known from one measurement, so s
+is taken as rectangular between them: s = 1.207 (`BIAS_SCALE`), with standard uncertainty
+2.414 / (2 sqrt 3) b_mc = 0.577 of the correction. The corrected estimate is F - bias.
+
+Measured with the estimator fed synthetic measurements drawn from stored runs' own covariances,
+so that the covariance is exact (bench/flatness_estimator.py; realised bias / b_mc): 1.90-2.24
+on the default bowed panel, 1.49-1.60 on waves, -0.40 to 1.12 on the folded twisted panels.
+Rendered runs agree: on the held-out 8 m scene the raw minimum zone was unbiased (mean error
+-0.0004 mm over 8 seeds) while b_mc was 0.012 mm. History: 2.414 alone (to flatness v5)
+over-corrected every rendered set; flatness v6 took s rectangular between 1 and 2.414 (1.707),
+which still over-corrected wherever the extremes are separated (estimate 0.013 mm low on the
+folded scene, 0.021 mm low on the held-out one), a low estimate being the direction that can
+pass a part wrongly. The wider range costs the bowed panel an estimate that errs high (0.3-0.7 u
+at quick resolution, where s is ~2): the safe side, its interval still covering.
+
+The correction carries a standard uncertainty u_bias = 0.617 bias (`U_BIAS_FRACTION`): the
+scale's 0.577 and the estimate's own variation from one measurement to the next, 0.18-0.24 of
 itself (bench/coverage.py: it depends on which points happen to compete), in quadrature. The
 standard uncertainty `u_mm` combines the spread of the draws `u_mc_mm` with u_bias; the 95 %
 interval is the reflected (basic bootstrap) interval about the corrected estimate, each side
@@ -58,16 +65,17 @@ import numpy as np
 from ivmp_core.flatness.plane_fit import FloatArray
 
 Method = Literal["exact", "lsq"]
-# bias / b_mc when the bias grows like the noise's standard deviation, and like its square
-# (module docstring); the scale used is the middle of the two, rectangular between them.
+# bias / b_mc when the bias grows like the noise's standard deviation, and when the extremes
+# are separated (module docstring); the scale used is the middle of the two, rectangular
+# between them.
 BIAS_SCALE_LINEAR = 1.0 / (np.sqrt(2.0) - 1.0)
-BIAS_SCALE_QUADRATIC = 1.0
-BIAS_SCALE = 0.5 * (BIAS_SCALE_LINEAR + BIAS_SCALE_QUADRATIC)
-# Standard uncertainty of the scale, as a fraction of BIAS_SCALE (rectangular, 0.24).
-_SCALE_REL_U = (BIAS_SCALE_LINEAR - BIAS_SCALE_QUADRATIC) / (2.0 * np.sqrt(3.0)) / BIAS_SCALE
+BIAS_SCALE_SEPARATED = 0.0
+BIAS_SCALE = 0.5 * (BIAS_SCALE_LINEAR + BIAS_SCALE_SEPARATED)
+# Standard uncertainty of the scale, as a fraction of BIAS_SCALE (rectangular, 0.577).
+_SCALE_REL_U = (BIAS_SCALE_LINEAR - BIAS_SCALE_SEPARATED) / (2.0 * np.sqrt(3.0)) / BIAS_SCALE
 # The bias estimate's relative variation between measurements, measured (bench/coverage.py).
 _ESTIMATE_REL_SPREAD = 0.22
-# u_bias / bias: the scale's uncertainty and the estimate's spread in quadrature (0.325).
+# u_bias / bias: the scale's uncertainty and the estimate's spread in quadrature (0.617).
 U_BIAS_FRACTION = float(np.hypot(_SCALE_REL_U, _ESTIMATE_REL_SPREAD))
 # Groups of draws whose spread gives the Monte Carlo standard errors (module docstring): up
 # to GROUPS of at least GROUP_DRAWS each (a 2.5 % quantile of fewer is little more than the

@@ -44,7 +44,9 @@ from tasks.storage.store import StageRef, StageWriter, Store
 #    and the adjustment's `scale`).
 # 6: the noise-bias scale is the middle of its linear and quadratic bounds (1.707, not 2.414),
 #    u_bias 0.325 x bias (issue 21: the old scale over-corrected on every rendered set).
-SPEC = StageSpec("flatness", 6)
+# 7: the scale rectangular between 0 and 2.414 (1.207), u_bias 0.617 x bias: separated
+#    extremes (folded, held-out scenes) have s < 1 (issue 20; coverage_interval docstring).
+SPEC = StageSpec("flatness", 7)
 
 
 def summary_rows(result: FlatnessResult, scope: str) -> list[dict[str, object]]:

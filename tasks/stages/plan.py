@@ -30,7 +30,9 @@ from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import COVERAGE, PLAN_IMAGES, PREDICTED_POINTS, STATIONS
 from tasks.storage.store import StageRef, StageWriter, Store
 
-SPEC = StageSpec("plan", 5)  # 4: the prediction fitted to rendered runs (sigma, plate, MC bias)
+# 4: the prediction fitted to rendered runs (sigma, plate, MC bias).
+# 6: the predicted u's bias term follows flatness v7's U_BIAS_FRACTION (0.617, was 0.325).
+SPEC = StageSpec("plan", 6)
 # 5: the prediction follows calibrate.mode (self-calibration: no plate prior, no plate views)
 
 

@@ -55,13 +55,15 @@ def test_bad_tolerance_is_one_line(bad: object) -> None:
 FAST = UncertaintyParams(draws=500, seed=3, adaptive=False)
 
 
-def test_bow_drowned_in_noise_is_not_proven_at_a_tiny_tolerance() -> None:
+def test_bow_drowned_in_noise_never_passes_a_tiny_tolerance() -> None:
     # Issue 21: 96 points bowed 0.25 mm, sx = sy = sz = 0.1 mm, tolerance 0.01 -> it said PASS.
+    # NOT PROVEN (flatness v6: the corrected interval reached 0) and FAIL (v7: its low end is
+    # 0.03 mm) are both right: the truth, 0.25 mm, is far above the tolerance.
     truth = bowed_grid()
     measured = truth + np.random.default_rng(7).normal(0.0, 0.1, truth.shape)
     fig = flatness_uncertainty(measured, FAST, sigmas_mm=np.full(truth.shape, 0.1)).get()
     c = decide_conformance(0.01, fig.corrected_mm, fig.ci95_mm, (fig.se_low_mm, fig.se_high_mm))
-    assert c.verdict == "NOT PROVEN", (c, fig)
+    assert c.verdict in ("NOT PROVEN", "FAIL"), (c, fig)
     # A tolerance far above anything compatible with the data passes; the truth is in the interval.
     assert fig.ci95_mm[0] <= TRUE_BOW_MM <= fig.ci95_mm[1]
     big = decide_conformance(5.0, fig.corrected_mm, fig.ci95_mm, (fig.se_low_mm, fig.se_high_mm))
