@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -178,6 +178,8 @@ class _PanelCovariance:
     sigma0: float
     calibration_share: float
     redundancy: int | None
+    # bar_id -> sigma of its measured length, mm (bars that are an independent check only).
+    bar_sigma_mm: dict[int, float] = field(default_factory=dict)
 
 
 def _check_inputs(
@@ -316,6 +318,8 @@ def _panel_covariance(
         return _PanelCovariance(None, sigma0, float("nan"), redundancy)
     cal_cov = rig_covariance if params.propagate_calibration else None
     cov = sparse_network_covariance(net, used, panel, params.refine_sensor_from_rig, cal_cov)
+    observed = distances is not None and len(distances) >= 2
+    bar_sigma = {} if observed else _bar_length_sigmas(cov.points, net.X, bars, point_of)
     bar_rows = [
         (
             point_of[b.target_id_a],
@@ -333,7 +337,33 @@ def _panel_covariance(
         cov_panel = add_bar_scale_uncertainty_factored(points, net.X, panel, bar_rows)
     else:
         cov_panel = points.selected(panel)
-    return _PanelCovariance(cov_panel, cov.sigma0, cov.calibration_share, cov.redundancy)
+    return _PanelCovariance(
+        cov_panel, cov.sigma0, cov.calibration_share, cov.redundancy, bar_sigma
+    )
+
+
+def _bar_length_sigmas(
+    points: FactoredCovariance,
+    xyz: np.ndarray,
+    bars: Sequence[ScaleBarSpec],
+    point_of: dict[str, int],
+) -> dict[int, float]:
+    """bar_id -> sigma of the distance between its adjusted ends, mm: g^T C g with g the unit
+    direction at end b and its negative at end a (first order), C the network points'
+    covariance (calibration included when propagated). Bars whose ends were not adjusted are
+    left out."""
+    out: dict[int, float] = {}
+    for b in bars:
+        ia, ib = point_of.get(b.target_id_a), point_of.get(b.target_id_b)
+        if ia is None or ib is None:
+            continue
+        d = xyz[ib] - xyz[ia]
+        unit = d / max(float(np.linalg.norm(d)), 1e-12)
+        g = np.zeros((3 * len(xyz), 1))
+        g[3 * ia : 3 * ia + 3, 0] = -unit
+        g[3 * ib : 3 * ib + 3, 0] = unit
+        out[int(b.bar_id)] = float(np.sqrt(max(float((g.T @ points.times(g))[0, 0]), 0.0)))
+    return out
 
 
 def _points_table(
@@ -443,7 +473,7 @@ def adjust(
     points3d, perm = _points_table(net, points, refined, panel, bar_ids, n_img, cov.covariance)
     ends_mm = {t: net.X[point_of[t]] for t in end_ids if t in point_of}
     seen = _images_seeing(tracks, observations, excluded, solved.img_station, set(stations))
-    bars_df = evaluate_bars(bars, ends_mm, params.bar_gate, seen)
+    bars_df = evaluate_bars(bars, ends_mm, params.bar_gate, seen, cov.bar_sigma_mm)
     if refined.distances is not None and len(refined.distances) >= 2 and len(bars_df):
         note = "observed in the self-calibrating adjustment: no independent check"
         bars_df["detail"] = [f"{d}; {note}" if d else note for d in bars_df["detail"]]

@@ -29,6 +29,8 @@ SCALE_BAR_COLUMNS = (
     "residual_mm",
     "limit_mm",
     "passed",
+    "length_sigma_mm",
+    "residual_z",
 )
 
 
@@ -134,6 +136,7 @@ def evaluate_bars(
     ends_mm: Mapping[str, np.ndarray],
     gate: ScaleBarGateParams | None = None,
     n_images: Mapping[str, int] | None = None,
+    length_sigma_mm: Mapping[int, float] | None = None,
 ) -> pd.DataFrame:
     """Measured length, residual against the certificate and the gate verdict per bar.
 
@@ -144,10 +147,15 @@ def evaluate_bars(
         gate: acceptance; TRITOP's by default.
         n_images: target label -> number of images that observed it (used observations); an
             end below ``gate.min_images`` makes the bar fail with NaN length.
+        length_sigma_mm: bar_id -> standard deviation of the measured length from the
+            network's covariance, mm, when the bar is an independent check (not observed in
+            the adjustment); missing: NaN.
     Returns:
         DataFrame with `SCALE_BAR_COLUMNS`: bar_id int64, target_id_a/b str, length_mm,
         certified_length_mm, residual_mm (measured - certified), limit_mm float64, passed bool,
-        plus ``detail`` str (why a bar failed, '' when it passed).
+        length_sigma_mm, residual_z (residual / the length's and the certificate's standard
+        uncertainties in quadrature: ~N(0, 1) when the network's sigmas are honest; NaN
+        without a sigma) float64, plus ``detail`` str (why a bar failed, '' when it passed).
     """
     gate = gate or ScaleBarGateParams()
     rows = []
@@ -168,6 +176,9 @@ def evaluate_bars(
             residual = length - b.certified_length_mm
             passed = bool(abs(residual) <= limit)
             detail = "" if passed else f"|residual| {abs(residual):.4f} mm > limit {limit:.4f} mm"
+        sigma = float((length_sigma_mm or {}).get(int(b.bar_id), float("nan")))
+        u = float(np.hypot(sigma, b.certificate_u_mm))
+        z = residual / u if np.isfinite(residual) and np.isfinite(u) and u > 0 else float("nan")
         rows.append(
             {
                 "bar_id": int(b.bar_id),
@@ -178,6 +189,8 @@ def evaluate_bars(
                 "residual_mm": residual,
                 "limit_mm": limit,
                 "passed": passed,
+                "length_sigma_mm": sigma,
+                "residual_z": z,
                 "detail": detail,
             }
         )

@@ -56,7 +56,9 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # 10: with no bar or distance, the refined baseline is set to the nominal one (a stated unit).
 # 11: the eccentricity's target radius from blur-corrected measured axes over distorted unit
 # axes (`network_eccentricity`), no longer 2-6 % short.
-SPEC = StageSpec("adjust", 11)
+# 12: scale_bars gains length_sigma_mm (the measured length's sigma from the covariance) and
+#     residual_z, for bars that are an independent check.
+SPEC = StageSpec("adjust", 12)
 
 
 class AdjustStageParams(Params):

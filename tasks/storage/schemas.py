@@ -635,7 +635,7 @@ MATCH_LOG = TableSchema(
 
 SCALE_BARS = TableSchema(
     "scale_bars",
-    1,
+    2,  # 2: length_sigma_mm, residual_z
     (
         _c("bar_id", I64, "scale bar (certificate)"),
         _c("target_id_a", STR, "end target A"),
@@ -645,6 +645,8 @@ SCALE_BARS = TableSchema(
         _c("residual_mm", F64, "measured minus certified"),
         _c("limit_mm", F64, "QA gate on |residual| (default L/50,000 + 5 um)"),
         _c("passed", BOOL, "|residual| within the limit"),
+        _c("length_sigma_mm", F64, "sigma of the measured length from the network (NaN: none)"),
+        _c("residual_z", F64, "residual / sigma and certificate in quadrature (NaN: none)"),
     ),
     "scale-bar check (contract 3)",
     allow_extra=True,

@@ -263,6 +263,7 @@ def test_self_calibration_from_zero_distortion_rejects_no_good_observation(case:
     # the bars are observations of the self-calibrating adjustment: no stretch of x against y
     assert r.summary["bars_observed_in_adjustment"] == 2
     assert r.scale_bars["detail"].str.contains("no independent check").all()
+    assert r.scale_bars["residual_z"].isna().all()  # observed: no independent sigma
     assert np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0)).max() < 0.01
 
 
@@ -322,3 +323,18 @@ def test_per_image_intrinsics_need_their_camera_value_free(case: Case) -> None:
         _run(case, per_image_intrinsics=("f",))
     with pytest.raises(InputError, match="refine_principal_point"):
         _run(case, refine_focal_length=True, per_image_intrinsics=("cx",))
+
+
+def test_bar_length_sigma_is_honest_over_noise_seeds(case: Case) -> None:
+    # Each bar is an independent check of the calibrated rig's network: its residual over its
+    # length's sigma (from the covariance) and the certificate's is ~N(0, 1) (issue 18).
+    res, sig, z = [], [], []
+    for seed in range(2, 10):
+        r = _run(case, obs=noisy(case, seed, NOISE_PX))
+        bars = r.scale_bars
+        assert (bars["length_sigma_mm"] > 0.0005).all() and (bars["length_sigma_mm"] < 0.02).all()
+        res += bars["residual_mm"].tolist()
+        sig += bars["length_sigma_mm"].tolist()
+        z += bars["residual_z"].tolist()
+    assert 0.6 < float(np.sqrt(np.mean(np.square(z)))) < 1.6, z
+    assert 0.6 < float(np.sqrt(np.mean(np.square(res))) / np.sqrt(np.mean(np.square(sig)))) < 1.6
