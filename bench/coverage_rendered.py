@@ -20,7 +20,8 @@ Usage: .venv/bin/python bench/coverage_rendered.py [--seeds 31-50] [--full] [--s
        .venv/bin/python bench/coverage_rendered.py [--full] --summarise LOG [LOG ...]
 (the --rescore form reruns the flatness and report stages of the demo runs already stored in
 DIR with the current code: a change of the interval's model scored without rendering again;
-`--rescore adjust` reruns from the adjust stage, for a change of the adjustment; the
+`--rescore adjust` reruns from the adjust stage, for a change of the adjustment;
+`--rescore calibrate --set calibrate.mode=self` self-calibrates the stored images; the
 --summarise form prints the table of the seed lines of earlier runs, e.g. one seed range split
 over several processes with their own --store and --port)
 Quick mode takes ~1 min per seed on an idle 2-core machine (longer when shared); --full is
@@ -108,7 +109,7 @@ def stored_demo_runs(store: Path) -> dict[int, str]:
 def rescore_seed(
     seed: int, run_id: str, env: dict[str, str], sets: list[str], stage: str = "flatness"
 ) -> dict[str, object]:
-    """Rerun a stored demo run from ``stage`` (flatness or adjust) with the current code, and
+    """Rerun a stored demo run from ``stage`` (flatness, adjust or calibrate) with the current code, and
     score it: the interval's model or the adjustment can be changed and checked without
     rendering again."""
     cmd = [sys.executable, "-m", "flows.cli", "rerun", run_id, "--from", stage, "--json"]
@@ -176,8 +177,9 @@ def main() -> int:
         "--rescore",
         nargs="?",
         const="flatness",
-        choices=["flatness", "adjust"],
-        help="rerun the demo runs already in --store from this stage (default flatness; current code)",
+        choices=["flatness", "adjust", "calibrate"],
+        help="rerun the demo runs already in --store from this stage (default flatness; current "
+        "code); calibrate with --set calibrate.mode=self self-calibrates the same images",
     )
     ap.add_argument(
         "--summarise",
