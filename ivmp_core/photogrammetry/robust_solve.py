@@ -99,6 +99,39 @@ def model_rig(model: ColmapModel, rig: Rig, params: AdjustParams) -> Rig:
     return rig_from_colmap({c: rec.camera(i) for c, i in CAMERA_IDS.items()}, rec.rig(1), rig)
 
 
+# A self-calibrated camera whose principal distance left this factor of its start, or whose
+# principal point left the image, has run into a degenerate solution (a near-planar network
+# trades the focal length against the depth): the run stops with one line instead of carrying
+# it on (rendered quick demo, seed 111 from the nominal start: fx 1091 -> 471 px in one solve).
+_FOCAL_FACTOR_LIMIT = 1.5
+
+
+def check_intrinsics(model: ColmapModel, start: Rig) -> None:
+    """Raise InputError naming the camera when its adjusted intrinsics are not physical:
+    non-finite, the principal distance beyond _FOCAL_FACTOR_LIMIT of its start, or the
+    principal point outside the image."""
+    rec = model.reconstruction
+    for name, cid in CAMERA_IDS.items():
+        cam = rec.camera(cid)
+        fx, fy, cx, cy = (float(v) for v in cam.params[:4])
+        ref = start.intrinsics(name)
+        bad = None
+        if not np.isfinite(cam.params).all():
+            bad = "non-finite parameters"
+        elif not (1 / _FOCAL_FACTOR_LIMIT < fx / ref.fx_px < _FOCAL_FACTOR_LIMIT) or not (
+            1 / _FOCAL_FACTOR_LIMIT < fy / ref.fy_px < _FOCAL_FACTOR_LIMIT
+        ):
+            bad = f"focal length {fx:.0f} / {fy:.0f} px from a start of {ref.fx_px:.0f} px"
+        elif not (0.0 <= cx <= ref.width_px and 0.0 <= cy <= ref.height_px):
+            bad = f"principal point ({cx:.0f}, {cy:.0f}) px outside the image"
+        if bad:
+            raise InputError(
+                f"self-calibration diverged: {name} camera {bad}; the network does not "
+                "determine its intrinsics from this start (give calibrate.focal_length_mm and "
+                "the sensor size, fix adjust.refine_principal_point, or calibrate the rig)"
+            )
+
+
 def _fixed_frame(model: ColmapModel, params: AdjustParams) -> tuple[int, int]:
     counts = model.obs["station_id"].value_counts(sort=False).sort_index()
     station = params.fixed_station
@@ -220,9 +253,12 @@ def solve_rejecting(
             }
         fixed_station, fixed_frame = _fixed_frame(model, params)
         _solve(model, params, fixed_frame, loss_px)
+        if free:
+            check_intrinsics(model, rig)
         fitted = None
         if params.refine_distortion or params.per_image_intrinsics:
             fitted = _fit_distortion(model, rig, params, free, fixed_station)
+            check_intrinsics(model, rig)
         cur_rig = model_rig(model, rig, params)
         if params.per_image_intrinsics and fitted is not None:
             net = fitted  # judged with its images' own intrinsics

@@ -131,6 +131,27 @@ def test_self_calibration_of_focal_and_principal_point(case: Case) -> None:
     assert np.sqrt((errors(case, r.points3d) ** 2).mean(axis=0)).max() < 0.02
 
 
+def test_self_calibration_far_from_its_start_stops_with_one_line(case: Case) -> None:
+    # Issue 18 / seed 111 of the rendered self-calibrated demos: from a start 2x off (or into a
+    # degenerate solution) the principal distance leaves 1.5x of its start: one line, no crash.
+    half = {"fx_px": case.rig.main.fx_px / 2.0, "fy_px": case.rig.main.fy_px / 2.0}
+    rig = case.rig.model_copy(
+        update={
+            "main": case.rig.main.model_copy(update=half),
+            "assistant": case.rig.assistant.model_copy(
+                update={
+                    "fx_px": case.rig.assistant.fx_px / 2.0,
+                    "fy_px": case.rig.assistant.fy_px / 2.0,
+                }
+            ),
+        }
+    )
+    poses, pts = initial(case, seed=1)
+    p = AdjustParams(refine_focal_length=True, refine_principal_point=True)
+    with pytest.raises(InputError, match="self-calibration diverged: .* focal length"):
+        adjust(noisy(case, 2, NOISE_PX), case.images, rig, poses, case.tracks, pts, case.bars, p)
+
+
 def test_distortion_self_calibration_with_k3(case: Case) -> None:
     # A calibration with a wrong k1 and a (spurious) k3, as OpenCV estimates it.
     main = case.rig.main.model_copy(update={"dist": (-0.0448, 0.012, 2e-5, -1.5e-5, 1e-4)})
