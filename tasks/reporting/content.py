@@ -37,23 +37,26 @@ NOT_VALIDATED: dict[str, str] = {}
 # A self-calibrated network (calibrate.mode = "self": intrinsics and relative pose adjusted)
 # reported sigmas smaller than its errors on rendered demos (bench/self_calibration.py). Adjust
 # v11's eccentricity radius made y and z honest (0.66 / 0.68 -> 0.93 / 1.09, seeds 312-319);
-# x, along the panel (the bars' scale), and the flatness u are still short.
+# x, along the panel, is the bars' scale, whose error is the horizontal bar's own measurement
+# error (docs/flatness_interval.md), and is still short. Flatness v7: 8 of 8 covered, u 0.87x
+# the RMS error.
 SELF_CALIBRATION_NOT_VALIDATED = (
     "interval not validated for a self-calibrated rig: on 8 rendered quick demos (seeds"
     " 312-319, issues 18 and 20) its sigmas were 0.65x the errors along the panel (0.93x"
-    " across it, 1.09x along its normal), its flatness u 0.78x the flatness error"
+    " across it, 1.09x along its normal), its flatness u 0.87x the flatness error"
 )
 
 # A figure over several panels (a folded assembly: points3d.panel holds more than one panel):
 # on 10 rendered quick demos of configs/scenes/folded_panels.toml (seeds 411-420) the 95 %
-# interval covered the truth 7 times, u / RMS error 0.58, two misses below the truth (the side
-# that can pass a part wrongly), while the points' sigmas were honest (1.12 / 1.02 / 1.11):
-# bench/coverage_rendered.py --scene configs/scenes/folded_panels.toml. Full resolution: not
-# measured.
+# interval covered the truth 7 times (flatness v6 and v7), u / RMS error 0.63, two misses below
+# the truth (the side that can pass a part wrongly), while the points' sigmas were honest
+# (1.12 / 1.02 / 1.11); the held-out two-panel 8 m scene covered 7 of 8 (seeds 521-528). The
+# estimator fed an exact covariance scatters 1.14-1.16x its draws on this geometry
+# (bench/flatness_estimator.py; docs/flatness_interval.md). Full resolution: not measured.
 MULTI_PANEL_NOT_VALIDATED = (
     "interval not validated for a figure over several panels: on 10 rendered quick demos of"
     " the folded four-panel scene (seeds 411-420, issue 20) it covered the truth 7 times of 10,"
-    " two misses below it, u 0.58x the RMS error"
+    " two misses below it, u 0.63x the RMS error"
 )
 
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).

@@ -42,7 +42,8 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # 8: quick-resolution intervals are validated (flatness v6's bias scale; issue 21).
 # 9: the self-calibrated rig's note gives adjust v11's figures (seeds 312-319); a figure over
 # several panels is not validated (folded scene, quick: 7 of 10 covered).
-SPEC = StageSpec("report", 9)
+# 10: the notes give flatness v7's figures (self-calibrated u 0.87x, folded u 0.63x).
+SPEC = StageSpec("report", 10)
 
 
 class ReportParams(Params):
