@@ -252,12 +252,26 @@ def solve_rejecting(
                 "reason": f"target seen in fewer than {params.min_rays} registered images",
             }
         fixed_station, fixed_frame = _fixed_frame(model, params)
-        _solve(model, params, fixed_frame, loss_px)
+        # Round 1 holds the principal point: freed together with the focal length from a
+        # nominal start, a near-planar network can fall into a degenerate solution (rendered
+        # self demo seed 111: fx 1091 -> 472 px); from round 1's focal length and distortion
+        # the later rounds free it.
+        step_params, step_free = params, free
+        staged = (
+            round_no == 1
+            and params.refine_principal_point
+            and params.max_rejection_rounds > 0
+            and not {"cx", "cy"} & set(params.per_image_intrinsics)
+        )
+        if staged:
+            step_params = params.model_copy(update={"refine_principal_point": False})
+            step_free = tuple(n for n in free if n not in ("cx", "cy"))
+        _solve(model, step_params, fixed_frame, loss_px)
         if free:
             check_intrinsics(model, rig)
         fitted = None
         if params.refine_distortion or params.per_image_intrinsics:
-            fitted = _fit_distortion(model, rig, params, free, fixed_station)
+            fitted = _fit_distortion(model, rig, step_params, step_free, fixed_station)
             check_intrinsics(model, rig)
         cur_rig = model_rig(model, rig, params)
         if params.per_image_intrinsics and fitted is not None:
@@ -281,7 +295,7 @@ def solve_rejecting(
                 f"(max_reject_fraction {params.max_reject_fraction:g} of {len(tracks)} "
                 f"observations; reject_k {params.reject_k:g})"
             )
-        if not new:
+        if not new and not staged:
             break
         n_rejected += len(new)
         excluded.update({r["obs_index"]: r for r in new})

@@ -58,7 +58,10 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # axes (`network_eccentricity`), no longer 2-6 % short.
 # 12: scale_bars gains length_sigma_mm (the measured length's sigma from the covariance) and
 #     residual_z, for bars that are an independent check.
-SPEC = StageSpec("adjust", 12)
+# 13: self-calibration holds the principal point in the first robust round (a nominal start
+#     fell into a degenerate focal length, rendered self demo seed 111), and stops with one
+#     line when the intrinsics leave physical bounds (`robust_solve.check_intrinsics`).
+SPEC = StageSpec("adjust", 13)
 
 
 class AdjustStageParams(Params):
