@@ -31,8 +31,10 @@ from tasks.storage.stage_outputs import read_rig, stage_inputs
 from tasks.storage.store import StageRef, StageWriter, Store
 
 # 2 resection, 3 rough rigs, 4 split tracks, 5 off-rig images, 6 self-calibration matches
-# with the rig of a first self-calibrating pass (bootstrapped_rig)
-SPEC = StageSpec("reconstruct", 6)
+# with the rig of a first self-calibrating pass (bootstrapped_rig), 7 that pass runs adjust
+# v13's solve (principal point held in its first round: rendered self demo seed 111's pass
+# had diverged and left the nominal rig)
+SPEC = StageSpec("reconstruct", 7)
 
 
 def _summary(result: Any) -> dict[str, Any]:
