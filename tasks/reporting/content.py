@@ -36,14 +36,14 @@ NOT_VALIDATED: dict[str, str] = {}
 
 # A self-calibrated network (calibrate.mode = "self": intrinsics and relative pose adjusted)
 # reported sigmas smaller than its errors on rendered demos (bench/self_calibration.py). Adjust
-# v11's eccentricity radius made y and z honest (0.66 / 0.68 -> 0.93 / 1.09, seeds 312-319);
-# x, along the panel, is the bars' scale, whose error is the horizontal bar's own measurement
-# error (docs/flatness_interval.md), and is still short. Flatness v7: 8 of 8 covered, u 0.87x
-# the RMS error.
+# v11's eccentricity radius made y and z honest (0.66 / 0.68 -> 0.93 / 1.09, seeds 312-319).
+# x, along the panel, is the bars' scale: its error is the horizontal bar's own measurement
+# error (docs/flatness_interval.md). Untuned seeds 111-126 (adjust v13): 0.80 / 0.83 / 1.10,
+# flatness 15 of 16 covered, u 1.12x the spread; pooled with 312-319 x is 0.73, so the note stays.
 SELF_CALIBRATION_NOT_VALIDATED = (
-    "interval not validated for a self-calibrated rig: on 8 rendered quick demos (seeds"
-    " 312-319, issues 18 and 20) its sigmas were 0.65x the errors along the panel (0.93x"
-    " across it, 1.09x along its normal), its flatness u 0.87x the flatness error"
+    "interval not validated for a self-calibrated rig: on 23 rendered quick demos (seeds"
+    " 111-126 and 312-319, issues 18 and 20) its sigmas along the panel were 0.73x the errors"
+    " (0.80x on 111-126, 0.65x on 312-319); across it and along its normal 0.83-1.10x"
 )
 
 # A figure over several panels (a folded assembly: points3d.panel holds more than one panel):

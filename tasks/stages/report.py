@@ -43,7 +43,8 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # 9: the self-calibrated rig's note gives adjust v11's figures (seeds 312-319); a figure over
 # several panels is not validated (folded scene, quick: 7 of 10 covered).
 # 10: the notes give flatness v7's figures (self-calibrated u 0.87x, folded u 0.63x).
-SPEC = StageSpec("report", 10)
+# 11: the self-calibrated note pools 23 seeds (111-126 with adjust v13, 312-319).
+SPEC = StageSpec("report", 11)
 
 
 class ReportParams(Params):
