@@ -79,10 +79,12 @@ def score_run(true: np.ndarray, cov: object, reps: int, draws: int) -> dict[str,
     rng = np.random.default_rng(20261225)
     params = UncertaintyParams(draws=draws, adaptive=False)
     rows = []
+    factor = None
+    if isinstance(cov, np.ndarray):  # a dense covariance (older runs): factored once
+        factor = np.linalg.cholesky(cov + 1e-12 * np.eye(len(cov)) * np.trace(cov) / len(cov))
     for rep in range(reps):
-        if isinstance(cov, np.ndarray):
-            factor = np.linalg.cholesky(cov + 1e-12 * np.eye(len(cov)) * np.trace(cov) / len(cov))
-            noise = (factor @ rng.standard_normal(len(cov))).reshape(-1, 3)
+        if factor is not None:
+            noise = (factor @ rng.standard_normal(len(factor))).reshape(-1, 3)
         else:
             noise = cov.draw(rng, 1)[0]  # type: ignore[attr-defined]
         measured = true + noise
