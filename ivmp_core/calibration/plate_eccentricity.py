@@ -10,8 +10,9 @@ and subtracted from the *measured* centre, and the rig is calibrated again (the 
 module does two such passes).
 
 The dot size is measured, not assumed: the ratio of each dot's measured semi-major axis to the
-one a 1 mm radius dot would have at that pose, medianed over every dot of every view of the
-camera. A board given without sizes (chessboards, or views from elsewhere) is left as it is.
+one a 1 mm radius dot would have at that pose through the lens (`distorted_images_px`: an
+ellipse fit measures the distorted image, which under the test rig's k1 = -0.12 is a median
+1.1 % smaller than the pinhole ellipse), medianed over every dot of every view of the camera. A board given without sizes (chessboards, or views from elsewhere) is left as it is.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import cv2
 import numpy as np
 
 from ivmp_core.calibration.board import Board, BoardNotFound, BoardView
-from ivmp_core.targets.centre_bias import centre_bias_px, ellipse_axes_px
+from ivmp_core.targets.centre_bias import centre_bias_px, distorted_images_px
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,7 @@ def debias_views(
     geometry = [_pose(v, board, k, d) for v in found]
     ratios = []
     for seen, (pts, normal) in zip(found, geometry, strict=True):
-        unit = ellipse_axes_px(k, pts, np.tile(normal, (len(pts), 1)), 1.0)[:, 0]
+        unit = distorted_images_px(k, d, pts, np.tile(normal, (len(pts), 1)), 1.0)[1][:, 0]
         assert seen.semi_major_px is not None
         ratios.append(seen.semi_major_px / unit)
     radius = float(np.median(np.concatenate(ratios)))

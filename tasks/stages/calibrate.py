@@ -161,7 +161,7 @@ def _outside(params: CalibrateStageParams, runtime: Mapping[str, Any]) -> list[O
 
 # v3: refuses a rig file's foreign pixel convention / distortion model or invalid covariance;
 # rig.json records calibration_uncertainty (present | absent).
-SPEC = StageSpec("calibrate", 4, outside=_outside)  # v4: the centring floor in the covariance
+SPEC = StageSpec("calibrate", 5, outside=_outside)  # v5: plate dot size through the lens (v4: the centring floor)
 
 
 # -- the simulated campaign ----------------------------------------------------------------------

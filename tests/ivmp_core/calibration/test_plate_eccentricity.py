@@ -13,14 +13,15 @@ from known_rig import D_ASSI, D_MAIN, K_ASSI, K_MAIN, R_RIG, SIZE, T_RIG
 from ivmp_core.calibration.binocular import CalibrationParams, calibrate_rig_from_views
 from ivmp_core.calibration.board import Board, BoardView
 from ivmp_core.calibration.plate_eccentricity import debias_views
-from ivmp_core.targets.centre_bias import centre_bias_px, ellipse_axes_px
+from ivmp_core.targets.centre_bias import centre_bias_px, distorted_images_px
 
 BOARD = Board(kind="circles", cols=9, rows=7, spacing_mm=30.0)
 RADIUS_MM = 7.0
 
 
 def _views(seed: int, n_views: int = 14) -> tuple[list[BoardView], list[BoardView]]:
-    """Dot-board views whose image points are the distorted ellipse centres of 14 mm dots."""
+    """Dot-board views whose image points are the distorted ellipse centres of 14 mm dots and
+    whose semi-major axes are those of the distorted images (what an ellipse fit measures)."""
     rng = np.random.default_rng(seed)
     jj, ii = np.divmod(np.arange(BOARD.cols * BOARD.rows), BOARD.cols)
     ij = np.column_stack([ii, jj]).astype(np.int64)
@@ -40,7 +41,7 @@ def _views(seed: int, n_views: int = 14) -> tuple[list[BoardView], list[BoardVie
             normals = np.tile(r[:, 2], (len(pts), 1))
             p, _ = cv2.projectPoints(obj, cv2.Rodrigues(r)[0], t, k, d)
             uv = p.reshape(-1, 2) + centre_bias_px(k, pts, normals, RADIUS_MM, d)
-            semi = ellipse_axes_px(k, pts, normals, RADIUS_MM)[:, 0]
+            semi = distorted_images_px(k, d, pts, normals, RADIUS_MM)[1][:, 0]
             out.append(BoardView(ij, uv, "synthetic", semi))
         if all(v.image_px.min() > 30 and (v.image_px < np.array(SIZE) - 30).all() for v in out):
             main.append(out[0])
@@ -67,7 +68,9 @@ def test_uncorrected_dots_bias_the_calibration_and_the_correction_removes_it() -
     assert fixed.rms_px < 0.2 * raw.rms_px
     info = fixed.eccentricity
     assert info["applied"] and info["passes"] == 2
-    assert abs(info["main"]["dot_diameter_mm"] - 2 * RADIUS_MM) < 0.05
+    # The dot size through the lens: a pinhole unit ellipse would read it 1.1 % (0.15 mm) small.
+    assert abs(info["main"]["dot_diameter_mm"] - 2 * RADIUS_MM) < 0.02
+    assert abs(info["assistant"]["dot_diameter_mm"] - 2 * RADIUS_MM) < 0.02
     assert 0.02 < info["main"]["bias_px_median"] < 0.5
     assert fixed.to_dict()["eccentricity_correction"] == info
 
