@@ -34,17 +34,12 @@ from tasks.storage.store import StageRef, Store
 # 91-110, on which the scale was chosen, 19 of 20; full resolution 72-90 19 of 19).
 NOT_VALIDATED: dict[str, str] = {}
 
-# A self-calibrated network (calibrate.mode = "self": intrinsics and relative pose adjusted)
-# reported sigmas smaller than its errors on rendered demos (bench/self_calibration.py). Adjust
-# v11's eccentricity radius made y and z honest (0.66 / 0.68 -> 0.93 / 1.09, seeds 312-319).
-# x, along the panel, is the bars' scale: its error is the horizontal bar's own measurement
-# error (docs/flatness_interval.md). Untuned seeds 111-126 (adjust v13): 0.80 / 0.83 / 1.10,
-# flatness 15 of 16 covered, u 1.12x the spread; pooled with 312-319 x is 0.73, so the note stays.
-SELF_CALIBRATION_NOT_VALIDATED = (
-    "interval not validated for a self-calibrated rig: on 23 rendered quick demos (seeds"
-    " 111-126 and 312-319, issues 18 and 20) its sigmas along the panel were 0.73x the errors"
-    " (0.80x on 111-126, 0.65x on 312-319); across it and along its normal 0.83-1.10x"
-)
+# A self-calibrated network (calibrate.mode = "self": intrinsics and relative pose adjusted) is
+# validated like the plate-calibrated one (report v12, issue 18): rendered demos of the default
+# scene, none tuned on, covered the truth in 42 of 43 at quick resolution (seeds 111-146 and
+# 312-319; sigma / RMSE 0.81 / 0.89 / 1.11, u 1.07x the RMS error) and in 19 of 20 at full
+# resolution (131-150; 1.39 / 1.00 / 1.08, u 1.19x). x, along the panel, carries the bars' scale
+# (docs/flatness_interval.md).
 
 # A figure over several panels (a folded assembly: points3d.panel holds more than one panel):
 # on 10 rendered quick demos of configs/scenes/folded_panels.toml (seeds 411-420) the 95 %
@@ -66,8 +61,9 @@ ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
 @dataclass(frozen=True)
 class Verdict:
     """The decision on the panel: `status` is pass | fail | not-proven | no-tolerance |
-    no-uncertainty | not-valid; `headline` the word shown; `reason` one sentence; `verdict`
-    PASS | FAIL | NOT PROVEN (None without a tolerance); `decision_rule` the rule's name."""
+    no-uncertainty | no-scale | not-valid; `headline` the word shown; `reason` one sentence;
+    `verdict` PASS | FAIL | NOT PROVEN (None without a tolerance); `decision_rule` the rule's
+    name."""
 
     status: str
     headline: str
@@ -108,8 +104,10 @@ def decide(
     interval_note: str | None = None,
 ) -> Verdict:
     """Conformance decision on the flatness summary by `rule` (ivmp_core.flatness.conformance);
-    a failed QA gate makes the figure no measurement result: NOT PROVEN whatever the rule; an
-    interval not validated (`interval_note` says why) proves nothing under the ISO rule."""
+    a failed QA gate makes the figure no measurement result: NOT PROVEN whatever the rule, and so
+    does an unknown scale (``summary["scale"] == "unknown"``: no bar or known distance, the figure
+    is in arbitrary units); an interval not validated (`interval_note` says why) proves nothing
+    under the ISO rule."""
     if tolerance_mm is None:
         if failed_gates:
             return Verdict(
@@ -129,6 +127,16 @@ def decide(
             "NOT PROVEN",
             f"QA gate(s) failed: {', '.join(failed_gates)}; the figure is not a measurement"
             " result, so conformance is not proven.",
+            "NOT PROVEN",
+            rule,
+        )
+    if summary.get("scale") == "unknown":
+        return Verdict(
+            "no-scale",
+            "NOT PROVEN",
+            "the scale is unknown (no scale bar or known distance): the flatness is a scale-free"
+            " relative value and cannot be held against a tolerance in mm; give"
+            " adjust.scale_distances or bars.",
             "NOT PROVEN",
             rule,
         )
@@ -198,16 +206,10 @@ def lineage(store: Store, inputs: dict[str, StageRef]) -> list[dict[str, Any]]:
     return list(seen.values())
 
 
-def interval_note_of(
-    adjust_summary: dict[str, Any] | None, note: str | None, points: pd.DataFrame | None = None
-) -> str | None:
-    """Why the interval is not validated: `note` (the mode's), else a self-calibrated rig's
-    (its intrinsics and relative pose adjusted: `SELF_CALIBRATION_NOT_VALIDATED`), else a
-    figure over several panels (`points`, the flatness's points, name more than one:
-    `MULTI_PANEL_NOT_VALIDATED`), else None."""
-    adjusted = str((adjust_summary or {}).get("calibration_uncertainty", ""))
-    if note is None and adjusted.startswith("adjusted"):
-        return SELF_CALIBRATION_NOT_VALIDATED
+def interval_note_of(note: str | None, points: pd.DataFrame | None = None) -> str | None:
+    """Why the interval is not validated: `note` (the mode's), else a figure over several
+    panels (`points`, the flatness's points, name more than one: `MULTI_PANEL_NOT_VALIDATED`),
+    else None."""
     if note is None and points is not None and "panel" in points:
         if points["panel"].dropna().nunique() > 1:
             return MULTI_PANEL_NOT_VALIDATED
@@ -226,19 +228,15 @@ def mode_note(camera_profile: str | None, panels: int | None) -> str | None:
 def run_interval_note(
     store: Store, run: dict[str, Any], camera_profile: str | None, panels: int | None
 ) -> str | None:
-    """`interval_note_of` for a stored run, from what its report stage read: the mode, the
-    adjust stage's summary and the flatness's points (for audits)."""
+    """`interval_note_of` for a stored run, from what its report stage read: the mode and the
+    flatness's points (for audits)."""
     present = [n for n in ("adjust", "network_adjust", "points") if n in run.get("stages", {})]
     stages = {n: store.ref_from_run(run, n) for n in present}
     note = mode_note(camera_profile, panels)
     if not stages:
         return note
-    adjust_summary = None
-    if "adjust" in stages:
-        summary_file = Path(stages["adjust"].dir) / "adjust_summary.json"
-        adjust_summary = json.loads(summary_file.read_text()) if summary_file.is_file() else None
     points = surface_points(store.read_table(points_input(stages), POINTS3D))
-    return interval_note_of(adjust_summary, note, points)
+    return interval_note_of(note, points)
 
 
 def simulation_check(
@@ -391,9 +389,7 @@ def collect(
             content.truth_check["simulation"] = json.loads(sim_file.read_text())
     _note_calibration_uncertainty(content)
     content.lineage = lineage(store, inputs)
-    interval_note = content.interval_note = interval_note_of(
-        content.adjust_summary, interval_note, points
-    )
+    interval_note = content.interval_note = interval_note_of(interval_note, points)
     content.verdict = decide(
         summary, tolerance_mm, failed_gates(content.adjust), decision_rule, interval_note
     )

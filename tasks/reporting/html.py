@@ -30,7 +30,7 @@ h1{font-size:1.5em;margin:.2em 0}h2{font-size:1.2em;margin:1.6em 0 .4em;border-b
 .verdict .word{font-size:2.1em;font-weight:bold;letter-spacing:.04em}
 .verdict .figure{font-size:1.5em;margin:.2em 0}
 .pass{background:#e6f4ea;border-color:#228833}.fail,.not-valid{background:#fde8ea;
-border-color:#cc3344}.not-proven,.inconclusive,.no-uncertainty,.no-tolerance{background:#fff6dc;
+border-color:#cc3344}.not-proven,.inconclusive,.no-uncertainty,.no-scale,.no-tolerance{background:#fff6dc;
 border-color:#ccaa22}
 nav{font-size:.9em;margin:.6em 0}nav a{margin-right:1em;color:#336}
 table.t{border-collapse:collapse;font-size:.88em;margin:.4em 0}

@@ -160,8 +160,9 @@ def _outside(params: CalibrateStageParams, runtime: Mapping[str, Any]) -> list[O
 
 
 # v3: refuses a rig file's foreign pixel convention / distortion model or invalid covariance;
-# rig.json records calibration_uncertainty (present | absent).
-SPEC = StageSpec("calibrate", 5, outside=_outside)  # v5: plate dot size through the lens (v4: the centring floor)
+# rig.json records calibration_uncertainty (present | absent). v4: the centring floor in the
+# covariance; v5: the plate's dot size measured through the lens (plate_eccentricity).
+SPEC = StageSpec("calibrate", 5, outside=_outside)
 
 
 # -- the simulated campaign ----------------------------------------------------------------------

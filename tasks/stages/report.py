@@ -44,7 +44,9 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # several panels is not validated (folded scene, quick: 7 of 10 covered).
 # 10: the notes give flatness v7's figures (self-calibrated u 0.87x, folded u 0.63x).
 # 11: the self-calibrated note pools 23 seeds (111-126 with adjust v13, 312-319).
-SPEC = StageSpec("report", 11)
+# 12: a self-calibrated rig's interval is validated (issue 18: 42 of 43 quick seeds covered,
+# 19 of 20 at full resolution); an unknown scale makes a tolerance decision NOT PROVEN.
+SPEC = StageSpec("report", 12)
 
 
 class ReportParams(Params):

@@ -212,19 +212,30 @@ def test_headline_with_unknown_monte_carlo_error() -> None:
     assert decide(summary, 5.0, []).verdict == "NOT PROVEN"
 
 
-def test_a_self_calibrated_rig_leaves_the_interval_not_validated() -> None:
-    from tasks.reporting.content import SELF_CALIBRATION_NOT_VALIDATED, interval_note_of
+def test_a_mode_note_proves_nothing_and_no_note_decides() -> None:
+    """A mode's note is kept and makes the ISO rule NOT PROVEN; without one (a plate- or
+    self-calibrated single panel, validated on rendered demos) the interval decides."""
+    from tasks.reporting.content import interval_note_of
 
-    adjusted = {"calibration_uncertainty": "adjusted: the refined intrinsics and relative pose"}
-    assert interval_note_of(adjusted, None) == SELF_CALIBRATION_NOT_VALIDATED
     mode_note = "interval not validated in this mode"
-    assert interval_note_of(adjusted, mode_note) == mode_note
-    assert interval_note_of({"calibration_uncertainty": "propagated"}, None) is None
-    assert interval_note_of(None, None) is None
+    one_panel = pd.DataFrame({"panel": [0, 0, 0]})
+    assert interval_note_of(mode_note, one_panel) == mode_note
+    assert interval_note_of(None, one_panel) is None and interval_note_of(None) is None
     summary = {"flatness_mm": 0.1, "flatness_estimate_mm": 0.1, "flatness_u_mm": 0.01}
     summary["flatness_ci95_mm"] = [0.08, 0.12]
-    verdict = decide(summary, 0.5, [], "iso14253-1", SELF_CALIBRATION_NOT_VALIDATED)
-    assert verdict.status == "not-proven"
+    assert decide(summary, 0.5, [], "iso14253-1", mode_note).status == "not-proven"
+    assert decide(summary, 0.5, [], "iso14253-1", None).verdict == "PASS"
+
+
+@pytest.mark.parametrize("rule", ["iso14253-1", "simple-acceptance"])
+def test_an_unknown_scale_proves_nothing_whatever_the_rule(rule: str) -> None:
+    """A scale-free figure (self-calibrated, no bar or known distance) passes no tolerance."""
+    summary = {"flatness_mm": 0.1, "flatness_estimate_mm": 0.1, "flatness_u_mm": 0.01}
+    summary["flatness_ci95_mm"] = [0.08, 0.12]
+    assert decide(summary, 0.5, [], rule).verdict == "PASS"
+    v = decide({**summary, "scale": "unknown"}, 0.5, [], rule)
+    assert (v.status, v.verdict) == ("no-scale", "NOT PROVEN") and "scale is unknown" in v.reason
+    assert decide({**summary, "scale": "unknown"}, None, []).status == "no-tolerance"
 
 
 def test_a_figure_over_several_panels_leaves_the_interval_not_validated() -> None:
@@ -232,19 +243,13 @@ def test_a_figure_over_several_panels_leaves_the_interval_not_validated() -> Non
     covered on the folded scene's rendered quick demos); one panel, or no panel labels, is."""
     import pandas as pd
 
-    from tasks.reporting.content import (
-        MULTI_PANEL_NOT_VALIDATED,
-        SELF_CALIBRATION_NOT_VALIDATED,
-        interval_note_of,
-    )
+    from tasks.reporting.content import MULTI_PANEL_NOT_VALIDATED, interval_note_of
 
     folded = pd.DataFrame({"panel": [0, 0, 1, 2, 3]})
-    assert interval_note_of(None, None, folded) == MULTI_PANEL_NOT_VALIDATED
-    assert interval_note_of(None, None, pd.DataFrame({"panel": [2, 2, 2]})) is None
-    assert interval_note_of(None, None, pd.DataFrame({"panel": [float("nan")] * 3})) is None
-    assert interval_note_of(None, None, pd.DataFrame({"x_mm": [0.0]})) is None
-    adjusted = {"calibration_uncertainty": "adjusted: the refined intrinsics and relative pose"}
-    assert interval_note_of(adjusted, None, folded) == SELF_CALIBRATION_NOT_VALIDATED
+    assert interval_note_of(None, folded) == MULTI_PANEL_NOT_VALIDATED
+    assert interval_note_of(None, pd.DataFrame({"panel": [2, 2, 2]})) is None
+    assert interval_note_of(None, pd.DataFrame({"panel": [float("nan")] * 3})) is None
+    assert interval_note_of(None, pd.DataFrame({"x_mm": [0.0]})) is None
     summary = {"flatness_mm": 0.1, "flatness_estimate_mm": 0.1, "flatness_u_mm": 0.01}
     summary["flatness_ci95_mm"] = [0.08, 0.12]
     verdict = decide(summary, 0.5, [], "iso14253-1", MULTI_PANEL_NOT_VALIDATED)
