@@ -16,20 +16,28 @@ RULE_LABEL = {
 }
 
 
+def figure_unit(s: dict[str, Any]) -> str:
+    """The unit the flatness summary's figures are in: mm, or relative units when no bar or
+    known distance fixed the network's scale (``scale == "unknown"``)."""
+    return "relative units (scale unknown)" if s.get("scale") == "unknown" else "mm"
+
+
 def headline_figure(s: dict[str, Any]) -> str:
     """The measurand's estimate, its expanded uncertainty and interval, and the raw minimum zone,
-    in one consistent line (plain text: the page, the Prefect artifact and the CLI agree)."""
+    in one consistent line (plain text: the page, the Prefect artifact and the CLI agree). A run
+    of unknown scale gives its figures in relative units, not mm (`figure_unit`)."""
+    mm = figure_unit(s)
     if s.get("flatness_ci95_mm") is None:
         why = s.get("flatness_no_uncertainty_reason", "no covariance or sigmas")
-        return f"flatness (minimum zone) {s['flatness_mm']:.4f} mm, no uncertainty ({why})"
+        return f"flatness (minimum zone) {s['flatness_mm']:.4f} {mm}, no uncertainty ({why})"
     lo, hi = s["flatness_ci95_mm"]
     est = s.get("flatness_estimate_mm", s.get("flatness_corrected_mm", s["flatness_mm"]))
     below, above = est - lo, hi - est
     text = (
-        f"flatness {est:.4f} mm (bias-corrected estimate), U = -{below:.4f} / +{above:.4f} mm:"
-        f" 95 % interval [{lo:.4f}, {hi:.4f}] mm; u = {s['flatness_u_mm']:.4f} mm;"
-        f" raw minimum zone {s['flatness_mm']:.4f} mm"
-        f" (reads high by the noise bias {s.get('flatness_bias_mm', 0.0):.4f} mm)"
+        f"flatness {est:.4f} {mm} (bias-corrected estimate), U = -{below:.4f} / +{above:.4f} {mm}:"
+        f" 95 % interval [{lo:.4f}, {hi:.4f}] {mm}; u = {s['flatness_u_mm']:.4f} {mm};"
+        f" raw minimum zone {s['flatness_mm']:.4f} {mm}"
+        f" (reads high by the noise bias {s.get('flatness_bias_mm', 0.0):.4f} {mm})"
     )
     if s.get("flatness_noise_dominated"):
         text += "; noise-dominated: a flat surface is compatible with the data"
@@ -37,7 +45,7 @@ def headline_figure(s: dict[str, Any]) -> str:
         se = s.get("flatness_mc_se_mm") or {}
         text += (
             f"; {draws} Monte Carlo draws, standard error of the interval ends"
-            f" {se_text(se.get('ci95_low'))} / {se_text(se.get('ci95_high'))} mm"
+            f" {se_text(se.get('ci95_low'))} / {se_text(se.get('ci95_high'))} {mm}"
         )
     return text
 
@@ -51,15 +59,16 @@ def verdict_section(c: ReportContent) -> str:
     """The page's first section: the verdict word, the figure with its U, tolerance, rule."""
     s, v = c.summary, c.verdict
     assert v is not None
+    mm = "units" if figure_unit(s) != "mm" else "mm"  # the scale-free banner says which units
     if s.get("flatness_ci95_mm") is not None:
         lo, hi = s["flatness_ci95_mm"]
         est = s.get("flatness_estimate_mm", s.get("flatness_corrected_mm", s["flatness_mm"]))
         figure = (
-            f"Flatness {est:.4f} mm &nbsp;&middot;&nbsp; U = &minus;{est - lo:.4f} /"
-            f" +{hi - est:.4f} mm (95 %)"
+            f"Flatness {est:.4f} {mm} &nbsp;&middot;&nbsp; U = &minus;{est - lo:.4f} /"
+            f" +{hi - est:.4f} {mm} (95 %)"
         )
     else:
-        figure = f"Flatness {s['flatness_mm']:.4f} mm (NO UNCERTAINTY)"
+        figure = f"Flatness {s['flatness_mm']:.4f} {mm} (NO UNCERTAINTY)"
     tol = "no tolerance given" if c.tolerance_mm is None else f"tolerance {c.tolerance_mm:.4f} mm"
     if c.interval_note is not None:
         word = c.interval_note.split(":")[0].upper()
@@ -70,8 +79,8 @@ def verdict_section(c: ReportContent) -> str:
     if s.get("flatness_ci95_mm") is not None:
         lo, hi = s["flatness_ci95_mm"]
         detail = (
-            f"{tol}; 95 % interval [{lo:.4f}, {hi:.4f}] mm; u {s['flatness_u_mm']:.4f} mm;"
-            f" raw minimum zone {s['flatness_mm']:.4f} mm"
+            f"{tol}; 95 % interval [{lo:.4f}, {hi:.4f}] {mm}; u {s['flatness_u_mm']:.4f} {mm};"
+            f" raw minimum zone {s['flatness_mm']:.4f} {mm}"
             + ("; noise-dominated" if s.get("flatness_noise_dominated") else "")
         )
     else:

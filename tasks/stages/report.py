@@ -45,7 +45,8 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # 10: the notes give flatness v7's figures (self-calibrated u 0.87x, folded u 0.63x).
 # 11: the self-calibrated note pools 23 seeds (111-126 with adjust v13, 312-319).
 # 12: a self-calibrated rig's interval is validated (issue 18: 42 of 43 quick seeds covered,
-# 19 of 20 at full resolution); an unknown scale makes a tolerance decision NOT PROVEN.
+# 19 of 20 at full resolution); an unknown scale makes a tolerance decision NOT PROVEN and
+# its figures are written in relative units, not mm.
 SPEC = StageSpec("report", 12)
 
 

@@ -238,6 +238,15 @@ def test_an_unknown_scale_proves_nothing_whatever_the_rule(rule: str) -> None:
     assert decide({**summary, "scale": "unknown"}, None, []).status == "no-tolerance"
 
 
+def test_a_scale_free_figure_is_not_written_in_mm() -> None:
+    summary = {"flatness_mm": 0.31, "flatness_estimate_mm": 0.29, "flatness_u_mm": 0.015}
+    summary.update(flatness_ci95_mm=[0.26, 0.32], flatness_bias_mm=0.02)
+    assert "0.2900 mm" in headline_figure(summary)
+    text = headline_figure({**summary, "scale": "unknown"})
+    assert " mm" not in text and "0.2900 relative units (scale unknown)" in text
+    assert "0.3100 relative units" in headline_figure({"flatness_mm": 0.31, "scale": "unknown"})
+
+
 def test_a_figure_over_several_panels_leaves_the_interval_not_validated() -> None:
     """A folded assembly's figure (points from more than one panel) is not validated (7 of 10
     covered on the folded scene's rendered quick demos); one panel, or no panel labels, is."""
