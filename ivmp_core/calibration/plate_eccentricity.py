@@ -12,7 +12,8 @@ module does two such passes).
 The dot size is measured, not assumed: the ratio of each dot's measured semi-major axis to the
 one a 1 mm radius dot would have at that pose through the lens (`distorted_images_px`: an
 ellipse fit measures the distorted image, which under the test rig's k1 = -0.12 is a median
-1.1 % smaller than the pinhole ellipse), medianed over every dot of every view of the camera. A board given without sizes (chessboards, or views from elsewhere) is left as it is.
+1.1 % smaller than the pinhole ellipse), medianed over every dot of every view of the camera.
+A board given without sizes (chessboards, or views from elsewhere) is left as it is.
 """
 
 from __future__ import annotations
