@@ -42,8 +42,9 @@ def _png(fig: Any) -> bytes:
     return buf.getvalue()
 
 
-def plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, str]:
-    """Two in-plane unit axes for a plane with unit `normal` (3,), with their axis labels.
+def plane_axes(normal: np.ndarray, unit: str = "mm") -> tuple[np.ndarray, np.ndarray, str, str]:
+    """Two in-plane unit axes for a plane with unit `normal` (3,), with their axis labels in
+    `unit` (`verdict.unit_of`: mm, or "units" for a run of unknown scale).
 
     A plane within 30 deg of a world plane is drawn over that plane's world axes (a level panel
     shows x and y as the engineer knows them); otherwise over the plane's own axes, the first one
@@ -56,12 +57,17 @@ def plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, str]:
     if abs(n[k]) >= np.cos(np.radians(30.0)):
         i, j = (a for a in range(3) if a != k)
         e1, e2 = np.eye(3)[i], np.eye(3)[j]
-        return e1, e2, f"{names[i]} [mm]", f"{names[j]} [mm]"
+        return e1, e2, f"{names[i]} [{unit}]", f"{names[j]} [{unit}]"
     a = int(np.argmin(np.abs(n)))
     e1 = np.eye(3)[a] - n * n[a]
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
-    return e1, e2, f"along {names[a]}, in the zone plane [mm]", "across, in the zone plane [mm]"
+    return (
+        e1,
+        e2,
+        f"along {names[a]}, in the zone plane [{unit}]",
+        f"across, in the zone plane [{unit}]",
+    )
 
 
 def _hull_outline(uv: np.ndarray) -> np.ndarray:
@@ -83,6 +89,7 @@ def deviation_map(
     contact_upper: list[int],
     contact_lower: list[int],
     dpi: int,
+    unit: str = "mm",
 ) -> bytes:
     """Deviation from the minimum-zone mid plane at every target, over the panel outline.
 
@@ -90,7 +97,7 @@ def deviation_map(
     positions of the points touching the upper and lower zone planes.
     """
     xyz = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
-    e1, e2, xlabel, ylabel = plane_axes(normal)
+    e1, e2, xlabel, ylabel = plane_axes(normal, unit)
     uv = np.column_stack([xyz @ e1, xyz @ e2])
     dev = deviations["dev_mm"].to_numpy(dtype=float)
     span = np.ptp(uv, axis=0)
@@ -146,12 +153,12 @@ def deviation_map(
             loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, fontsize=8, frameon=False
         )
         cb = fig.colorbar(sc, ax=ax, fraction=0.035, pad=0.02)
-        cb.set_label("deviation from mid plane [mm]")
-        ax.set_title(f"{len(dev)} targets; zone {dev.max() - dev.min():.4f} mm", fontsize=9)
+        cb.set_label(f"deviation from mid plane [{unit}]")
+        ax.set_title(f"{len(dev)} targets; zone {dev.max() - dev.min():.4f} {unit}", fontsize=9)
         return _png(fig)
 
 
-def deviation_histogram(deviations: pd.DataFrame, dpi: int) -> bytes:
+def deviation_histogram(deviations: pd.DataFrame, dpi: int, unit: str = "mm") -> bytes:
     dev = deviations["dev_mm"].to_numpy(dtype=float)
     with _figure(5.2, 3.3, dpi) as (fig, ax):
         ax.hist(dev, bins=min(40, max(8, len(dev) // 5)), color="#4477aa", edgecolor="white")
@@ -166,22 +173,24 @@ def deviation_histogram(deviations: pd.DataFrame, dpi: int) -> bytes:
                 va="top",
                 color="#aa3344",
             )
-        ax.set_xlabel("deviation from minimum-zone mid plane [mm]")
+        ax.set_xlabel(f"deviation from minimum-zone mid plane [{unit}]")
         ax.set_ylabel("targets")
         return _png(fig)
 
 
-def sigma_along_panel(points: pd.DataFrame, normal: np.ndarray, dpi: int) -> bytes:
+def sigma_along_panel(
+    points: pd.DataFrame, normal: np.ndarray, dpi: int, unit: str = "mm"
+) -> bytes:
     """Per-axis 1-sigma of every target against its position along the panel's first axis."""
     xyz = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
-    e1, _, xlabel, _ = plane_axes(normal)
+    e1, _, xlabel, _ = plane_axes(normal, unit)
     along = xyz @ e1
     with _figure(7.5, 3.3, dpi) as (fig, ax):
         for axis, colour in AXIS_COLOURS.items():
             s_um = points[f"s{axis}_mm"].to_numpy(dtype=float) * 1000.0
             ax.scatter(along, s_um, s=10, color=colour, label=f"s{axis}", alpha=0.8)
         ax.set_xlabel(xlabel)
-        ax.set_ylabel("1-sigma [um]")
+        ax.set_ylabel("1-sigma [um]" if unit == "mm" else f"1-sigma [1/1000 {unit}]")
         ax.set_ylim(bottom=0)
         ax.legend(fontsize=8, ncol=3)
         return _png(fig)

@@ -16,11 +16,11 @@ from tasks.reporting import figures as rf
 from tasks.reporting.content import ReportContent
 
 
-def excluded_map(points: pd.DataFrame, normal: np.ndarray, dpi: int) -> bytes:
+def excluded_map(points: pd.DataFrame, normal: np.ndarray, dpi: int, unit: str = "mm") -> bytes:
     """Plan view of every measured target in the zone planes' frame: on-surface targets grey,
     excluded ones as red crosses labelled with their target id."""
     xyz = points[["x_mm", "y_mm", "z_mm"]].to_numpy(dtype=float)
-    e1, e2, xlabel, ylabel = rf.plane_axes(normal)
+    e1, e2, xlabel, ylabel = rf.plane_axes(normal, unit)
     uv = np.column_stack([xyz @ e1, xyz @ e2])
     off = ~points["on_surface"].astype(bool).to_numpy()
     span = np.ptp(uv, axis=0)

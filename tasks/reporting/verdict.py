@@ -16,17 +16,18 @@ RULE_LABEL = {
 }
 
 
-def figure_unit(s: dict[str, Any]) -> str:
-    """The unit the flatness summary's figures are in: mm, or relative units when no bar or
-    known distance fixed the network's scale (``scale == "unknown"``)."""
-    return "relative units (scale unknown)" if s.get("scale") == "unknown" else "mm"
+def unit_of(s: dict[str, Any]) -> str:
+    """The length unit of a flatness summary's figures: mm, or "units" when no bar or known
+    distance fixed the network's scale (``scale == "unknown"``: the units of an arbitrary
+    scale, as the report's banner says)."""
+    return "units" if s.get("scale") == "unknown" else "mm"
 
 
 def headline_figure(s: dict[str, Any]) -> str:
     """The measurand's estimate, its expanded uncertainty and interval, and the raw minimum zone,
     in one consistent line (plain text: the page, the Prefect artifact and the CLI agree). A run
-    of unknown scale gives its figures in relative units, not mm (`figure_unit`)."""
-    mm = figure_unit(s)
+    of unknown scale gives its figures in relative units, not mm (`unit_of`)."""
+    mm = "mm" if unit_of(s) == "mm" else "relative units (scale unknown)"
     if s.get("flatness_ci95_mm") is None:
         why = s.get("flatness_no_uncertainty_reason", "no covariance or sigmas")
         return f"flatness (minimum zone) {s['flatness_mm']:.4f} {mm}, no uncertainty ({why})"
@@ -59,7 +60,7 @@ def verdict_section(c: ReportContent) -> str:
     """The page's first section: the verdict word, the figure with its U, tolerance, rule."""
     s, v = c.summary, c.verdict
     assert v is not None
-    mm = "units" if figure_unit(s) != "mm" else "mm"  # the scale-free banner says which units
+    mm = unit_of(s)
     if s.get("flatness_ci95_mm") is not None:
         lo, hi = s["flatness_ci95_mm"]
         est = s.get("flatness_estimate_mm", s.get("flatness_corrected_mm", s["flatness_mm"]))

@@ -29,7 +29,7 @@ from tasks.reporting import selection as report_selection
 from tasks.reporting.content import ReportContent, collect, mode_note
 from tasks.reporting.html import render_page
 from tasks.reporting.thumbnails import thumbnails
-from tasks.reporting.verdict import headline_figure
+from tasks.reporting.verdict import headline_figure, unit_of
 from tasks.stage import StageResult, StageSpec, run_stage
 from tasks.storage.schemas import IMAGES
 from tasks.storage.store import StageRef, StageWriter, Store, code_version
@@ -95,6 +95,7 @@ def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
     figure per core at a time; the same bytes as drawn here)."""
     s = c.summary
     normal = np.asarray(s["normal"], dtype=float)
+    unit = unit_of(s)
     jobs: dict[str, tuple[Any, ...]] = {
         "deviation_map": (
             rf.deviation_map,
@@ -104,11 +105,12 @@ def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
             s["contact_upper"],
             s["contact_lower"],
             dpi,
+            unit,
         ),
-        "deviation_histogram": (rf.deviation_histogram, c.deviations, dpi),
+        "deviation_histogram": (rf.deviation_histogram, c.deviations, dpi, unit),
     }
     if c.points[["sx_mm", "sy_mm", "sz_mm"]].notna().all(axis=None):
-        jobs["sigma_along_panel"] = (rf.sigma_along_panel, c.points, normal, dpi)
+        jobs["sigma_along_panel"] = (rf.sigma_along_panel, c.points, normal, dpi, unit)
     if "residuals" in c.adjust and len(c.adjust["residuals"]):
         jobs["residuals_per_image"] = (rf.residuals_per_image, c.adjust["residuals"], dpi)
         jobs["residual_histogram"] = (rf.residual_histogram, c.adjust["residuals"], dpi)
@@ -119,7 +121,7 @@ def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:
     if c.truth_errors is not None and len(c.truth_errors):
         jobs["truth_errors"] = (rf.truth_errors, c.truth_errors, dpi)
     if c.all_points is not None and not c.all_points["on_surface"].all():
-        jobs["excluded_map"] = (report_selection.excluded_map, c.all_points, normal, dpi)
+        jobs["excluded_map"] = (report_selection.excluded_map, c.all_points, normal, dpi, unit)
     drawing = {name: compute_pool.submit(*job) for name, job in jobs.items()}
     return {name: compute_pool.result(future) for name, future in drawing.items()}
 

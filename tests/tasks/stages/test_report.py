@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from ivmp_core.flatness.evaluation import FlatnessParams, evaluate_flatness
 from tasks.reporting.content import NOT_VALIDATED, decide, simulation_check
 from tasks.reporting.figures import plane_axes
-from tasks.reporting.verdict import headline_figure
+from tasks.reporting.verdict import headline_figure, unit_of
 
 
 @pytest.mark.parametrize(
@@ -140,6 +140,8 @@ def test_plane_axes() -> None:
     n = np.array([0.0, 1.0, 1.0]) / np.sqrt(2)
     assert abs(e1 @ n) < 1e-12 and abs(e2 @ n) < 1e-12 and abs(e1 @ e2) < 1e-12
     assert xl.startswith("along x")
+    # A run of unknown scale labels its axes in units, not mm (`verdict.unit_of`).
+    assert plane_axes(np.array([0.0, 0.05, 1.0]), "units")[2:] == ("x [units]", "y [units]")
 
 
 def test_page_is_self_contained_and_names_what_is_missing() -> None:
@@ -244,6 +246,7 @@ def test_a_scale_free_figure_is_not_written_in_mm() -> None:
     assert "0.2900 mm" in headline_figure(summary)
     text = headline_figure({**summary, "scale": "unknown"})
     assert " mm" not in text and "0.2900 relative units (scale unknown)" in text
+    assert unit_of(summary) == "mm" and unit_of({**summary, "scale": "unknown"}) == "units"
     assert "0.3100 relative units" in headline_figure({"flatness_mm": 0.31, "scale": "unknown"})
 
 
