@@ -89,8 +89,24 @@ def scored_run(seed: int, cmd: list[str], env: dict[str, str]) -> dict[str, obje
         "covered": sim.get("ci95_covers_truth"),
         "baseline_covered": None if true is None else bool(mlo <= true <= mhi),
         "draws": summary.get("flatness_draws"),
+        # The plan stage's prediction and the acquisition's simulated clock (contract 15; a
+        # rescore reruns no plan stage, so they may be missing).
+        "predicted_u_mm": summary.get("predicted_flatness_u_mm"),
+        "predicted_acquisition_s": summary.get("predicted_acquisition_s"),
+        "campaign_s": summary.get("campaign_s"),
         "seconds": time.perf_counter() - t0,
     }
+
+
+def _plan_figures(r: dict[str, object]) -> str:
+    """The seed line's prediction and clock, when the run had a plan stage."""
+    if r.get("predicted_u_mm") is None or r.get("campaign_s") is None:
+        return ""
+    return (
+        f"  predicted u {float(r['predicted_u_mm']):.4f}"  # type: ignore[arg-type]
+        f"  acquisition {float(r['predicted_acquisition_s']):.0f} s predicted,"  # type: ignore[arg-type]
+        f" {float(r['campaign_s']):.0f} s clock"  # type: ignore[arg-type]
+    )
 
 
 def stored_demo_runs(store: Path) -> dict[int, str]:
@@ -137,6 +153,25 @@ def print_table(mode: str, ok: list[dict[str, object]]) -> None:
     print(f"| RMS (estimate - true), mm | {sd:.4f} | raw {float(np.sqrt(np.mean(raw**2))):.4f} |")
     print(f"| mean reported u, mm | {u.mean():.4f} | |")
     print(f"| u / RMS error (1: honest) | {u.mean() / sd:.2f} | |")
+    pred = [float(r["predicted_u_mm"]) for r in ok if r.get("predicted_u_mm") is not None]  # type: ignore[arg-type]
+    if len(pred) == n and n > 1:
+        spread = float(np.std(err, ddof=1))
+        print(f"| plan's predicted u, mm | {np.mean(pred):.4f} | |")
+        print(f"| standard deviation of (estimate - true), mm | {spread:.4f} | |")
+        print(
+            f"| predicted u / that spread (issue 20: 0.8-1.25) | {np.mean(pred) / spread:.2f} | |"
+        )
+    clock = [
+        (float(r["predicted_acquisition_s"]), float(r["campaign_s"]))  # type: ignore[arg-type]
+        for r in ok
+        if r.get("predicted_acquisition_s") is not None and r.get("campaign_s") is not None
+    ]
+    if clock:
+        ratio = np.array([a / b for a, b in clock])
+        print(
+            f"| predicted acquisition / simulated clock | {ratio.mean():.3f}"
+            f" ({ratio.min():.3f}-{ratio.max():.3f}) | |"
+        )
 
 
 SEED_LINE = re.compile(
@@ -225,7 +260,7 @@ def main() -> int:
                 f"seed {seed:3d}  true {r['true_mm']:.4f}  raw {r['raw_mm']:.4f}  estimate"
                 f" {r['estimate_mm']:.4f}  u {r['u_mm']:.4f}  95 % [{lo:.4f}, {hi:.4f}]"
                 f"  covered {r['covered']}  GUM-S1 {r['baseline_covered']}  draws {r['draws']}"
-                f"  {r['seconds']:.0f} s",
+                f"{_plan_figures(r)}  {r['seconds']:.0f} s",
                 flush=True,
             )
     finally:
