@@ -2,15 +2,21 @@
 
 Starting from the paper's plan, each round tries every move in `MOVES` on the current design,
 predicts the result (`network_design.panel_covariance`: the adjustment's covariance of the
-planned network with the calibration's) and its campaign time (`campaign_time`), and keeps the
-move that buys the largest drop of the predicted uncertainty per second of extra campaign.
-Lazy greedy: a move's gain from an earlier round is kept and only the move on top is evaluated
-afresh until a fresh gain beats every stale one (gains shrink as the design grows). Ranking uses
-the fast score ``proxy_mm`` (RMS normal sigma after a plane), which the flatness
-uncertainty is proportional to for a given shape (both scale with the noise); the factor
-u / proxy is taken from a Monte Carlo (`network_design.predict`) on the paper's plan and
-re-measured whenever the scaled score says the target is met, so the design stops on the
-Monte Carlo's figure, never on the proxy's.
+planned network with the calibration's, and its flatness Monte Carlo,
+`network_design.monte_carlo_u_mm`) and its campaign time (`campaign_time`), and keeps the
+move that buys the largest drop of the predicted flatness uncertainty per second of extra
+campaign. Lazy greedy: a move's gain from an earlier round is kept and only the move on top is
+evaluated afresh until a fresh gain beats every stale one (gains shrink as the design grows).
+
+Ranking by the Monte Carlo's u itself: every candidate is drawn with the same seed through its
+covariance's symmetric square root, so two candidates' u differ by their covariances, not by
+their draws' noise (common random numbers). The ranking used to be a fast score (RMS normal
+sigma after a plane) scaled to u on the paper's plan; it does not see which modes the flatness
+feels, and undervalued the plate views, which shrink the calibration-driven bending the
+figure is most sensitive to. To 0.003 mm on the default scene it took 230 stations and 24
+plate views (predicted 0.0028 mm, 1104 s of campaign); ranked by u, 118 stations and 32 views
+(0.0028 mm, 973 s): half the images, 12 % less time. To 0.002 mm both take 456 stations (2820
+and 2900 s: the greedy order differs, not the reach).
 
 Moves (the operator's options in classic network design):
 
@@ -43,6 +49,7 @@ from ivmp_core.planning.campaign_time import CampaignKinematics, campaign_time
 from ivmp_core.planning.network_design import (
     PredictionParams,
     expected_calibration_covariance,
+    monte_carlo_u_mm,
     panel_covariance,
     plate_dot_sigma_px,
     predict,
@@ -144,8 +151,9 @@ def poses_of(stations: pd.DataFrame) -> dict[int, np.ndarray]:
 class Design:
     """The designed ``params`` (the given ones plus ``design_moves``) and ``views`` (the plate
     campaign with its added views); its Monte Carlo
-    ``flatness_u_mm`` and ``campaign_s``; ``log``: one row per round (move, proxy, u estimate,
-    campaign seconds); ``seconds`` spent designing."""
+    ``flatness_u_mm`` and ``campaign_s``; ``log``: one row per round (move, predicted u,
+    campaign seconds, whether u is the prediction's own dense-form figure); ``seconds`` spent
+    designing."""
 
     params: PlanParams
     views: ViewParams
@@ -190,32 +198,34 @@ def design_plan(
         return cal_cache[v.n_views]
 
     def evaluate(p: PlanParams, v: ViewParams) -> tuple[float, float, dict[int, np.ndarray]]:
+        """The ranking's u (fast covariance form), the campaign seconds and the poses."""
         plan = plan_stations(scene, rig, p)
         poses = poses_of(plan.stations)
         pc = panel_covariance(
             scene, rig, poses, predict_params.sigma, cal(v), fast=True, self_calibrating=self_cal
         )
         views_s = 0 if self_cal else v.n_views
-        return pc.proxy_mm, campaign_time(plan.stations, kin, views_s).total_s, poses
+        secs = campaign_time(plan.stations, kin, views_s).total_s
+        return monte_carlo_u_mm(pc, predict_params), secs, poses
 
     def monte_carlo(v: ViewParams, poses: dict[int, np.ndarray]) -> float:
+        """The prediction's own u (`predict`: the dense form), what the plan stage reports."""
         return predict(
             scene, rig, poses, predict_params, plate, v, calibration_cov=cal(v)
         ).flatness_u_mm
 
     cur = params.model_copy(update={"design_moves": ()})
     cur_views = views
-    proxy, secs, poses = evaluate(cur, cur_views)
+    plan0 = plan_stations(scene, rig, cur)
+    poses = poses_of(plan0.stations)
+    secs = campaign_time(plan0.stations, kin, 0 if self_cal else cur_views.n_views).total_s
     if secs > params.max_campaign_s:
         raise InputError(
             f"the paper's plan already takes {secs:.0f} s, over plan.max_campaign_s "
             f"{params.max_campaign_s:.0f} s"
         )
     u = monte_carlo(cur_views, poses)
-    factor = u / proxy
-    log: list[dict[str, object]] = [
-        dict(move="start", proxy_mm=proxy, u_mm=u, campaign_s=secs, monte_carlo=True)
-    ]
+    log: list[dict[str, object]] = [dict(move="start", u_mm=u, campaign_s=secs, monte_carlo=True)]
     applied: list[str] = []
     stale = dict.fromkeys(moves, np.inf)  # last known gain per move (lazy greedy)
     while u > target:
@@ -231,17 +241,17 @@ def design_plan(
             try:
                 if step is None:
                     raise InputError("beyond the limits")
-                p_new, s_new, poses_new = evaluate(*step)
+                u_new, s_new, poses_new = evaluate(*step)
             except InputError:  # beyond a limit, or views that see too little
                 del stale[move]
                 continue
-            if s_new > params.max_campaign_s or p_new >= proxy:
+            if s_new > params.max_campaign_s or u_new >= u:
                 del stale[move]
                 continue
-            gain = (proxy - p_new) / max(s_new - secs, 1e-3)
+            gain = (u - u_new) / max(s_new - secs, 1e-3)
             stale[move] = gain
             if best is None or gain > best[0]:
-                best = (gain, move, step, p_new, s_new, poses_new)
+                best = (gain, move, step, u_new, s_new, poses_new)
         if best is None:
             if not log[-1]["monte_carlo"]:
                 u = monte_carlo(cur_views, poses)
@@ -250,16 +260,14 @@ def design_plan(
                 f"and plan.max_campaign_s {params.max_campaign_s:.0f} s: best reachable u "
                 f"{u:.4f} mm in {secs:.0f} s of campaign"
             )
-        _, move, (cur, cur_views), proxy, secs, poses = best
+        _, move, (cur, cur_views), u, secs, poses = best
         applied.append(move)
-        estimate = factor * proxy
-        checked = estimate <= target
+        # The ranking's u is the dense form's to round-off; the stop is on the dense one, so
+        # that the plan stage, replaying the design, reports the very figure the design met.
+        checked = u <= target
         if checked:
             u = monte_carlo(cur_views, poses)
-            factor = u / proxy
-        else:
-            u = estimate
-        log.append(dict(move=move, proxy_mm=proxy, u_mm=u, campaign_s=secs, monte_carlo=checked))
+        log.append(dict(move=move, u_mm=u, campaign_s=secs, monte_carlo=checked))
         if progress is not None:
             progress(f"design: + {move}: u ~ {u:.4f} mm, campaign {secs:.0f} s")
     return Design(

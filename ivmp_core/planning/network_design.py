@@ -226,7 +226,7 @@ class PanelCovariance:
     """``covariance_mm2`` (3P, 3P) of the panel targets in the antenna datum; ``xyz_mm`` (P, 3)
     their design positions (centred, antenna axes); ``index`` (P,) into the scene's targets;
     ``n_obs`` (P,) predicted observations; ``n_observations`` in all; the calibration's share of
-    the variance; ``proxy_mm``: RMS normal sigma after removing a plane (design's fast score)."""
+    the variance."""
 
     covariance_mm2: np.ndarray
     xyz_mm: np.ndarray
@@ -234,7 +234,6 @@ class PanelCovariance:
     n_obs: np.ndarray
     n_observations: int
     calibration_share: float
-    proxy_mm: float
 
 
 def panel_covariance(
@@ -251,11 +250,10 @@ def panel_covariance(
 
     ``fast``: by pose elimination (`reduced_covariance`, 2-4x faster on designed plans), equal
     to the default dense form (the adjust stage's `network_covariance`) to 1e-13 relative.
-    The Monte Carlo keeps the dense form: its eigen-factor of the covariance turns even
-    round-off into other draws (clustered eigenvalues' eigenvectors rotate), and the 200-draw
-    u then moves by its own sampling noise (0.8 % on the 0.002 mm design), so a prediction is
-    reproducible bit for bit only on the same covariance; the design's ranking (`proxy_mm`, a
-    trace) is continuous in it and uses the fast form.
+    The design search ranks its moves on the fast form; the prediction (`predict`) keeps the
+    dense one, so that what the plan stage reports is the adjust stage's covariance to the bit
+    (the Monte Carlo's symmetric square root moves the draws only by the round-off between the
+    two, far below the 200 draws' 5 %).
 
     ``self_calibrating``: the rig calibrates itself in the adjustment (`calibrate.mode =
     "self"`, `self_calibrated_covariance`); ``calibration_cov`` and ``fast`` are then unused."""
@@ -281,9 +279,6 @@ def panel_covariance(
     c_panel = 0.5 * (c_panel + c_panel.T)
     centre = scene.centre_mm[scene_panel]
     xyz = (centre - centre.mean(axis=0)) @ ANTENNA_FROM_WORLD_R.T
-    q, _ = np.linalg.qr(np.column_stack([np.ones(len(panel)), xyz[:, :2]]))
-    cz = c_panel[2::3, 2::3]
-    proxy = float(np.sqrt(max(np.trace(cz) - np.trace(q.T @ cz @ q), 0.0) / len(panel)))
     return PanelCovariance(
         c_panel,
         xyz,
@@ -291,7 +286,6 @@ def panel_covariance(
         np.bincount(net.point, minlength=len(net.X))[panel].astype(np.int64),
         int(len(net.uv)),
         share,
-        proxy,
     )
 
 
@@ -308,6 +302,20 @@ def predicted_u_mm(fig: FigureUncertainty) -> float:
     """
     u_bias = U_BIAS_FRACTION * max(fig.mc_bias_mm, 0.0)
     return float(np.hypot(fig.u_mc_mm, u_bias))
+
+
+def monte_carlo_u_mm(pc: PanelCovariance, params: PredictionParams) -> float:
+    """The predicted flatness u of a panel covariance (`predicted_u_mm` of its Monte Carlo).
+
+    A fixed number of draws: a prediction is not a verdict, and 200 draws give u to ~5 % (the
+    stage's adaptive doubling would make 4x as many to settle its interval's ends). The draws
+    are ``params.seed``'s standard normals through the covariance's symmetric square root
+    (`flatness.uncertainty.covariance_factor`), which is continuous in the covariance: two
+    designs' u differ by their covariances, not by 5 % of sampling noise each (common random
+    numbers), which is what lets the design search rank its moves by this u."""
+    mc = UncertaintyParams(draws=params.draws, seed=params.seed, adaptive=False)
+    fig = flatness_uncertainty(pc.xyz_mm, mc, covariance_mm2=pc.covariance_mm2)
+    return predicted_u_mm(fig.get("all", "exact"))
 
 
 def predict(
@@ -341,10 +349,7 @@ def predict(
     )
     pc = panel_covariance(scene, rig, world_from_rig, params.sigma, cal, self_calibrating=self_cal)
     c_panel, xyz, panel = pc.covariance_mm2, pc.xyz_mm, pc.index
-    # A fixed number of draws: a prediction is not a verdict, and 200 draws give u to ~5 %
-    # (the stage's adaptive doubling would make 4x as many to settle its interval's ends).
-    mc = UncertaintyParams(draws=params.draws, seed=params.seed, adaptive=False)
-    fig = flatness_uncertainty(xyz, mc, covariance_mm2=c_panel).get("all", "exact")
+    u_mm = monte_carlo_u_mm(pc, params)
     sig = axis_sigmas(c_panel)
     mode, v = _weakest_mode(xyz[:, :2], c_panel[2::3, 2::3])
     k = int(np.argmax(sig[:, 2]))
@@ -369,7 +374,7 @@ def predict(
     return Prediction(
         points=points,
         covariance_mm2=c_panel,
-        flatness_u_mm=predicted_u_mm(fig),
+        flatness_u_mm=u_mm,
         n_observations=pc.n_observations,
         weakest_mode=mode,
         worst=worst,

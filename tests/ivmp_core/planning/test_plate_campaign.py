@@ -43,10 +43,13 @@ def test_expected_calibration_covariance_scales_with_the_dot_sigma() -> None:
 
 
 @pytest.mark.slow  # 12000 minimum zones: about a minute on an idle core
-def test_predicted_u_is_the_spread_of_the_corrected_estimate() -> None:
-    """About the noise-free truth the Monte Carlo's bias is the measurement's own: the predicted
-    u matches the spread of the flatness stage's bias-corrected estimate over repeated noisy
-    measurements (a bowed 8 x 5 grid, 5 um noise, so that the bias is not negligible)."""
+def test_predicted_u_covers_the_error_of_the_corrected_estimate() -> None:
+    """About the noise-free truth the Monte Carlo's bias is the measurement's own, and the
+    prediction's bias term is U_BIAS_FRACTION of it, as flatness v7 carries it: the predicted u
+    covers the RMS error (about the truth) of the flatness stage's bias-corrected estimate over
+    repeated noisy measurements, on the safe side by less than 1.35x (a bowed 8 x 5 grid, 5 um
+    noise, so that the bias dominates: the corrected estimate keeps about half of it, which
+    the u_bias term is there to cover; its spread alone is half the prediction)."""
     x, y = np.meshgrid(np.linspace(-2000, 2000, 8), np.linspace(-600, 600, 5))
     z = 0.01 * (x / 2000) ** 2
     truth = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
@@ -62,7 +65,7 @@ def test_predicted_u_is_the_spread_of_the_corrected_estimate() -> None:
         params = UncertaintyParams(draws=200, seed=k, adaptive=False)
         est = flatness_uncertainty(noisy, params, covariance_mm2=cov).get("all", "exact")
         errors.append(est.corrected_mm - fig.value_mm)
-    spread = float(np.std(errors, ddof=1))
-    assert 0.8 < predicted / spread < 1.25
+    rms = float(np.sqrt(np.mean(np.square(errors))))
+    assert 1.0 < predicted / rms < 1.35  # measured 1.29: never below the error
     # The stage's own u on the noise-free truth (bias / (sqrt 2 - 1)) overstates it
     assert fig.u_mm > predicted
