@@ -164,7 +164,7 @@ def verdict_problems(store: Store, run: dict[str, Any]) -> list[str]:
     adjust: dict[str, Any] = {}
     if "adjust" in run.get("stages", {}):
         adjust, _ = read_adjust_tables(store, store.ref_from_run(run, "adjust"))
-    note = run_interval_note(store, run, params.camera_profile, params.panels)
+    note = run_interval_note(store, run, params.camera_profile, params.panels, params.designed)
     v = decide(summary, p.tolerance_mm, failed_gates(adjust), p.decision_rule, note)
     stored_v = report.get("verdict") or {}
     for field, value in (

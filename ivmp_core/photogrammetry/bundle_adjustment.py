@@ -337,9 +337,7 @@ def _panel_covariance(
         cov_panel = add_bar_scale_uncertainty_factored(points, net.X, panel, bar_rows)
     else:
         cov_panel = points.selected(panel)
-    return _PanelCovariance(
-        cov_panel, cov.sigma0, cov.calibration_share, cov.redundancy, bar_sigma
-    )
+    return _PanelCovariance(cov_panel, cov.sigma0, cov.calibration_share, cov.redundancy, bar_sigma)
 
 
 def _bar_length_sigmas(

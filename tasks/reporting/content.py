@@ -54,6 +54,22 @@ MULTI_PANEL_NOT_VALIDATED = (
     " two misses below it, u 0.63x the RMS error"
 )
 
+# A plan designed beyond the paper's (plan.design_moves: `ivmp demo --target-u-mm U`), report
+# v13, issue 20. Rendered full-resolution demos of the default scene designed to 0.003 mm (118
+# stations, 32 plate views; seeds 701-710, none tuned on) covered the truth 8 times of 10, u
+# 0.79x the RMS error; the same design measured at observation level (noise from the product's
+# own sigma model) covered 10 of 10 with u 1.45x, so the rendered chain carries an error that
+# more images do not average down and the covariance leaves out (low-order modes realised
+# 1.14-1.39x their predicted sd; with the simulator's true rig too, bench/sigma_check.py
+# --floor). The waves_6m scene designed to 0.0012 mm (seeds 801-810) covered 9 of 10, u 0.97x,
+# and a quick-resolution design to 0.025 mm (seeds 601-610) 10 of 10, u 0.93x; until the
+# shortfall is found, no designed plan's interval is called validated.
+DESIGNED_PLAN_NOT_VALIDATED = (
+    "interval not validated for a designed plan: rendered full-resolution demos of the default"
+    " scene designed to 0.003 mm covered the truth 8 times of 10, u 0.79x the RMS error"
+    " (issue 20)"
+)
+
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).
 ADJUST_TABLES = ("residuals", "rejected_observations", "scale_bars", "qa")
 
@@ -216,23 +232,30 @@ def interval_note_of(note: str | None, points: pd.DataFrame | None = None) -> st
     return note
 
 
-def mode_note(camera_profile: str | None, panels: int | None) -> str | None:
-    """The simulated mode's note: the camera profile's (`NOT_VALIDATED`), else a scene of
-    several panels (`MULTI_PANEL_NOT_VALIDATED`), else None."""
+def mode_note(camera_profile: str | None, panels: int | None, designed: bool = False) -> str | None:
+    """The run's mode's note: the camera profile's (`NOT_VALIDATED`), else a simulated scene of
+    several panels (`MULTI_PANEL_NOT_VALIDATED`), else a plan designed beyond the paper's
+    (``designed``: `DESIGNED_PLAN_NOT_VALIDATED`), else None."""
     note = NOT_VALIDATED.get(camera_profile or "")
     if note is None and (panels or 1) > 1:
         return MULTI_PANEL_NOT_VALIDATED
+    if note is None and designed:
+        return DESIGNED_PLAN_NOT_VALIDATED
     return note
 
 
 def run_interval_note(
-    store: Store, run: dict[str, Any], camera_profile: str | None, panels: int | None
+    store: Store,
+    run: dict[str, Any],
+    camera_profile: str | None,
+    panels: int | None,
+    designed: bool = False,
 ) -> str | None:
     """`interval_note_of` for a stored run, from what its report stage read: the mode and the
     flatness's points (for audits)."""
     present = [n for n in ("adjust", "network_adjust", "points") if n in run.get("stages", {})]
     stages = {n: store.ref_from_run(run, n) for n in present}
-    note = mode_note(camera_profile, panels)
+    note = mode_note(camera_profile, panels, designed)
     if not stages:
         return note
     points = surface_points(store.read_table(points_input(stages), POINTS3D))

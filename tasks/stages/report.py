@@ -47,7 +47,9 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # 12: a self-calibrated rig's interval is validated (issue 18: 42 of 43 quick seeds covered,
 # 19 of 20 at full resolution); an unknown scale makes a tolerance decision NOT PROVEN and
 # its figures are written in relative units, not mm.
-SPEC = StageSpec("report", 12)
+# 13: a plan designed beyond the paper's is not validated (issue 20: rendered full-resolution
+# designed runs' u fell short of their errors).
+SPEC = StageSpec("report", 13)
 
 
 class ReportParams(Params):
@@ -73,6 +75,8 @@ class ReportStageParams(Params):
     camera_profile: str | None = None
     # The simulated scene's panel count (a figure over several panels is not validated).
     panels: int | None = None
+    # The plan was designed beyond the paper's (plan.design_moves): not validated (issue 20).
+    designed: bool = False
 
 
 def stage_params(config: Any, source: Mapping[str, Any]) -> ReportStageParams:
@@ -85,6 +89,7 @@ def stage_params(config: Any, source: Mapping[str, Any]) -> ReportStageParams:
         run_id=source.get("run_id"),
         camera_profile=getattr(config, "camera_profile", None),
         panels=panels,
+        designed=bool(getattr(getattr(config, "plan", None), "design_moves", ())),
     )
 
 
@@ -140,7 +145,7 @@ def _compute(
     p = params.report
     content = collect(
         store, inputs, p.title, p.tolerance_mm, params.run_id, p.decision_rule,
-        interval_note=mode_note(params.camera_profile, params.panels),
+        interval_note=mode_note(params.camera_profile, params.panels, params.designed),
     )  # fmt: skip
     if "acquire" in inputs and "extract" in inputs and _replayed(store, inputs["acquire"]):
         content.thumbnails = thumbnails(

@@ -274,3 +274,27 @@ def test_the_mode_note_of_a_simulated_scene_of_several_panels() -> None:
     assert mode_note("full", 4) == MULTI_PANEL_NOT_VALIDATED
     assert mode_note("quick", 4) == MULTI_PANEL_NOT_VALIDATED
     assert mode_note("full", 1) is None and mode_note(None, None) is None
+
+
+def test_a_designed_plan_is_not_validated_and_proves_nothing() -> None:
+    """A plan designed beyond the paper's (plan.design_moves) gets the designed-plan note at
+    either resolution, and with it a tolerance decision is NOT PROVEN however clear it looks;
+    the paper's plan gets none."""
+    from flows.inspection_config import InspectionConfig
+    from ivmp_core.planning.path_plan import PlanParams
+    from tasks.reporting.content import DESIGNED_PLAN_NOT_VALIDATED, decide, mode_note
+    from tasks.stages.report import stage_params
+
+    assert mode_note("full", 1, designed=True) == DESIGNED_PLAN_NOT_VALIDATED
+    assert mode_note("quick", 1, designed=True) == DESIGNED_PLAN_NOT_VALIDATED
+    assert mode_note(None, None, designed=True) == DESIGNED_PLAN_NOT_VALIDATED
+    assert mode_note("full", 1) is None
+    assert "@" not in DESIGNED_PLAN_NOT_VALIDATED  # the evidence's figures are filled in
+    summary = {"flatness_mm": 0.1, "flatness_estimate_mm": 0.1, "flatness_u_mm": 0.001}
+    summary["flatness_ci95_mm"] = [0.098, 0.102]
+    assert decide(summary, 0.5, [], "iso14253-1", DESIGNED_PLAN_NOT_VALIDATED).status == (
+        "not-proven"
+    )
+    designed = InspectionConfig(plan=PlanParams(design_moves=("rolled_attitude",)))
+    assert stage_params(designed, {"run_id": "r"}).designed
+    assert not stage_params(InspectionConfig(), {"run_id": "r"}).designed
