@@ -30,6 +30,9 @@ class AdjustConfig(AdjustParams):
     """
 
     scale_bars: tuple[ScaleBarSpec, ...] | None = None
+    # None: self-calibrate distortion on the job when the plan is designed to a target
+    # (`InspectionConfig.resolved`, docs/network_design.md), else keep the calibration's.
+    refine_distortion: bool | None = None  # type: ignore[assignment]
     # Known distances between surface targets: [id_a, id_b, distance_mm, sigma_mm] each.
     scale_distances: tuple[tuple[str, str, float, float], ...] = ()
 
@@ -46,9 +49,11 @@ class AdjustConfig(AdjustParams):
         return v
 
     def params(self) -> AdjustParams:
-        return AdjustParams.model_validate(
-            self.model_dump(exclude={"scale_bars", "scale_distances"})
-        )
+        """The adjustment's parameters (an unresolved ``refine_distortion`` counts as off:
+        every run resolves it first, `InspectionConfig.resolved`)."""
+        data = self.model_dump(exclude={"scale_bars", "scale_distances"})
+        data["refine_distortion"] = bool(data["refine_distortion"])
+        return AdjustParams.model_validate(data)
 
     def distance_specs(self) -> tuple[ScaleBarSpec, ...]:
         """`scale_distances` as certificates of kind "distance" (ids 1001, 1002, ...)."""
@@ -115,10 +120,19 @@ class InspectionConfig(Params):
     memory_limit_mb: float | None = Field(default=None, gt=0.0)
 
     def resolved(self) -> InspectionConfig:
-        """The config with the rig made explicit, so that run.json says exactly what was used."""
-        if self.rig is not None:
-            return self
-        return self.model_copy(update={"rig": default_rig(self.camera_profile)})
+        """The config with the rig and `adjust.refine_distortion` made explicit, so that
+        run.json says exactly what was used. A plan designed to a target self-calibrates the
+        distortion on the job: its many converging, rolled images determine it, and so absorb
+        the panel's own field-dependent centring bias (the dot edges' blur over the lens's
+        vignetting, which differs from the plate's), which the plate calibration cannot
+        (docs/network_design.md, "On-the-job distortion")."""
+        update: dict[str, object] = {}
+        if self.rig is None:
+            update["rig"] = default_rig(self.camera_profile)
+        if self.adjust.refine_distortion is None:
+            designed = self.plan.target_flatness_u_mm is not None
+            update["adjust"] = self.adjust.model_copy(update={"refine_distortion": designed})
+        return self.model_copy(update=update) if update else self
 
     @property
     def simulated(self) -> bool:
@@ -163,7 +177,10 @@ def plan_params(cfg: InspectionConfig) -> Any:
         kinematics=plan.kinematics_from(cfg.acquire.devices),
         plate=cfg.calibrate.plate,
         views=cfg.calibrate.views,
-        predict=plan.PredictionParams(calibration_mode=cfg.calibrate.mode),
+        predict=plan.PredictionParams(
+            calibration_mode=cfg.calibrate.mode,
+            free_distortion=bool(cfg.adjust.refine_distortion),
+        ),
     )
 
 

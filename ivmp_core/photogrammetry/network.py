@@ -33,6 +33,7 @@ from scipy.sparse.linalg import spsolve
 from ivmp_core.geometry.kinematics import rotation_from_rotvec
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+DISTORTION_NAMES = INTRINSIC_NAMES[4:]
 # Per-image intrinsics: "f" adds one offset to fx and fy (the principal distance), "cx", "cy".
 IMAGE_TERMS = ("f", "cx", "cy")
 

@@ -30,6 +30,7 @@ from ivmp_core.photogrammetry.colmap_model import (
 from ivmp_core.photogrammetry.colmap_rig import CAMERA_IDS, rig_from_colmap
 from ivmp_core.photogrammetry.image_intrinsics import centre_image_offsets
 from ivmp_core.photogrammetry.network import (
+    DISTORTION_NAMES,
     Network,
     residuals_px,
     weighted_refinement,
@@ -54,7 +55,7 @@ def free_intrinsics(p: AdjustParams) -> tuple[str, ...]:
     if p.refine_principal_point:
         names += ["cx", "cy"]
     if p.refine_distortion:
-        names += ["k1", "k2", "p1", "p2", "k3"]
+        names += list(DISTORTION_NAMES)
     return tuple(names)
 
 

@@ -202,7 +202,14 @@ def design_plan(
         plan = plan_stations(scene, rig, p)
         poses = poses_of(plan.stations)
         pc = panel_covariance(
-            scene, rig, poses, predict_params.sigma, cal(v), fast=True, self_calibrating=self_cal
+            scene,
+            rig,
+            poses,
+            predict_params.sigma,
+            cal(v),
+            fast=True,
+            self_calibrating=self_cal,
+            free_distortion=predict_params.free_distortion,
         )
         views_s = 0 if self_cal else v.n_views
         secs = campaign_time(plan.stations, kin, views_s).total_s

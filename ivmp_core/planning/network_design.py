@@ -48,7 +48,12 @@ from ivmp_core.geometry.camera_model import CAMERAS, Rig
 from ivmp_core.geometry.kinematics import invert
 from ivmp_core.params import Params
 from ivmp_core.photogrammetry.covariance import axis_sigmas, network_covariance
-from ivmp_core.photogrammetry.network import Network, observation_shapes, residuals_px
+from ivmp_core.photogrammetry.network import (
+    DISTORTION_NAMES,
+    Network,
+    observation_shapes,
+    residuals_px,
+)
 from ivmp_core.planning.observation_sigma import SigmaModel, centre_covariance
 from ivmp_core.planning.planned_observations import planned_observations
 from ivmp_core.planning.plate_campaign import (  # noqa: F401 (re-exported)
@@ -95,6 +100,11 @@ class PredictionParams(Params):
     """Which calibration the prediction assumes (`calibrate.mode`): campaign, the plate
     campaign's expected covariance as consider parameters; self, the adjustment calibrates
     the rig (`self_calibrated_covariance`: no plate, no prior, the bars' scale)."""
+    free_distortion: bool = False
+    """The adjustment self-calibrates distortion on the job (`adjust.refine_distortion`, on for
+    a designed plan): k1, k2, p1, p2, k3 of both cameras are unknowns of the predicted network,
+    and the campaign's covariance is propagated for the rest (focal lengths, principal points,
+    relative pose)."""
 
 
 @dataclass(frozen=True)
@@ -134,11 +144,13 @@ def predicted_network(
     world_from_rig: Mapping[int, np.ndarray],
     sigma: SigmaModel,
     self_calibrating: bool = False,
+    free_distortion: bool = False,
 ) -> tuple[Network, np.ndarray, np.ndarray]:
     """The network the plan would give (true = design geometry: the targets seen from 2 or
     more stations), its panel points (network indices) and each network point's scene index.
     ``self_calibrating``: every intrinsic and the relative pose are unknowns of the network
-    (`self_calibrated_covariance`), the datum then has 7 parameters."""
+    (`self_calibrated_covariance`), the datum then has 7 parameters. ``free_distortion``: the
+    distortion terms of both cameras are unknowns (`PredictionParams.free_distortion`)."""
     obs = planned_observations(scene, rig, world_from_rig, ObservationNoise())
     # A target seen from fewer than 2 stations is left out (one image pair alone would hang
     # on the rig baseline and may leave its station disconnected from the network).
@@ -177,7 +189,13 @@ def predicted_network(
         uv=np.zeros((len(obs), 2)),
         sigma=sig,
         shape=observation_shapes(cov, sig),
-        free_intrinsics=SELF_FREE_INTRINSICS if self_calibrating else ((), ()),
+        free_intrinsics=(
+            SELF_FREE_INTRINSICS
+            if self_calibrating
+            else (DISTORTION_NAMES, DISTORTION_NAMES)
+            if free_distortion
+            else ((), ())
+        ),
         refine_sensor=self_calibrating,
     )
     net.uv = -residuals_px(net)  # the exact projections of the design geometry
@@ -245,6 +263,7 @@ def panel_covariance(
     *,
     fast: bool = False,
     self_calibrating: bool = False,
+    free_distortion: bool = False,
 ) -> PanelCovariance:
     """The predicted covariance of the panel targets (no Monte Carlo; see `predict`).
 
@@ -256,8 +275,11 @@ def panel_covariance(
     two, far below the 200 draws' 5 %).
 
     ``self_calibrating``: the rig calibrates itself in the adjustment (`calibrate.mode =
-    "self"`, `self_calibrated_covariance`); ``calibration_cov`` and ``fast`` are then unused."""
-    net, panel, keep = predicted_network(scene, rig, world_from_rig, sigma, self_calibrating)
+    "self"`, `self_calibrated_covariance`); ``calibration_cov`` and ``fast`` are then unused.
+    ``free_distortion``: distortion self-calibrated on the job (`PredictionParams`)."""
+    net, panel, keep = predicted_network(
+        scene, rig, world_from_rig, sigma, self_calibrating, free_distortion
+    )
     used = np.arange(len(net.uv))
     if self_calibrating:
         world = self_calibrated_covariance(net, panel, bar_rows(scene, keep))
@@ -347,7 +369,15 @@ def predict(
             rig, plate, views, plate_dot_sigma_px(rig, plate, views, params)
         )
     )
-    pc = panel_covariance(scene, rig, world_from_rig, params.sigma, cal, self_calibrating=self_cal)
+    pc = panel_covariance(
+        scene,
+        rig,
+        world_from_rig,
+        params.sigma,
+        cal,
+        self_calibrating=self_cal,
+        free_distortion=params.free_distortion,
+    )
     c_panel, xyz, panel = pc.covariance_mm2, pc.xyz_mm, pc.index
     u_mm = monte_carlo_u_mm(pc, params)
     sig = axis_sigmas(c_panel)

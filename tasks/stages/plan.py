@@ -34,7 +34,7 @@ from tasks.storage.store import StageRef, StageWriter, Store
 # 5: the prediction follows calibrate.mode (self-calibration: no plate prior, no plate views)
 # 6: the predicted u's bias term follows flatness v7's U_BIAS_FRACTION (0.617, was 0.325).
 # 7: the design ranks its moves by the Monte Carlo's u (was a trace score); designs change.
-SPEC = StageSpec("plan", 7)
+SPEC = StageSpec("plan", 8)
 
 
 SELF_NOTE = (

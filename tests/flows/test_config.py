@@ -102,3 +102,22 @@ def test_a_quoted_number_in_a_config_is_refused_naming_the_key(tmp_path) -> None
         load_model(config_model("points"), path)
     path.write_text("[flatness.uncertainty]\ndraws = 100\n")
     assert load_model(config_model("points"), path).flatness.uncertainty.draws == 100
+
+
+def test_a_designed_plan_self_calibrates_distortion_unless_told_otherwise() -> None:
+    """`adjust.refine_distortion` unset: on for a plan designed to a target, off for the
+    paper's plan; an explicit value stays. The resolved config (run.json) says which, and the
+    plan's prediction models the same adjustment."""
+    from flows.inspection_config import InspectionConfig, plan_params
+
+    paper = InspectionConfig().resolved()
+    designed = InspectionConfig.model_validate({"plan": {"target_flatness_u_mm": 0.003}})
+    told = designed.model_copy(
+        update={"adjust": designed.adjust.model_copy(update={"refine_distortion": False})}
+    )
+    assert paper.adjust.refine_distortion is False
+    assert designed.resolved().adjust.refine_distortion is True
+    assert told.resolved().adjust.refine_distortion is False
+    assert designed.resolved().adjust.params().refine_distortion is True
+    assert plan_params(designed.resolved()).predict.free_distortion is True
+    assert plan_params(paper).predict.free_distortion is False

@@ -51,6 +51,28 @@ def test_reduced_equals_dense(network: tuple, with_calibration: bool) -> None:
     assert (dense.calibration_share > 0.1) == with_calibration
 
 
+def test_free_distortion_is_estimated_not_considered(network: tuple) -> None:
+    """Distortion self-calibrated on the job (`PredictionParams.free_distortion`): its 10 terms
+    are unknowns of the predicted network, the fast form still equals the dense one, the
+    campaign's covariance is still considered for the other 14 calibration parameters, and
+    the images' own part of the covariance grows by what estimating the terms costs."""
+    scene = build_scene(SceneParams())
+    rig = default_rig()
+    poses = poses_of(plan_stations(scene, rig, PlanParams()).stations)
+    net, panel, cal = network
+    free, _, _ = predicted_network(scene, rig, poses, PredictionParams().sigma, False, True)
+    assert free.n_params == net.n_params + 10
+    used = np.arange(len(net.uv))
+    dense = network_covariance(free, used, panel, False, cal)
+    fast = reduced_network_covariance(free, used, panel, False, cal)
+    scale = np.abs(dense.points_mm2).max()
+    assert np.abs(fast.points_mm2 - dense.points_mm2).max() < 1e-10 * scale
+    assert dense.sigma0 == pytest.approx(1.0, abs=1e-9)
+    held = network_covariance(net, used, panel, False, cal)
+    own, own_held = (np.trace(c.points_mm2) * (1 - c.calibration_share) for c in (dense, held))
+    assert dense.calibration_share > 0.05 and own > 1.05 * own_held
+
+
 def test_reduced_rejects_an_undetermined_frame(network: tuple) -> None:
     net, panel, _ = network
     keep = np.flatnonzero(net.frame != 3)
