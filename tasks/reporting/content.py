@@ -54,20 +54,19 @@ MULTI_PANEL_NOT_VALIDATED = (
     " two misses below it, u 0.63x the RMS error"
 )
 
-# A plan designed beyond the paper's (plan.design_moves: `ivmp demo --target-u-mm U`), report
-# v13, issue 20. Rendered full-resolution demos of the default scene designed to 0.003 mm (118
-# stations, 32 plate views; seeds 701-710, none tuned on) covered the truth 8 times of 10, u
-# 0.79x the RMS error; the same design measured at observation level (noise from the product's
-# own sigma model) covered 10 of 10 with u 1.45x, so the rendered chain carries an error that
-# more images do not average down and the covariance leaves out (low-order modes realised
-# 1.14-1.39x their predicted sd; with the simulator's true rig too, bench/sigma_check.py
-# --floor). The waves_6m scene designed to 0.0012 mm (seeds 801-810) covered 9 of 10, u 0.97x,
-# and a quick-resolution design to 0.025 mm (seeds 601-610) 10 of 10, u 0.93x; until the
-# shortfall is found, no designed plan's interval is called validated.
+# A plan designed beyond the paper's (plan.design_moves: `ivmp demo --target-u-mm U`) and
+# adjusted with the plate's distortion held (adjust.refine_distortion off), report v13-v14,
+# issue 20. Rendered full-resolution demos of the default scene designed to 0.003 mm (v7 design:
+# 118 stations, 32 plate views; seeds 701-710, none tuned on) covered the truth 8 times of 10,
+# u 0.79x the RMS error: the panel's field-dependent centring bias (the dot edges' blur over the
+# lens's vignetting, bench/noise_structure.py) bends the network when the distortion is the
+# plate's. Self-calibrated on the job, as a designed plan is by default since plan v8, the same
+# images cover 10 of 10 (u 1.24x), and the v8 design (72 stations, seeds 711-720) 10 of 10,
+# u 1.13x, sigma / RMSE 0.95 / 0.96 / 0.96 (docs/network_design.md): those are validated.
 DESIGNED_PLAN_NOT_VALIDATED = (
-    "interval not validated for a designed plan: rendered full-resolution demos of the default"
-    " scene designed to 0.003 mm covered the truth 8 times of 10, u 0.79x the RMS error"
-    " (issue 20)"
+    "interval not validated for a designed plan adjusted with the plate's distortion held"
+    " (adjust.refine_distortion = false): rendered full-resolution demos of the default scene"
+    " designed to 0.003 mm covered the truth 8 times of 10, u 0.79x the RMS error (issue 20)"
 )
 
 # Adjust-stage tables the report shows (file stem = schema name; agreed in the helpers' brief).

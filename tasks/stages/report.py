@@ -49,7 +49,9 @@ from tasks.storage.store import StageRef, StageWriter, Store, code_version
 # its figures are written in relative units, not mm.
 # 13: a plan designed beyond the paper's is not validated (issue 20: rendered full-resolution
 # designed runs' u fell short of their errors).
-SPEC = StageSpec("report", 13)
+# 14: a designed plan whose adjustment self-calibrated the distortion on the job is validated
+# (plan v8; issue 20), one adjusted with the plate's distortion held is still not.
+SPEC = StageSpec("report", 14)
 
 
 class ReportParams(Params):
@@ -75,7 +77,9 @@ class ReportStageParams(Params):
     camera_profile: str | None = None
     # The simulated scene's panel count (a figure over several panels is not validated).
     panels: int | None = None
-    # The plan was designed beyond the paper's (plan.design_moves): not validated (issue 20).
+    # The plan was designed beyond the paper's (plan.design_moves) and adjusted with the plate's
+    # distortion held (adjust.refine_distortion off): not validated (issue 20). Designed and
+    # self-calibrated on the job, as a designed plan is by default: validated (report v14).
     designed: bool = False
 
 
@@ -89,8 +93,16 @@ def stage_params(config: Any, source: Mapping[str, Any]) -> ReportStageParams:
         run_id=source.get("run_id"),
         camera_profile=getattr(config, "camera_profile", None),
         panels=panels,
-        designed=bool(getattr(getattr(config, "plan", None), "design_moves", ())),
+        designed=_designed_with_distortion_held(config),
     )
+
+
+def _designed_with_distortion_held(config: Any) -> bool:
+    """A plan designed beyond the paper's whose adjustment kept the plate's distortion: the
+    combination whose rendered proof fell short (issue 20: 8 of 10 covered, u 0.79x)."""
+    designed = bool(getattr(getattr(config, "plan", None), "design_moves", ()))
+    adjust = getattr(config, "adjust", None)
+    return designed and not bool(getattr(adjust, "refine_distortion", False))
 
 
 def figures(c: ReportContent, dpi: int) -> dict[str, bytes]:

@@ -276,10 +276,11 @@ def test_the_mode_note_of_a_simulated_scene_of_several_panels() -> None:
     assert mode_note("full", 1) is None and mode_note(None, None) is None
 
 
-def test_a_designed_plan_is_not_validated_and_proves_nothing() -> None:
-    """A plan designed beyond the paper's (plan.design_moves) gets the designed-plan note at
-    either resolution, and with it a tolerance decision is NOT PROVEN however clear it looks;
-    the paper's plan gets none."""
+def test_a_designed_plan_with_the_plates_distortion_is_not_validated() -> None:
+    """A plan designed beyond the paper's (plan.design_moves) and adjusted with the plate's
+    distortion held gets the designed-plan note at either resolution, and with it a tolerance
+    decision is NOT PROVEN however clear it looks; designed and self-calibrated on the job (a
+    designed plan's default since plan v8) it is validated, and the paper's plan gets none."""
     from flows.inspection_config import InspectionConfig
     from ivmp_core.planning.path_plan import PlanParams
     from tasks.reporting.content import DESIGNED_PLAN_NOT_VALIDATED, decide, mode_note
@@ -296,5 +297,11 @@ def test_a_designed_plan_is_not_validated_and_proves_nothing() -> None:
         "not-proven"
     )
     designed = InspectionConfig(plan=PlanParams(design_moves=("rolled_attitude",)))
-    assert stage_params(designed, {"run_id": "r"}).designed
-    assert not stage_params(InspectionConfig(), {"run_id": "r"}).designed
+    on_the_job = designed.model_copy(
+        update={"adjust": designed.adjust.model_copy(update={"refine_distortion": True})}
+    )
+    assert stage_params(designed.resolved(), {"run_id": "r"}).designed
+    assert not stage_params(on_the_job.resolved(), {"run_id": "r"}).designed
+    assert not stage_params(InspectionConfig().resolved(), {"run_id": "r"}).designed
+    target = InspectionConfig(plan=PlanParams(target_flatness_u_mm=0.003)).resolved()
+    assert not stage_params(target.model_copy(update={"plan": designed.plan}), {}).designed
