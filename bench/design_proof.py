@@ -88,8 +88,12 @@ def model_noisy(t: Truth, seed: int, model: SigmaModel) -> pd.DataFrame:
     return obs
 
 
-def measure(t: Truth, obs: pd.DataFrame, rig_s: object, cov_s: np.ndarray | None) -> dict:
-    """One seed through reconstruct, adjust and the flatness stage's Monte Carlo, scored."""
+def measure(
+    t: Truth, obs: pd.DataFrame, rig_s: object, cov_s: np.ndarray | None, on_the_job: bool
+) -> dict:
+    """One seed through reconstruct, adjust and the flatness stage's Monte Carlo, scored.
+    ``on_the_job``: distortion self-calibrated in the adjustment, as a designed plan's run
+    does (`adjust.refine_distortion`, plan stage v8)."""
     rec = reconstruct(obs, t.images, rig_s, ReconstructParams())  # type: ignore[arg-type]
     r = adjust(
         obs,
@@ -99,7 +103,7 @@ def measure(t: Truth, obs: pd.DataFrame, rig_s: object, cov_s: np.ndarray | None
         rec.tracks,
         rec.points,
         t.bars,
-        AdjustParams(),
+        AdjustParams(refine_distortion=on_the_job),
         cov_s,  # type: ignore[arg-type]
     )
     tracks = rec.tracks
@@ -159,7 +163,7 @@ def prove(target: float | None, scene_file: str | None, seeds: list[int]) -> dic
         t = simulate(params.scene, seed, True, stations=plan.stations, rig=params.rig)
         obs = model_noisy(t, 200 + seed, params.predict.sigma)
         rig_s, cov_s = calibration(params.rig, seed, views, params.plate, plate_sigma)
-        m = measure(t, obs, rig_s, cov_s)
+        m = measure(t, obs, rig_s, cov_s, params.predict.free_distortion)
         runs.append(m)
         print(
             f"RUN {label} seed {seed}: error {m['err_mm'] * 1000:+.2f} um, u "
