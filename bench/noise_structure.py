@@ -35,12 +35,10 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.sigma_check import _bending, _errors  # noqa: E402
+from bench.sigma_check import _bending, _errors, _refit  # noqa: E402
 from flows.inspection_config import InspectionConfig  # noqa: E402
 from ivmp_core.flatness.minimum_zone import minimum_zone  # noqa: E402
 from ivmp_core.flatness.uncertainty import flatness_uncertainty  # noqa: E402
-from ivmp_core.photogrammetry.bundle_adjustment import adjust  # noqa: E402
-from tasks.storage.stage_outputs import adjust_inputs  # noqa: E402
 from tasks.storage.store import Store  # noqa: E402
 
 VARIANTS = (
@@ -104,35 +102,23 @@ def _replaced(obs: pd.DataFrame, centroid: np.ndarray, variant: str, cx_cy: tupl
 
 
 def _score(store: Store, run: dict, variant: str, rig_kind: str) -> dict[str, float]:
-    refs = {
-        n: store.ref_from_run(run, n) for n in ("acquire", "calibrate", "extract", "reconstruct")
-    }
-    given = adjust_inputs(store, refs)
     cfg = InspectionConfig.model_validate(run["config"])
-    params = cfg.adjust.params()
-    if rig_kind == "plate + distortion on the job":
-        params = params.model_copy(update={"refine_distortion": True})
-    true_rig = rig_kind == "true rig"
+    acquire_dir = Path(store.ref_from_run(run, "acquire").dir)
     cam = cfg.rig.main
-    obs = _replaced(
-        given.observations,
-        _true_centroids(given.observations, Path(refs["acquire"].dir)),
-        variant,
-        (cam.cx_px, cam.cy_px),
-        int(cfg.scene.seed),
+
+    def replaced(obs: pd.DataFrame) -> pd.DataFrame:
+        centroid = _true_centroids(obs, acquire_dir)
+        return _replaced(obs, centroid, variant, (cam.cx_px, cam.cy_px), int(cfg.scene.seed))
+
+    on_the_job = rig_kind == "plate + distortion on the job"
+    p3, cov = _refit(
+        store,
+        run,
+        False,
+        rig_kind == "true rig",
+        observations=replaced,
+        params_update={"refine_distortion": True} if on_the_job else None,
     )
-    result = adjust(
-        obs,
-        given.images,
-        cfg.rig if true_rig else given.rig,
-        given.recon_poses,
-        given.tracks,
-        given.recon_points,
-        cfg.scale_bars(),
-        params,
-        None if true_rig else given.rig_covariance,
-    )
-    p3, cov = result.points3d, result.covariance_mm2
     err, pos = _errors(store, run, p3)
     est = p3[["x_mm", "y_mm", "z_mm"]].to_numpy()
     flat_err = minimum_zone(est).flatness_mm - minimum_zone(est - err.to_numpy()).flatness_mm

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -114,10 +115,17 @@ def _extraction(store: Store, run: dict) -> pd.DataFrame:
 
 
 def _refit(
-    store: Store, run: dict, constant: bool, true_rig: bool = False
+    store: Store,
+    run: dict,
+    constant: bool,
+    true_rig: bool = False,
+    observations: Callable[[pd.DataFrame], pd.DataFrame] | None = None,
+    params_update: dict | None = None,
 ) -> tuple[pd.DataFrame, np.ndarray]:
     """(points3d, covariance) of the adjustment rerun on the stored tables; `constant`: one
-    sigma_px for all; `true_rig`: the simulator's cameras instead of the run's calibration."""
+    sigma_px for all; `true_rig`: the simulator's cameras instead of the run's calibration;
+    `observations`: a replacement of the stored observations (bench/noise_structure.py);
+    `params_update`: adjust parameters changed from the run's."""
     from flows.inspection_config import InspectionConfig
     from ivmp_core.photogrammetry.bundle_adjustment import adjust
     from tasks.storage.stage_outputs import adjust_inputs
@@ -126,10 +134,11 @@ def _refit(
         n: store.ref_from_run(run, n) for n in ("acquire", "calibrate", "extract", "reconstruct")
     }
     given = adjust_inputs(store, refs)
-    obs = given.observations
+    obs = given.observations if observations is None else observations(given.observations)
     if constant:
         obs = obs.assign(sigma_px=float(np.median(obs["sigma_px"])))
     cfg = InspectionConfig.model_validate(run["config"])
+    params = cfg.adjust.params().model_copy(update=params_update or {})
     result = adjust(
         obs,
         given.images,
@@ -138,7 +147,7 @@ def _refit(
         given.tracks,
         given.recon_points,
         cfg.scale_bars(),
-        cfg.adjust.params(),
+        params,
         None if true_rig else given.rig_covariance,
     )
     return result.points3d, result.covariance_mm2
